@@ -1,0 +1,542 @@
+"""gPC-EKF parameter estimation, regression form: the production estimator.
+
+Reference: Kolansky 2014, [33]-[42] (gPC-EKF), [49]-[52] (improvements),
+[3.6]-[3.7] (regression form), [8.2] (gating); ESTIMATION.md restates it.
+
+The filter holds gPC coefficients of the parameters, ``coef`` (S x n, row 0 the
+means, rows 1.. the higher coefficients).  One step for inputs ``u`` and
+measurement ``z`` (n_out):
+
+1. samples ``P = A coef`` (+ improvement 2 in ``seed`` mode: ``c_d s_d mu_d^k``
+   [51], [78], with ``s_d`` the prior spread);
+2. predicted outputs at every sample ``Y = G(u; P)``;
+3. ``Ycoef = A# Y``, ``coef = A# P`` [15]-[16];
+4. ``C_yy``, ``C_py`` from the higher coefficients [20];
+   ``K = C_py (C_yy + R)^-1`` [38]; the state gain is zero [70];
+5. gate: rows of ``K`` are zero for parameters that the recent data cannot
+   separate (see *Excitation*), which includes the dissertation's rule that a
+   roll-centre height does not update while ``|ay|`` is small [8.2];
+6. update ``coef[0] += K (z - Ycoef[0])`` and then, by mode,
+
+   * ``seed`` (the dissertation's, faithful): ``coef[1:] -= Ycoef[1:] K^T``
+     [37].  This is ``P' = (I - KH) P (I - KH)^T``: it shrinks the covariance by
+     an extra ``K R K^T`` each step compared with Bayes, which is the collapse
+     ("paradox", [39]-[42]) that improvement 2 props up;
+   * ``sqrt`` (ours): the Joseph form ``P' = (I - KH) P (I - KH)^T + K R K^T``,
+     exact for the optimal gain and a valid covariance for any gain (so gating
+     stays consistent), plus an exact random walk ``+ diag(q_d) dt`` with
+     physical rates ``q_d`` (kg^2/s, m^2/s); then the higher coefficients are
+     re-factored by Cholesky, ``coef[1:] = chol(P')^T``.  Requires PO = 1 (the
+     higher coefficients are then a square n x n factor).
+
+Excitation.  Magnitude is not excitation: in steady cornering a corner mass and
+a roll-centre height enter the forces as two constants the data cannot tell
+apart.  The filter accumulates, with exponential forgetting over
+``excite_window_s``, the information matrix ``J = sum Jac^T Jac`` of the
+model's sensitivities ``Jac = dY/dp`` at the mean (exact forward differences:
+the vehicle models are affine in each parameter separately, evaluated in the
+same vectorised call as the samples).  Parameter d is *excited* when
+
+* its RMS sensitivity ``sqrt(J_dd / window)`` reaches ``excite_rms_min[d]``
+  (output units per parameter unit: for a roll-centre height, the N per m
+  that an ``|ay|`` of about 0.05 g produces), and
+* it is not confounded with the others: ``1/VIF_d = 1 / (Jn^-1)_dd >=
+  excite_inv_vif_min``, with ``Jn`` the correlation-normalised ``J`` (VIF is
+  the regression variance-inflation factor).
+
+Guards.  A non-finite ``u`` or ``z`` skips the step (counted).  A non-finite or
+non-positive-definite internal state resets the coefficients to the prior,
+raises a flag and is counted.  Nothing raises out of :meth:`step`.
+
+The hot path allocates no arrays: every buffer and view is made in
+``__init__`` and LAPACK is called in place.
+"""
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, fields
+from typing import Any
+
+import numpy as np
+from scipy.linalg import lapack
+
+from .gpc import GpcBasis
+from .models import Hfltm
+
+__all__ = ["EstimatorFlag", "GpcEkfConfig", "EstimateResult", "RegressionGpcEkf", "hfltm_config"]
+
+
+class EstimatorFlag(enum.IntFlag):
+    """Why a step was not a plain update; one bit per reason."""
+
+    NONE = 0
+    SKIPPED_NONFINITE_INPUT = 1   # u or z had a NaN/inf: step skipped
+    RESET_NONFINITE = 2           # internal state went non-finite: reset to prior
+    RESET_NOT_PD = 4              # covariance lost positive definiteness: reset to prior
+    GATED = 8                     # at least one parameter row of K was gated off
+    BOUND_HIT = 16                # a mean was clipped to its bounds
+    FROZEN = 32                   # caller froze updates (e.g. a stale input)
+
+
+def _tup(x: Any, n: int, name: str) -> tuple[float, ...]:
+    if np.isscalar(x):
+        return (float(x),) * n
+    t = tuple(float(v) for v in x)
+    if len(t) != n:
+        raise ValueError(f"{name}: expected {n} values, got {len(t)}")
+    return t
+
+
+@dataclass(frozen=True)
+class GpcEkfConfig:
+    """Tuning of the regression gPC-EKF.  Vectors are per parameter or per output.
+
+    Defaults and their sources are given by :func:`hfltm_config`.
+    """
+
+    prior_mean: tuple[float, ...]          # initial first coefficients [142]
+    prior_std: tuple[float, ...]           # initial linear coefficients (orthonormal basis: = std)
+    meas_var: tuple[float, ...]            # R, per output (output units^2) [38]
+    mode: str = "seed"                     # "seed" (dissertation) or "sqrt" (exact square root)
+    po: int = 1                            # polynomial order
+    q: int = 2                             # collocation points per term (Q*S points)
+    points: str = "hammersley"
+    seed: int = 0                          # for points="random"
+    dt_s: float = 0.001                    # nominal step, for rates and windows
+    c_add: tuple[float, ...] = ()          # seed mode: improvement-2 rate per parameter [51]
+    rw_rate: tuple[float, ...] = ()        # sqrt mode: random-walk variance rate (unit^2/s)
+    lower: tuple[float, ...] = ()          # bounds on the means
+    upper: tuple[float, ...] = ()
+    excite_rms_min: tuple[float, ...] = ()  # min RMS sensitivity (output unit / param unit)
+    excite_inv_vif_min: float = 0.05       # min 1/VIF (0 disables the confounding test)
+    excite_window_s: float = 1.0
+    excite_decim: int = 10                 # steps between sensitivity samples (100 Hz at 1 kHz)
+    excite_every: int = 50                 # steps between excitation/convergence/bound checks
+    conv_window_s: float = 2.0             # EMA time constant of the convergence test
+    conv_drift: tuple[float, ...] = ()     # max |mean - EMA(mean)| to call a parameter converged
+    conv_std: tuple[float, ...] = ()       # max std to call a parameter converged
+    cond_max: float = 1e3
+
+    def __post_init__(self) -> None:
+        n = len(self.prior_mean)
+        if n == 0:
+            raise ValueError("prior_mean is empty")
+        set_ = object.__setattr__
+        set_(self, "prior_mean", _tup(self.prior_mean, n, "prior_mean"))
+        set_(self, "prior_std", _tup(self.prior_std, n, "prior_std"))
+        set_(self, "meas_var", tuple(float(v) for v in self.meas_var))
+        defaults = {
+            "c_add": 0.0, "rw_rate": 0.0, "lower": -math.inf, "upper": math.inf,
+            "excite_rms_min": 0.0, "conv_drift": math.inf, "conv_std": math.inf,
+        }
+        for name, dflt in defaults.items():
+            val = getattr(self, name)
+            set_(self, name, _tup(dflt if (not np.isscalar(val) and len(val) == 0) else val, n, name))
+        if self.mode not in ("seed", "sqrt"):
+            raise ValueError(f"mode must be 'seed' or 'sqrt', got {self.mode!r}")
+        if self.mode == "sqrt" and self.po != 1:
+            raise ValueError(f"mode 'sqrt' needs po = 1 (square coefficient factor), got po = {self.po}")
+        checks = [
+            ("prior_std", all(s >= 0 for s in self.prior_std), ">= 0"),
+            ("meas_var", len(self.meas_var) > 0 and all(r > 0 for r in self.meas_var), "> 0"),
+            ("dt_s", self.dt_s > 0, "> 0"),
+            ("c_add", all(c >= 0 for c in self.c_add), ">= 0"),
+            ("rw_rate", all(c >= 0 for c in self.rw_rate), ">= 0"),
+            ("lower/upper", all(lo < hi for lo, hi in zip(self.lower, self.upper)), "lower < upper"),
+            ("prior_mean", all(lo <= m <= hi for lo, m, hi in zip(self.lower, self.prior_mean, self.upper)),
+             "within [lower, upper]"),
+            ("excite_inv_vif_min", 0.0 <= self.excite_inv_vif_min <= 1.0, "in [0, 1]"),
+            ("excite_window_s", self.excite_window_s > 0, "> 0"),
+            ("excite_decim", self.excite_decim >= 1, ">= 1"),
+            ("excite_every", self.excite_every >= self.excite_decim and self.excite_every % self.excite_decim == 0,
+             "a multiple of excite_decim"),
+            ("conv_window_s", self.conv_window_s > 0, "> 0"),
+            ("po", self.po >= 0, ">= 0"),
+        ]
+        for name, ok, rule in checks:
+            if not ok:
+                raise ValueError(f"{name} = {getattr(self, name.split('/')[0])!r}: must be {rule}")
+        if self.mode == "sqrt" and not all(s > 0 for s in self.prior_std):
+            raise ValueError("mode 'sqrt' needs prior_std > 0 for every parameter")
+
+    @property
+    def n_params(self) -> int:
+        return len(self.prior_mean)
+
+    def replace(self, **changes: Any) -> "GpcEkfConfig":
+        kw = {f.name: getattr(self, f.name) for f in fields(self)}
+        kw.update(changes)
+        return GpcEkfConfig(**kw)
+
+
+def hfltm_config(mode: str = "seed", **overrides: Any) -> GpcEkfConfig:
+    """Default HFLTM tuning.
+
+    ``seed``: Table 8.1 of the dissertation: PO 1, c = 1e-8 for the masses and
+    1e-6 for the centre heights, R = 10 N^2 per strut; initial coefficients
+    [142]: masses 400 +- 100 kg, heights 1 +- 0.5 m.  Table 8.1 says Q 1, which is
+    singular here (see :mod:`rt.estimation.gpc`), so Q = 2 (20 points).
+
+    ``sqrt``: the same prior and points; R = 30^2 N^2 (strut transducer noise:
+    with an exact covariance, R must be the real residual variance, not a gain
+    knob); random-walk rates 0.05 kg^2/s for masses (a 1-sigma drift of about
+    7 kg per 1000 s) and 1e-3 m^2/s for the heights, which must move fast to
+    absorb linkage and body-angle effects [145].
+
+    Gating thresholds (both modes): roll heights need an RMS sensitivity of
+    300 N/m (|ay| about 0.05 g on a 1 t axle), pitch heights 150 N/m (|ax| about
+    0.05 g), masses 1 N/kg; 1/VIF >= 0.05.
+    """
+    seed = mode == "seed"
+    base = dict(
+        prior_mean=(400.0,) * 4 + (1.0,) * 5,
+        prior_std=(100.0,) * 4 + (0.5,) * 5,
+        meas_var=(10.0,) * 4 if seed else (900.0,) * 4,
+        mode=mode,
+        po=1,
+        q=2,
+        dt_s=0.001,
+        c_add=(1e-8,) * 4 + (1e-6,) * 5,
+        rw_rate=(0.05,) * 4 + (1e-3,) * 5,
+        lower=(1.0,) * 4 + (-2.0,) * 5,
+        upper=(5000.0,) * 4 + (4.0,) * 5,
+        excite_rms_min=(1.0,) * 4 + (300.0,) * 3 + (150.0,) * 2,
+        conv_drift=(2.0,) * 4 + (0.05,) * 5,
+        conv_std=(25.0,) * 4 + (0.25,) * 5,
+    )
+    base.update(overrides)
+    return GpcEkfConfig(**base)
+
+
+@dataclass
+class EstimateResult:
+    """What one step reports.  The filter overwrites this one object in place."""
+
+    mean: np.ndarray                 # parameter means (n)
+    std: np.ndarray                  # parameter standard deviations (n)
+    predicted: np.ndarray            # predicted outputs at the mean coefficients, Ycoef[0] (n_out)
+    innovation: np.ndarray           # z - predicted (n_out)
+    converged: np.ndarray            # bool (n)
+    excited: np.ndarray              # bool (n)
+    nis: float = math.nan            # innovation' S^-1 innovation, ~ chi^2(n_out) when consistent
+    flags: int = 0                   # EstimatorFlag bits (plain int: enum ops cost ~1 us)
+    steps: int = 0                   # updates done
+    skipped: int = 0                 # steps skipped for non-finite input
+    resets: int = 0                  # resets to the prior
+
+    @property
+    def flag_set(self) -> EstimatorFlag:
+        return EstimatorFlag(self.flags)
+
+    def snapshot(self) -> dict[str, Any]:
+        """A copy safe to keep (the arrays here are reused next step)."""
+        return {
+            "mean": self.mean.copy(), "std": self.std.copy(), "predicted": self.predicted.copy(),
+            "innovation": self.innovation.copy(), "converged": self.converged.copy(),
+            "excited": self.excited.copy(), "nis": self.nis, "flags": int(self.flags),
+            "steps": self.steps, "skipped": self.skipped, "resets": self.resets,
+        }
+
+
+_SKIPPED = int(EstimatorFlag.SKIPPED_NONFINITE_INPUT)
+_RESET_NONFINITE = int(EstimatorFlag.RESET_NONFINITE)
+_RESET_NOT_PD = int(EstimatorFlag.RESET_NOT_PD)
+_GATED = int(EstimatorFlag.GATED)
+_BOUND_HIT = int(EstimatorFlag.BOUND_HIT)
+_FROZEN = int(EstimatorFlag.FROZEN)
+
+
+class RegressionGpcEkf:
+    """Regression-form gPC-EKF over a vectorised model (see module docstring).
+
+    Surface: ``step(u, z) -> EstimateResult``, ``reset()``, ``freeze(on)``,
+    ``samples()`` (the current gPC parameter samples, for uncertainty propagation).
+    The result's arrays are the filter's own buffers, overwritten every step: copy
+    them (``result.snapshot()``) to keep them.
+    """
+
+    def __init__(self, model: Any, config: GpcEkfConfig) -> None:
+        cfg = config
+        n = len(model.params)
+        m = len(model.outputs)
+        if cfg.n_params != n:
+            raise ValueError(f"config has {cfg.n_params} parameters, model {type(model).__name__} has {n}")
+        if len(cfg.meas_var) != m:
+            raise ValueError(f"meas_var has {len(cfg.meas_var)} values, model has {m} outputs")
+        self.model, self.config = model, cfg
+        self.n, self.m = n, m
+        self.basis = GpcBasis(n, cfg.po, cfg.q, points=cfg.points, seed=cfg.seed, cond_max=cfg.cond_max)
+        S, N = self.basis.n_terms, self.basis.n_points
+        self.S, self.N = S, N
+        self._sqrt = cfg.mode == "sqrt"
+        std = np.asarray(cfg.prior_std, dtype=float)
+        scale = np.where(std > 0, std, 1.0)
+
+        # --- state: gPC coefficients (S x n), row 0 = means, rows 1.. = higher terms ----
+        self.coef = np.zeros((S, n))
+        self._mean = self.coef[0]
+        self._hi = self.coef[1:]
+        self._hiT = self._hi.T
+        self._prior = np.zeros((S, n))
+        self._prior[0] = cfg.prior_mean
+        if cfg.po >= 1:
+            self._prior[1:1 + n] = np.diag(cfg.prior_std)   # linear terms: psi_{1+d} <-> germ d
+        # --- inputs ------------------------------------------------------------------------
+        self._u = np.zeros(len(model.inputs))
+        self._z = np.zeros(m)
+        # --- samples: N collocation rows, the mean, then mean + delta_d e_d ------------------
+        self._P_all = np.zeros((N + 1 + n, n))
+        self._P_smp = self._P_all[:N]
+        self._P_mean = self._P_all[N]
+        self._P_fd = self._P_all[N + 1:]
+        self._Y_all = np.zeros((N + 1 + n, m))
+        self._Y_smp = self._Y_all[:N]
+        self._Y_mean = self._Y_all[N:N + 1]
+        self._Y_fd = self._Y_all[N + 1:]
+        self._eval = model.bind(self._P_all, self._u, self._Y_all)
+        self._A = np.ascontiguousarray(self.basis.A)
+        self._A_pinv = np.ascontiguousarray(self.basis.A_pinv)
+        # Improvement 2 [51]: c_d s_d mu_d^k added to the samples.  Projecting back,
+        # A# (A coef + add) = coef + A# add, since A# A = I: the coefficient update
+        # is a constant matrix, added once per step instead of a second projection.
+        self._add_on = (not self._sqrt) and bool(np.any(np.asarray(cfg.c_add) > 0))
+        add = self.basis.points * (np.asarray(cfg.c_add) * scale)
+        self._add = np.ascontiguousarray(add)
+        self._add_coef = self._A_pinv @ add
+        self._fd_diag = np.diag(scale)
+        self._fd_inv = (1.0 / scale)[:, None].copy()
+        # --- Kalman algebra -----------------------------------------------------------------
+        self._Yc = np.zeros((S, m))
+        self._Yc0 = self._Yc[0]
+        self._Yh = self._Yc[1:]
+        self._YhT = self._Yh.T
+        self._Cyy = np.zeros((m, m))
+        self._R = np.diag(cfg.meas_var)
+        self._Sf = np.zeros((m, m), order="F")      # C_yy + R, then its Cholesky factor
+        # dposv solves S [K^T | w] = [C_py^T | nu] in one call: K^T and S^-1 nu
+        self._B = np.zeros((m, n + 1), order="F")
+        self._KT = self._B[:, :n]                   # (m x n), F-contiguous
+        self._K = self._KT.T                        # (n x m), C-contiguous: np.dot can write it
+        self._w = self._B[:, n]
+        self._nu = np.zeros(m)
+        self._dmean = np.zeros(n)
+        self._dhi = np.zeros((S - 1, n))
+        self._gate = np.ones((n, 1))
+        self._gate0 = self._gate[:, 0]
+        self._gates_open = False
+        self._lower = np.asarray(cfg.lower, dtype=float)
+        self._upper = np.asarray(cfg.upper, dtype=float)
+        self._bound_flag = 0
+        self._var = np.zeros(n)
+        self._sq = np.zeros((S - 1, n))
+        self._ones_h = np.ones(S - 1)
+        if self._sqrt:
+            # Joseph form as one product: P' = Z^T Z, Z = [(I-KH) factor ; sqrt(R) K^T]
+            self._Z = np.zeros((S - 1 + m, n))
+            self._Ztop = self._Z[:S - 1]
+            self._Zbot = self._Z[S - 1:]
+            self._ZT = self._Z.T
+            self._sqrtR = np.sqrt(np.asarray(cfg.meas_var))[:, None].copy()
+            self._Pc = np.zeros((n, n))
+            self._PcT = self._Pc.T
+            self._Pc_diag = np.diagonal(self._Pc)
+            self._Qdt = np.diag(np.asarray(cfg.rw_rate) * cfg.dt_s)
+        # --- excitation (sampled every excite_decim steps) -------------------------------
+        self._lam_x = math.exp(-cfg.dt_s * cfg.excite_decim / cfg.excite_window_s)
+        self._jacT = np.zeros((n, m))
+        self._jacTT = self._jacT.T
+        self._J = np.zeros((n, n))
+        self._J_diag = np.diagonal(self._J)
+        self._Jstep = np.zeros((n, n))
+        self._Jn = np.zeros((n, n), order="F")
+        self._Jn_diag = np.diagonal(self._Jn)
+        self._ridge = np.eye(n) * 1e-6
+        self._jw = 0.0
+        self._rms_min2 = np.asarray(cfg.excite_rms_min, dtype=float) ** 2
+        self._ivif_min = cfg.excite_inv_vif_min
+        self._decim = cfg.excite_decim
+        self._every = cfg.excite_every
+        # --- convergence (EMA of the mean, sampled with the sensitivities) -----------------
+        self._lam_c = math.exp(-cfg.dt_s * cfg.excite_decim / cfg.conv_window_s)
+        self._ema = np.zeros(n)
+        self._drift = np.zeros(n)
+        self._conv_drift = np.asarray(cfg.conv_drift, dtype=float)
+        self._conv_std = np.asarray(cfg.conv_std, dtype=float)
+        self._tmp_n = np.zeros(n)
+        self._tmp_col = self._tmp_n[:, None]
+        self._btmp_n = np.zeros(n, dtype=bool)
+        self.result = EstimateResult(
+            mean=self._mean, std=np.zeros(n), predicted=self._Yc0, innovation=self._nu,
+            converged=np.zeros(n, dtype=bool), excited=np.zeros(n, dtype=bool),
+        )
+        self._frozen = False
+        self._k = 0
+        self.reset()
+
+    # ------------------------------------------------------------------ public surface
+    def reset(self) -> None:
+        """Back to the prior; counters are kept."""
+        np.copyto(self.coef, self._prior)
+        self._J.fill(0.0)
+        self._jw = 0.0
+        np.copyto(self._ema, self._mean)
+        self._gate.fill(0.0)
+        self._gates_open = False
+        r = self.result
+        r.excited.fill(False)
+        r.converged.fill(False)
+        np.multiply(self._hi, self._hi, out=self._sq)
+        np.dot(self._ones_h, self._sq, out=self._var)
+        np.sqrt(self._var, out=r.std)
+
+    def freeze(self, on: bool) -> None:
+        """Hold the parameters (e.g. while a strut input is stale); steps still predict."""
+        self._frozen = bool(on)
+
+    def samples(self) -> np.ndarray:
+        """The current collocation samples of the parameters (N x n), a fresh copy."""
+        return self._A @ self.coef
+
+    def step(self, u: np.ndarray, z: np.ndarray) -> EstimateResult:
+        """One update with inputs ``u`` and measurement ``z``; never raises."""
+        try:
+            return self._step(u, z)
+        except Exception:  # noqa: BLE001 - the loop must never see an exception
+            self._reset_for(_RESET_NONFINITE)
+            return self.result
+
+    # ------------------------------------------------------------------ internals
+    def _reset_for(self, flag: int) -> None:
+        self.reset()
+        r = self.result
+        r.resets += 1
+        r.flags = flag
+
+    def _step(self, u: np.ndarray, z: np.ndarray) -> EstimateResult:
+        r = self.result
+        dot, mul, sub, add = np.dot, np.multiply, np.subtract, np.add
+        np.copyto(self._u, u)
+        np.copyto(self._z, z)
+        self._k += 1
+        sample = self._k % self._decim == 0
+        # 1. samples P = A coef (+ improvement 2), the mean row, finite-difference rows
+        dot(self._A, self.coef, out=self._P_smp)
+        if self._add_on:
+            add(self._P_smp, self._add, out=self._P_smp)
+        if sample:
+            np.copyto(self._P_mean, self._mean)
+            np.copyto(self._P_fd, self._mean)
+            add(self._P_fd, self._fd_diag, out=self._P_fd)
+        # 2. outputs at every sample, Y = G(u; P)
+        self._eval()
+        # 3. projections Ycoef = A# Y; coef = A# P = coef + A# add
+        dot(self._A_pinv, self._Y_smp, out=self._Yc)
+        sub(self._z, self._Yc0, out=self._nu)
+        if not math.isfinite(float(dot(self._nu, self._nu))):
+            # a NaN/inf in u or z that reaches the outputs: skip, parameters untouched
+            r.skipped += 1
+            r.flags = _SKIPPED
+            return r
+        if self._add_on:
+            add(self.coef, self._add_coef, out=self.coef)
+        flags = self._bound_flag
+        if sample:
+            self._sample_sensitivities()
+        # 4. gain K = C_py (C_yy + R)^-1   [38], and w = (C_yy + R)^-1 nu for the NIS
+        dot(self._YhT, self._Yh, out=self._Cyy)
+        add(self._Cyy, self._R, out=self._Sf)
+        dot(self._hiT, self._Yh, out=self._K)
+        np.copyto(self._w, self._nu)
+        _, _, info = lapack.dposv(self._Sf, self._B, lower=1, overwrite_a=1, overwrite_b=1)
+        if info != 0:
+            self._reset_for(_RESET_NOT_PD)
+            return r
+        K = self._K
+        r.nis = float(dot(self._nu, self._w))
+        # 5. gating [8.2] and excitation
+        if self._frozen:
+            flags |= _FROZEN
+            K.fill(0.0)
+        elif not self._gates_open:
+            mul(K, self._gate, out=K)
+            flags |= _GATED
+        # 6. update
+        dot(K, self._nu, out=self._dmean)
+        add(self._mean, self._dmean, out=self._mean)                     # coef[0] += K (z - Ycoef[0])
+        dot(self._Yh, self._KT, out=self._dhi)
+        if self._sqrt:
+            sub(self._hi, self._dhi, out=self._Ztop)                     # (I - KH) factor
+            mul(self._KT, self._sqrtR, out=self._Zbot)                   # sqrt(R) K^T
+            dot(self._ZT, self._Z, out=self._Pc)                         # Joseph: (I-KH)P(I-KH)^T + K R K^T
+            add(self._Pc, self._Qdt, out=self._Pc)                       # + Q dt (random walk)
+            np.copyto(self._var, self._Pc_diag)
+            _, info = lapack.dpotrf(self._PcT, lower=1, overwrite_a=1, clean=1)
+            if info != 0:
+                self._reset_for(_RESET_NOT_PD)
+                return r
+            np.copyto(self._hi, self._Pc)                                # coef[1:] = chol(P')^T
+        else:
+            sub(self._hi, self._dhi, out=self._hi)                       # coef[1:] -= Ycoef[1:] K^T  [37]
+            mul(self._hi, self._hi, out=self._sq)
+            dot(self._ones_h, self._sq, out=self._var)
+        np.clip(self._mean, self._lower, self._upper, out=self._mean)
+        if not math.isfinite(float(dot(self._var, self._mean))):
+            self._reset_for(_RESET_NONFINITE)
+            return r
+        np.sqrt(self._var, out=r.std)
+        if sample and self._k % self._every == 0:
+            self._refresh_flags()
+        r.flags = flags
+        r.steps += 1
+        return r
+
+    def _sample_sensitivities(self) -> None:
+        """J = lam J + Jac^T Jac from the finite-difference rows; EMA of the mean."""
+        np.subtract(self._Y_fd, self._Y_mean, out=self._jacT)
+        np.multiply(self._jacT, self._fd_inv, out=self._jacT)          # dY/dp_d, one row per parameter
+        np.dot(self._jacT, self._jacTT, out=self._Jstep)
+        np.multiply(self._J, self._lam_x, out=self._J)
+        np.add(self._J, self._Jstep, out=self._J)
+        self._jw = self._jw * self._lam_x + 1.0
+        lam = self._lam_c
+        np.multiply(self._ema, lam, out=self._ema)
+        np.multiply(self._mean, 1.0 - lam, out=self._tmp_n)
+        np.add(self._ema, self._tmp_n, out=self._ema)
+
+    def _refresh_flags(self) -> None:
+        """Excited, converged and at-bound flags, every excite_every steps."""
+        r = self.result
+        J = self._J
+        # magnitude: mean-square sensitivity over the window
+        np.multiply(self._rms_min2, self._jw, out=self._tmp_n)
+        np.greater_equal(self._J_diag, self._tmp_n, out=r.excited)
+        if self._ivif_min > 0.0:
+            # confounding: 1/VIF_d = 1 / (Jn^-1)_dd, Jn = D^-1/2 J D^-1/2 (+ ridge)
+            np.sqrt(self._J_diag, out=self._tmp_n)
+            np.add(self._tmp_n, 1e-300, out=self._tmp_n)
+            np.divide(J, self._tmp_n, out=self._Jn)
+            np.divide(self._Jn, self._tmp_col, out=self._Jn)
+            np.add(self._Jn, self._ridge, out=self._Jn)
+            _, info = lapack.dpotrf(self._Jn, lower=1, overwrite_a=1, clean=1)
+            if info == 0:
+                _, info = lapack.dpotri(self._Jn, lower=1, overwrite_c=1)
+            if info == 0:
+                np.reciprocal(self._Jn_diag, out=self._tmp_n)
+                np.greater_equal(self._tmp_n, self._ivif_min, out=self._btmp_n)
+                np.logical_and(r.excited, self._btmp_n, out=r.excited)
+            else:
+                r.excited.fill(False)
+        np.copyto(self._gate0, r.excited)
+        self._gates_open = bool(r.excited.all())
+        # converged: the mean has settled (EMA drift) and the spread is small
+        np.subtract(self._mean, self._ema, out=self._drift)
+        np.abs(self._drift, out=self._drift)
+        np.less_equal(self._drift, self._conv_drift, out=r.converged)
+        np.less_equal(r.std, self._conv_std, out=self._btmp_n)
+        np.logical_and(r.converged, self._btmp_n, out=r.converged)
+        # a mean sitting on a bound
+        np.less_equal(self._mean, self._lower, out=self._btmp_n)
+        hit = bool(self._btmp_n.any())
+        np.greater_equal(self._mean, self._upper, out=self._btmp_n)
+        self._bound_flag = _BOUND_HIT if (hit or self._btmp_n.any()) else 0

@@ -1,0 +1,368 @@
+"""Vehicle and demonstration models, vectorised over gPC samples.
+
+Reference: Kolansky 2014.  Conventions (ESTIMATION.md): ISO 8855 axes (x forward,
+y left, z up), SI units, corners ordered fl, fr, rl, rr.  Accelerations come in
+as specific force in m/s^2 (vertical channels read about +9.81 at rest); the
+dissertation's ``Ax``, ``Ay`` in g are formed here, at the model boundary:
+``Ax = ax / g``, ``Ay = ay / g``.  Strut forces are positive in compression with
+the static load included.
+
+Every model is a small frozen object with
+
+* ``params``/``param_units``, ``inputs``, ``outputs``: names, in vector order;
+* ``predict(P, u) -> Y``: the straightforward formula, ``P`` (N, n_params),
+  ``u`` (n_inputs,), ``Y`` (N, n_outputs).  Allocates; used for tests and offline;
+* ``bind(P, u, out) -> callable``: an evaluator that reads the caller's
+  preallocated ``P`` and ``u`` buffers and writes ``out`` in place, with views and
+  scratch made once here, so the filter's hot path allocates nothing.
+
+Regression models (no state): LTM [105]-[110], MLTM [117]-[132], HFLTM
+[137]-[140] (production), simple roll plane [71]-[73].  State-space models:
+spring-mass [55] and spring-mass-damper [63].
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+G_MPS2 = 9.80665  # standard gravity, converts ax, ay (m/s^2) to the dissertation's g
+
+CORNERS = ("fl", "fr", "rl", "rr")
+
+__all__ = [
+    "G_MPS2",
+    "CORNERS",
+    "Hfltm",
+    "Mltm",
+    "Ltm",
+    "RollPlane",
+    "SpringMass",
+    "SpringMassDamper",
+    "derived_geometry",
+]
+
+
+def _generic_bind(predict: Callable[[np.ndarray, np.ndarray], np.ndarray],
+                  P: np.ndarray, u: np.ndarray, out: np.ndarray) -> Callable[[], None]:
+    """Evaluator for models without a hand-written in-place path (allocates)."""
+
+    def run() -> None:
+        np.copyto(out, predict(P, u))
+
+    return run
+
+
+@dataclass(frozen=True)
+class Hfltm:
+    """High Frequency Load Transfer Model [137]-[140], the production model.
+
+    Parameters (n = 9): corner sprung masses ``m_fl m_fr m_rl m_rr`` (kg), roll-centre
+    heights ``h_rfl h_rfr h_rr`` (m; the panhard-rod front has one per side) and
+    pitch-centre heights ``h_pf h_pr`` (m).  Inputs: strut-top vertical
+    accelerations ``az_fl..az_rr`` and body ``ax``, ``ay`` (m/s^2).  Outputs: strut
+    forces ``F_fl..F_rr`` (N).  With ``zdd = mean(az)`` [117] (rotation terms
+    dropped: no gyro in the production input set), ``Ay = ay/g``, ``Ax = ax/g``::
+
+        F_fl = m_fl az_fl - (m_fl+m_fr) zdd/B Ay h_rfl - (m_fl+m_rl) zdd/L Ax h_pf
+        F_fr = m_fr az_fr + (m_fl+m_fr) zdd/B Ay h_rfr - (m_fr+m_rr) zdd/L Ax h_pf
+        F_rl = m_rl az_rl - (m_rl+m_rr) zdd/B Ay h_rr  + (m_fl+m_rl) zdd/L Ax h_pr
+        F_rr = m_rr az_rr + (m_rl+m_rr) zdd/B Ay h_rr  + (m_fr+m_rr) zdd/L Ax h_pr
+
+    Signs (ISO 8855): ``ay > 0`` turning left unloads the left struts, ``ax > 0``
+    accelerating unloads the front ones.  The heights are effective heights of the
+    CG above the roll/pitch centres; they absorb linkage, aerodynamic and
+    body-angle effects through fast updates [145].
+    """
+
+    wheelbase_m: float = 2.79
+    track_m: float = 1.49
+
+    params = ("m_fl", "m_fr", "m_rl", "m_rr", "h_rfl", "h_rfr", "h_rr", "h_pf", "h_pr")
+    param_units = ("kg", "kg", "kg", "kg", "m", "m", "m", "m", "m")
+    inputs = ("az_fl", "az_fr", "az_rl", "az_rr", "ax", "ay")
+    outputs = ("F_fl", "F_fr", "F_rl", "F_rr")
+    # Which K rows a lateral / longitudinal excitation gate acts on [8.2].
+    roll_params = (4, 5, 6)
+    pitch_params = (7, 8)
+
+    # Structure of the bilinear model, shared by predict() and bind():
+    # per corner, (axle pair, roll-height index, roll sign, side pair, pitch-height index, pitch sign)
+    _ROWS = (
+        ((0, 1), 4, -1.0, (0, 2), 7, -1.0),
+        ((0, 1), 5, +1.0, (1, 3), 7, -1.0),
+        ((2, 3), 6, -1.0, (0, 2), 8, +1.0),
+        ((2, 3), 6, +1.0, (1, 3), 8, +1.0),
+    )
+
+    def predict(self, P: np.ndarray, u: np.ndarray) -> np.ndarray:
+        P = np.atleast_2d(P)
+        az, ax, ay = u[0:4], u[4], u[5]
+        zdd = float(np.mean(az))
+        Ay, Ax = ay / G_MPS2, ax / G_MPS2
+        Y = np.empty((P.shape[0], 4))
+        for c, (axle, hr, sr, side, hp, sp) in enumerate(self._ROWS):
+            Y[:, c] = (P[:, c] * az[c]
+                       + sr * (P[:, axle[0]] + P[:, axle[1]]) * zdd / self.track_m * Ay * P[:, hr]
+                       + sp * (P[:, side[0]] + P[:, side[1]]) * zdd / self.wheelbase_m * Ax * P[:, hp])
+        return Y
+
+    def predict_scalar(self, p: np.ndarray, u: np.ndarray) -> list[float]:
+        """The four equations written out for one parameter vector (reference for tests)."""
+        m_fl, m_fr, m_rl, m_rr, h_rfl, h_rfr, h_rr, h_pf, h_pr = (float(v) for v in p)
+        az_fl, az_fr, az_rl, az_rr, ax, ay = (float(v) for v in u)
+        zdd = (az_fl + az_fr + az_rl + az_rr) / 4.0
+        Ay, Ax = ay / G_MPS2, ax / G_MPS2
+        B, L = self.track_m, self.wheelbase_m
+        return [
+            m_fl * az_fl - (m_fl + m_fr) * zdd / B * Ay * h_rfl - (m_fl + m_rl) * zdd / L * Ax * h_pf,
+            m_fr * az_fr + (m_fl + m_fr) * zdd / B * Ay * h_rfr - (m_fr + m_rr) * zdd / L * Ax * h_pf,
+            m_rl * az_rl - (m_rl + m_rr) * zdd / B * Ay * h_rr + (m_fl + m_rl) * zdd / L * Ax * h_pr,
+            m_rr * az_rr + (m_rl + m_rr) * zdd / B * Ay * h_rr + (m_fr + m_rr) * zdd / L * Ax * h_pr,
+        ]
+
+    def bind(self, P: np.ndarray, u: np.ndarray, out: np.ndarray) -> Callable[[], None]:
+        """In-place evaluator: one (N, 9) x (9, 20) product and ten ufuncs, no allocation."""
+        n_rows = P.shape[0]
+        # W maps parameters to five (N, 4) blocks: own mass, axle mass, roll height,
+        # side mass, pitch height, per corner.
+        W = np.zeros((9, 20))
+        roll_k = np.empty(4)
+        pitch_k = np.empty(4)
+        for c, (axle, hr, sr, side, hp, sp) in enumerate(self._ROWS):
+            W[c, c] = 1.0
+            W[axle[0], 4 + c] = W[axle[1], 4 + c] = 1.0
+            W[hr, 8 + c] = 1.0
+            W[side[0], 12 + c] = W[side[1], 12 + c] = 1.0
+            W[hp, 16 + c] = 1.0
+            roll_k[c] = sr / (self.track_m * G_MPS2)
+            pitch_k[c] = sp / (self.wheelbase_m * G_MPS2)
+        # [zdd, ay, ax] = M u
+        M = np.zeros((3, 6))
+        M[0, 0:4] = 0.25
+        M[1, 5] = 1.0
+        M[2, 4] = 1.0
+        blocks = np.empty((n_rows, 20))
+        b_own, b_axle, b_hr, b_side, b_hp = (blocks[:, 4 * i:4 * i + 4] for i in range(5))
+        tmp = np.empty((n_rows, 4))
+        s = np.empty(3)
+        zdd, ay, ax = s[0:1], s[1:2], s[2:3]
+        az = u[0:4]
+        cr = np.empty(4)
+        cp = np.empty(4)
+        dot, mul, add = np.dot, np.multiply, np.add
+
+        def run() -> None:
+            dot(M, u, out=s)
+            mul(roll_k, zdd, out=cr)
+            mul(cr, ay, out=cr)                 # sign zdd Ay / B per corner
+            mul(pitch_k, zdd, out=cp)
+            mul(cp, ax, out=cp)                 # sign zdd Ax / L per corner
+            dot(P, W, out=blocks)
+            mul(b_own, az, out=out)             # m_i az_i
+            mul(b_axle, b_hr, out=tmp)
+            mul(tmp, cr, out=tmp)
+            add(out, tmp, out=out)              # -+ (m_i+m_j) zdd/B Ay h_r
+            mul(b_side, b_hp, out=tmp)
+            mul(tmp, cp, out=tmp)
+            add(out, tmp, out=out)              # -+ (m_i+m_k) zdd/L Ax h_p
+
+        return run
+
+
+@dataclass(frozen=True)
+class Mltm:
+    """Modified Load Transfer Model [117]-[132]: strut-top accelerometers.
+
+    Parameters: ``m_fl m_fr m_rl m_rr`` (kg), ``h_r``, ``h_p`` (m), aerodynamic ``C``
+    (N s^2/m^2 per m of height, as [118]).  Inputs: ``az_fl..az_rr``, ``ax``, ``ay``
+    (m/s^2), speed ``vx`` (m/s), body ``roll``, ``pitch`` (rad).  Outputs: the four
+    strut forces and the bounce force ``F_bounce = sum m_i az_i`` [132].
+    """
+
+    wheelbase_m: float = 2.79
+    track_m: float = 1.49
+
+    params = ("m_fl", "m_fr", "m_rl", "m_rr", "h_r", "h_p", "C")
+    param_units = ("kg", "kg", "kg", "kg", "m", "m", "N s2/m3")
+    inputs = ("az_fl", "az_fr", "az_rl", "az_rr", "ax", "ay", "vx", "roll", "pitch")
+    outputs = ("F_fl", "F_fr", "F_rl", "F_rr", "F_bounce")
+    roll_params = (4,)
+    pitch_params = (5,)
+
+    def predict(self, P: np.ndarray, u: np.ndarray) -> np.ndarray:
+        P = np.atleast_2d(P)
+        m = [P[:, i] for i in range(4)]
+        hr, hp, C = P[:, 4], P[:, 5], P[:, 6]
+        az = u[0:4]
+        Ax, Ay, vx, phi, theta = u[4] / G_MPS2, u[5] / G_MPS2, u[6], u[7], u[8]
+        zdd = float(np.mean(az))
+        B, L = self.track_m, self.wheelbase_m
+        mbar = m[0] + m[1] + m[2] + m[3]
+        front, rear = m[0] + m[1], m[2] + m[3]
+        left, right = m[0] + m[2], m[1] + m[3]
+        aero = hp * vx * vx * C / L
+        Y = np.empty((P.shape[0], 5))
+        # [128]-[131]
+        Y[:, 0] = (m[0] * az[0] - front * zdd / B * Ay * hr - left * zdd / L * Ax * hp
+                   - aero * left / mbar - front * hr * zdd * phi / B - left * hp * zdd * theta / L)
+        Y[:, 1] = (m[1] * az[1] + front * zdd / B * Ay * hr - right * zdd / L * Ax * hp
+                   - aero * right / mbar + front * hr * zdd * phi / B - right * hp * zdd * theta / L)
+        Y[:, 2] = (m[2] * az[2] - rear * zdd / B * Ay * hr + left * zdd / L * Ax * hp
+                   + aero * left / mbar - rear * hr * zdd * phi / B + left * hp * zdd * theta / L)
+        Y[:, 3] = (m[3] * az[3] + rear * zdd / B * Ay * hr + right * zdd / L * Ax * hp
+                   + aero * right / mbar + rear * hr * zdd * phi / B + right * hp * zdd * theta / L)
+        Y[:, 4] = m[0] * az[0] + m[1] * az[1] + m[2] * az[2] + m[3] * az[3]   # [132]
+        return Y
+
+    def bind(self, P, u, out):
+        return _generic_bind(self.predict, P, u, out)
+
+
+@dataclass(frozen=True)
+class Ltm:
+    """Load Transfer Model [105]-[110], CG-mounted accelerometer.
+
+    Parameters: total sprung mass ``m`` (kg), CG position ``a`` (front axle to CG)
+    and ``l`` (left track to CG) (m), ``h_r``, ``h_p`` (m), aerodynamic ``C``.
+    Inputs: ``az``, ``ax``, ``ay`` at the CG (m/s^2), ``vx`` (m/s), ``roll``,
+    ``pitch`` (rad).  Outputs: four strut forces and ``F_bounce = m az`` [110].
+    """
+
+    wheelbase_m: float = 2.79
+    track_m: float = 1.49
+
+    params = ("m", "a", "l", "h_r", "h_p", "C")
+    param_units = ("kg", "m", "m", "m", "m", "N s2/m3")
+    inputs = ("az", "ax", "ay", "vx", "roll", "pitch")
+    outputs = ("F_fl", "F_fr", "F_rl", "F_rr", "F_bounce")
+    roll_params = (3,)
+    pitch_params = (4,)
+
+    def predict(self, P: np.ndarray, u: np.ndarray) -> np.ndarray:
+        P = np.atleast_2d(P)
+        m, a, l, hr, hp, C = (P[:, i] for i in range(6))
+        Az, Ax, Ay, vx, phi, theta = u[0], u[1] / G_MPS2, u[2] / G_MPS2, u[3], u[4], u[5]
+        B, L = self.track_m, self.wheelbase_m
+        b, r = L - a, B - l
+        k = m * Az / (B * L)
+        aero = hp * vx * vx * C / (B * L)
+        Y = np.empty((P.shape[0], 5))
+        # [106]-[109]
+        Y[:, 0] = k * (b * r - Ay * b * hr - Ax * r * hp) - r * aero - k * b * hr * phi - k * r * hp * theta
+        Y[:, 1] = k * (b * l + Ay * b * hr - Ax * l * hp) - l * aero + k * b * hr * phi - k * l * hp * theta
+        Y[:, 2] = k * (a * r - Ay * a * hr + Ax * r * hp) + r * aero - k * a * hr * phi + k * r * hp * theta
+        Y[:, 3] = k * (a * l + Ay * a * hr + Ax * l * hp) + l * aero + k * a * hr * phi + k * l * hp * theta
+        Y[:, 4] = m * Az                                                     # [110]
+        return Y
+
+    def bind(self, P, u, out):
+        return _generic_bind(self.predict, P, u, out)
+
+
+@dataclass(frozen=True)
+class RollPlane:
+    """Simple roll/pitch plane model [71]-[73], a regression demonstration.
+
+    Parameters: ``m`` (kg), roll inertia ``J_roll`` and pitch inertia ``J_pitch``
+    (kg m^2), CG height ``h`` (m).  Inputs: dynamic suspension forces
+    ``SF_fl..SF_rr`` (N) and ``ax``, ``ay`` (m/s^2).  Outputs: bounce, roll and
+    pitch accelerations::
+
+        m zdd = sum SF                                        [71]
+        J_roll phidd = l (SF_fl + SF_rl) - r (SF_fr + SF_rr) + m h ay   [72]
+        J_pitch thetadd = -a (SF_fl + SF_fr) + b (SF_rl + SF_rr) + m h ax  [73]
+
+    The dissertation writes ``A_y`` here without saying g; we use m/s^2 so that
+    ``m h ay`` is a moment in N m.  Its [72] pairs "J_phi" with the values it calls
+    the roll inertia; we name the inertias by axis.
+    """
+
+    a_m: float = 1.4
+    b_m: float = 1.39
+    l_m: float = 0.745
+    r_m: float = 0.745
+
+    params = ("m", "J_roll", "J_pitch", "h")
+    param_units = ("kg", "kg m2", "kg m2", "m")
+    inputs = ("SF_fl", "SF_fr", "SF_rl", "SF_rr", "ax", "ay")
+    outputs = ("zdd", "roll_acc", "pitch_acc")
+    roll_params = ()
+    pitch_params = ()
+
+    def predict(self, P: np.ndarray, u: np.ndarray) -> np.ndarray:
+        P = np.atleast_2d(P)
+        m, jr, jp, h = (P[:, i] for i in range(4))
+        fl, fr, rl, rr, ax, ay = (float(v) for v in u)
+        Y = np.empty((P.shape[0], 3))
+        Y[:, 0] = (fl + fr + rl + rr) / m
+        Y[:, 1] = (self.l_m * (fl + rl) - self.r_m * (fr + rr) + m * h * ay) / jr
+        Y[:, 2] = (-self.a_m * (fl + fr) + self.b_m * (rl + rr) + m * h * ax) / jp
+        return Y
+
+    def bind(self, P, u, out):
+        return _generic_bind(self.predict, P, u, out)
+
+
+@dataclass(frozen=True)
+class SpringMass:
+    """Forced spring-mass system [55]: ``x' = v``, ``v' = (-k x + F) / m``.
+
+    State ``[x (m), v (m/s)]``, parameter ``m`` (kg), input force ``F`` (N); the
+    stiffness ``k`` is known.  The dissertation forces it with ``200 sin(t)`` and
+    does not print ``k``; ``k = 400 N/m`` is our choice (natural frequency 2 rad/s
+    at 100 kg, away from the 1 rad/s forcing).
+    """
+
+    k_Npm: float = 400.0
+
+    states = ("x", "v")
+    params = ("m",)
+    param_units = ("kg",)
+    inputs = ("F",)
+    measured = (0,)           # H = [1 0] [59]
+
+    def derivative(self, X: np.ndarray, P: np.ndarray, u: np.ndarray) -> np.ndarray:
+        dX = np.empty_like(X)
+        dX[:, 0] = X[:, 1]
+        dX[:, 1] = (-self.k_Npm * X[:, 0] + u[0]) / P[:, 0]
+        return dX
+
+
+@dataclass(frozen=True)
+class SpringMassDamper:
+    """Forced spring-mass-damper [63]: ``v' = (-k x - c v + F) / m``.
+
+    State ``[x, v]``, parameters ``m`` (kg), ``k`` (N/m), ``c`` (N s/m), input ``F``
+    (N).  The printed [63] has ``c/m * x``; a damper acts on velocity, so we use
+    ``c/m * v``.
+    """
+
+    states = ("x", "v")
+    params = ("m", "k", "c")
+    param_units = ("kg", "N/m", "N s/m")
+    inputs = ("F",)
+    measured = (0,)           # H = [1 0 0 0 0] [67]
+
+    def derivative(self, X: np.ndarray, P: np.ndarray, u: np.ndarray) -> np.ndarray:
+        dX = np.empty_like(X)
+        dX[:, 0] = X[:, 1]
+        dX[:, 1] = (-P[:, 1] * X[:, 0] - P[:, 2] * X[:, 1] + u[0]) / P[:, 0]
+        return dX
+
+
+def derived_geometry(corner_mass_kg: np.ndarray, wheelbase_m: float, track_m: float) -> dict[str, float]:
+    """Total sprung mass and CG position from the four corner masses [124]-[125].
+
+    ``a = (m_rl + m_rr) L / m`` (front axle to CG), ``l = (m_fr + m_rr) B / m``
+    (left track line to CG); ``b = L - a``, ``r = B - l``.
+    """
+    m_fl, m_fr, m_rl, m_rr = (float(v) for v in corner_mass_kg[:4])
+    m = m_fl + m_fr + m_rl + m_rr
+    if not m > 0:
+        nan = float("nan")
+        return {"sprung_mass_kg": m, "a_m": nan, "b_m": nan, "l_m": nan, "r_m": nan}
+    a = (m_rl + m_rr) * wheelbase_m / m
+    l = (m_fr + m_rr) * track_m / m
+    return {"sprung_mass_kg": m, "a_m": a, "b_m": wheelbase_m - a, "l_m": l, "r_m": track_m - l}
