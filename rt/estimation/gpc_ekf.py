@@ -378,6 +378,8 @@ class RegressionGpcEkf:
     def reset(self) -> None:
         """Back to the prior; counters are kept."""
         np.copyto(self.coef, self._prior)
+        np.copyto(self._P_all, self._mean)          # valid rows before the first sensitivity sample
+        np.add(self._P_fd, self._fd_diag, out=self._P_fd)
         self._J.fill(0.0)
         self._jw = 0.0
         np.copyto(self._ema, self._mean)

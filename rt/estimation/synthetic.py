@@ -85,3 +85,31 @@ def concat(*drives: HfltmDrive) -> HfltmDrive:
     """Drives one after another (same dt)."""
     return HfltmDrive(np.vstack([d.u for d in drives]), np.vstack([d.z for d in drives]),
                       np.vstack([d.truth for d in drives]), drives[0].dt_s)
+
+
+def simulate_msd(force_N: np.ndarray, dt_s: float, mass_kg: np.ndarray | float, k_Npm: float,
+                 c_Nspm: float = 0.0) -> np.ndarray:
+    """Exact zero-order-hold response ``x`` of ``m x'' + c x' + k x = F`` from rest.
+
+    ``mass_kg`` may be an array (one value per step) for a payload change; the
+    discretisation ``expm`` is recomputed only where it changes.
+    """
+    from scipy.linalg import expm
+
+    n = force_N.size
+    mass = np.broadcast_to(np.asarray(mass_kg, dtype=float), (n,))
+    x = np.zeros(2)
+    out = np.empty(n)
+    cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+    for i in range(n):
+        m = float(mass[i])
+        if m not in cache:
+            M = np.zeros((3, 3))
+            M[0, 1] = 1.0
+            M[1, 0], M[1, 1], M[1, 2] = -k_Npm / m, -c_Nspm / m, 1.0 / m
+            E = expm(M * dt_s)
+            cache[m] = (E[:2, :2].copy(), E[:2, 2].copy())
+        Ad, Bd = cache[m]
+        x = Ad @ x + Bd * force_N[i]
+        out[i] = x[0]
+    return out

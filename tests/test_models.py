@@ -1,0 +1,88 @@
+"""Vehicle models: vectorised = scalar, static balance, sign conventions, derived geometry."""
+import numpy as np
+import pytest
+
+from rt.estimation.models import G_MPS2, Hfltm, Ltm, Mltm, RollPlane, derived_geometry
+
+
+def _random_case(rng, rows=30):
+    P = np.column_stack([rng.uniform(300, 700, (rows, 4)), rng.uniform(-0.5, 1.5, (rows, 5))])
+    u = np.concatenate([G_MPS2 + rng.normal(0, 2, 4), rng.normal(0, 4, 2)])
+    return P, u
+
+
+def test_hfltm_in_place_evaluator_equals_formula_and_scalar_loop():
+    rng = np.random.default_rng(0)
+    model = Hfltm()
+    for _ in range(20):
+        P, u = _random_case(rng)
+        out = np.empty((P.shape[0], 4))
+        ub = u.copy()
+        model.bind(P, ub, out)()
+        ref = model.predict(P, u)
+        loop = np.array([model.predict_scalar(p, u) for p in P])
+        np.testing.assert_allclose(out, ref, rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(ref, loop, rtol=1e-12, atol=1e-9)
+
+
+def test_hfltm_static_balance_sum_of_strut_forces_is_m_g():
+    p = np.array([520.0, 480.0, 450.0, 470.0, 0.5, 0.6, 0.5, 0.9, 1.0])
+    u = np.array([G_MPS2] * 4 + [0.0, 0.0])
+    F = Hfltm().predict(p, u)[0]
+    assert F.sum() == pytest.approx(p[:4].sum() * G_MPS2)
+
+
+def test_hfltm_left_turn_unloads_left_and_acceleration_unloads_front():
+    p = np.array([500.0] * 4 + [0.5] * 5)
+    static = Hfltm().predict(p, np.array([G_MPS2] * 4 + [0.0, 0.0]))[0]
+    left = Hfltm().predict(p, np.array([G_MPS2] * 4 + [0.0, 3.0]))[0] - static
+    accel = Hfltm().predict(p, np.array([G_MPS2] * 4 + [2.0, 0.0]))[0] - static
+    assert left[0] < 0 < left[1] and left[2] < 0 < left[3]
+    assert accel[0] < 0 and accel[1] < 0 and accel[2] > 0 and accel[3] > 0
+    # with equal heights a load transfer conserves the total
+    assert left.sum() == pytest.approx(0.0, abs=1e-9)
+    assert accel.sum() == pytest.approx(0.0, abs=1e-9)
+
+
+def test_mltm_reduces_to_hfltm_with_shared_heights_and_no_aero_or_angles():
+    rng = np.random.default_rng(1)
+    P, u = _random_case(rng)
+    P[:, 5] = P[:, 4]          # h_rfr = h_rfl
+    P[:, 6] = P[:, 4]          # h_rr = h_rfl
+    P[:, 8] = P[:, 7]          # h_pr = h_pf
+    hf = Hfltm().predict(P, u)
+    Pm = np.column_stack([P[:, :4], P[:, 4], P[:, 7], np.zeros(P.shape[0])])
+    um = np.concatenate([u, [25.0, 0.0, 0.0]])
+    np.testing.assert_allclose(Mltm().predict(Pm, um)[:, :4], hf, rtol=1e-12)
+    np.testing.assert_allclose(Mltm().predict(Pm, um)[:, 4], (P[:, :4] * u[:4]).sum(axis=1), rtol=1e-12)
+
+
+def test_ltm_static_corner_loads_follow_the_cg_position():
+    m, a, l, L, B = 1900.0, 1.3, 0.7, 2.79, 1.49
+    b, r = L - a, B - l
+    F = Ltm(wheelbase_m=L, track_m=B).predict(np.array([m, a, l, 0.5, 0.5, 0.0]),
+                                               np.array([G_MPS2, 0, 0, 0, 0, 0]))[0]
+    np.testing.assert_allclose(F[:4], m * G_MPS2 / (B * L) * np.array([b * r, b * l, a * r, a * l]))
+    assert F[:4].sum() == pytest.approx(F[4])
+
+
+def test_derived_geometry_inverts_corner_loads():
+    # corner masses from a known CG, then [124]-[125] must give it back
+    m, a, l, L, B = 1900.0, 1.3, 0.7, 2.79, 1.49
+    b, r = L - a, B - l
+    corners = m / (B * L) * np.array([b * r, b * l, a * r, a * l])
+    g = derived_geometry(corners, L, B)
+    assert g["sprung_mass_kg"] == pytest.approx(m)
+    assert g["a_m"] == pytest.approx(a)
+    assert g["l_m"] == pytest.approx(l)
+    assert g["b_m"] == pytest.approx(b) and g["r_m"] == pytest.approx(r)
+
+
+def test_roll_plane_equations():
+    m, jr, jp, h = 3000.0, 650.0, 2200.0, 0.55
+    rp = RollPlane()
+    u = np.array([100.0, -50.0, 30.0, 20.0, 1.0, 2.0])
+    y = rp.predict(np.array([m, jr, jp, h]), u)[0]
+    assert y[0] == pytest.approx(100.0 / m)
+    assert y[1] == pytest.approx((rp.l_m * 130.0 - rp.r_m * -30.0 + m * h * 2.0) / jr)
+    assert y[2] == pytest.approx((-rp.a_m * 50.0 + rp.b_m * 50.0 + m * h * 1.0) / jp)
