@@ -300,10 +300,14 @@ class RegressionGpcEkf:
         # Improvement 2 [51]: c_d s_d mu_d^k added to the samples.  Projecting back,
         # A# (A coef + add) = coef + A# add, since A# A = I: the coefficient update
         # is a constant matrix, added once per step instead of a second projection.
-        self._add_on = (not self._sqrt) and bool(np.any(np.asarray(cfg.c_add) > 0))
-        add = self.basis.points * (np.asarray(cfg.c_add) * scale)
-        self._add = np.ascontiguousarray(add)
-        self._add_coef = self._A_pinv @ add
+        # Of the addition we keep its projection on the higher terms only: the part on
+        # Psi_1 (nonzero because the points' mean is not exactly 0) would walk the means
+        # by c s mean(mu) every step, and at PO 0 there is no spread to prop up at all.
+        add_coef = self._A_pinv @ (self.basis.points * (np.asarray(cfg.c_add) * scale))
+        add_coef[0] = 0.0
+        self._add_coef = add_coef
+        self._add = np.ascontiguousarray(self._A @ add_coef)
+        self._add_on = (not self._sqrt) and S > 1 and bool(np.any(np.asarray(cfg.c_add) > 0))
         self._fd_diag = np.diag(scale)
         self._fd_inv = (1.0 / scale)[:, None].copy()
         # --- Kalman algebra -----------------------------------------------------------------
@@ -436,7 +440,10 @@ class RegressionGpcEkf:
         dot(self._A_pinv, self._Y_smp, out=self._Yc)
         sub(self._z, self._Yc0, out=self._nu)
         if not math.isfinite(float(dot(self._nu, self._nu))):
-            # a NaN/inf in u or z that reaches the outputs: skip, parameters untouched
+            if not math.isfinite(float(self.coef.sum())):
+                self._reset_for(_RESET_NONFINITE)       # the state itself went bad
+                return r
+            # a NaN/inf (or overflow) in u or z that reaches the outputs: skip the step
             r.skipped += 1
             r.flags = _SKIPPED
             return r
@@ -487,8 +494,14 @@ class RegressionGpcEkf:
             self._reset_for(_RESET_NONFINITE)
             return r
         np.sqrt(self._var, out=r.std)
-        if sample and self._k % self._every == 0:
-            self._refresh_flags()
+        # The periodic work is spread over distinct steps so that no single step
+        # carries all of it (it would set the p99): sensitivities on k % decim == 0,
+        # excitation on k % every == 1, convergence and bounds on k % every == 2.
+        phase = self._k % self._every
+        if phase == 1:
+            self._refresh_excitation()
+        elif phase == 2:
+            self._refresh_convergence()
         r.flags = flags
         r.steps += 1
         return r
@@ -506,8 +519,8 @@ class RegressionGpcEkf:
         np.multiply(self._mean, 1.0 - lam, out=self._tmp_n)
         np.add(self._ema, self._tmp_n, out=self._ema)
 
-    def _refresh_flags(self) -> None:
-        """Excited, converged and at-bound flags, every excite_every steps."""
+    def _refresh_excitation(self) -> None:
+        """Excited flags and gates, every excite_every steps."""
         r = self.result
         J = self._J
         # magnitude: mean-square sensitivity over the window
@@ -531,6 +544,10 @@ class RegressionGpcEkf:
                 r.excited.fill(False)
         np.copyto(self._gate0, r.excited)
         self._gates_open = bool(r.excited.all())
+
+    def _refresh_convergence(self) -> None:
+        """Converged and at-bound flags, every excite_every steps."""
+        r = self.result
         # converged: the mean has settled (EMA drift) and the spread is small
         np.subtract(self._mean, self._ema, out=self._drift)
         np.abs(self._drift, out=self._drift)

@@ -61,7 +61,7 @@ class StateSpaceConfig:
     lower: tuple[float, ...] = ()
     upper: tuple[float, ...] = ()
     excite_window_s: float = 10.0
-    excite_inv_vif_min: float = 0.05
+    excite_inv_vif_min: float = 0.1       # measured: white noise 0.2-0.6, pure sine 0.01-0.02
     sg_pairs: tuple[tuple[int, int], ...] = ()   # (tracked state, its derivative state)
     sg_window: int = 41
     sg_smooth_s: float = 2.0

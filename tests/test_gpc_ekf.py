@@ -1,0 +1,292 @@
+"""Regression gPC-EKF on the HFLTM: accuracy, the collapse test, equivalences, guards, gating."""
+import math
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from rt.estimation import EstimatorFlag, GpcEkfConfig, Hfltm, RegressionGpcEkf, hfltm_config
+from rt.estimation.synthetic import TRUE_HFLTM, concat, hfltm_drive
+
+
+def run(filt, drive):
+    hist = np.empty((drive.u.shape[0], filt.n))
+    for k in range(drive.u.shape[0]):
+        hist[k] = filt.step(drive.u[k], drive.z[k]).mean
+    return hist
+
+
+@pytest.fixture(scope="module")
+def drive20():
+    # band-limited ax, ay; road-excited az; 30 N strut noise; seeded
+    return hfltm_drive(seed=1, duration_s=20.0)
+
+
+@pytest.mark.parametrize("mode", ["sqrt", "seed"])
+def test_hfltm_masses_from_synthetic_load_transfer(drive20, mode, record_property):
+    # Given synthetic HFLTM data from known parameters and the default tuning
+    f = RegressionGpcEkf(Hfltm(), hfltm_config(mode))
+    # When the filter runs for 10 s
+    hist = run(f, drive20)
+    at10 = hist[9999]
+    m_err = abs(at10[:4].sum() - TRUE_HFLTM[:4].sum()) / TRUE_HFLTM[:4].sum()
+    corner_err = np.abs(at10[:4] - TRUE_HFLTM[:4]) / TRUE_HFLTM[:4]
+    record_property("sprung_mass_err_pct", 100 * m_err)
+    record_property("corner_err_pct_max", 100 * corner_err.max())
+    print(f"{mode}: sprung mass error {100 * m_err:.2f} %, worst corner {100 * corner_err.max():.2f} %")
+    if mode == "sqrt":
+        # Then (our update) sprung mass within 1 % and every corner within 2 % after 10 s
+        assert m_err < 0.01
+        assert np.all(corner_err < 0.02)
+        # and the heights within 0.05 m
+        assert np.all(np.abs(at10[4:] - TRUE_HFLTM[4:]) < 0.05)
+    else:
+        # The dissertation's update at Table 8.1 rates gets the sum but not the split
+        # (measured: 0.7 % and 5-6 % per corner): what the sqrt mode is for.
+        assert m_err < 0.015
+    assert f.result.resets == 0
+
+
+def _payload_drive(straight_s):
+    p1 = TRUE_HFLTM.copy()
+    p1[:4] += [25.0, 25.0, 50.0, 50.0]                       # +150 kg, mostly rear
+    warm = hfltm_drive(seed=1, duration_s=20.0)
+    straight = hfltm_drive(seed=2, duration_s=straight_s, ay_std_mps2=0, ax_std_mps2=0)
+    after = hfltm_drive(seed=3, duration_s=30.0, params=p1, ay_std_mps2=0, ax_std_mps2=0)
+    return concat(warm, straight, after), int(round((20.0 + straight_s) / 0.001)), p1[:4].sum()
+
+
+@pytest.fixture(scope="module")
+def payload_drive():
+    return _payload_drive(600.0)
+
+
+@pytest.mark.parametrize("mode", ["sqrt", "seed"])
+def test_collapse_payload_step_after_600_s_straight(payload_drive, mode, record_property):
+    # Given 600 s of straight driving (the distribution has had time to collapse)
+    drive, k_step, m_after = payload_drive
+    f = RegressionGpcEkf(Hfltm(), hfltm_config(mode))
+    m = np.empty(drive.u.shape[0])
+    for k in range(drive.u.shape[0]):
+        m[k] = f.step(drive.u[k], drive.z[k]).mean[:4].sum()
+    # When 150 kg are added
+    err = np.abs(m[k_step:] - m_after) / m_after
+    outside = np.nonzero(err > 0.01)[0]
+    recover_s = 0.0 if outside.size == 0 else (outside[-1] + 1) * 0.001
+    record_property("recover_s", recover_s)
+    print(f"{mode}: back within 1 % after {recover_s:.2f} s")
+    # Then the estimate is back within 1 % and stays there
+    if mode == "sqrt":
+        assert recover_s <= 5.0
+    else:
+        # the dissertation's update recovers, more slowly (measured ~13 s)
+        assert recover_s <= 30.0
+    assert err[-1] < 0.01
+
+
+class _LinearModel:
+    """y = Phi(u) p with Phi = reshape(u): a model the gPC projection represents exactly."""
+
+    params = ("p0", "p1", "p2")
+    inputs = tuple(f"u{i}" for i in range(6))
+    outputs = ("y0", "y1")
+
+    def predict(self, P, u):
+        return np.atleast_2d(P) @ u.reshape(2, 3).T
+
+    def bind(self, P, u, out):
+        def run_():
+            np.dot(P, u.reshape(2, 3).T, out=out)
+        return run_
+
+
+def test_sqrt_mode_equals_the_exact_linear_kalman_filter():
+    # Given a linear-in-parameters model, the sqrt update must be Bayes exactly
+    rng = np.random.default_rng(4)
+    cfg = GpcEkfConfig(prior_mean=(1.0, -2.0, 0.5), prior_std=(2.0, 1.0, 0.5), meas_var=(0.3, 0.2),
+                       mode="sqrt", rw_rate=(0.01, 0.02, 0.0), dt_s=0.01, excite_inv_vif_min=0.0)
+    f = RegressionGpcEkf(_LinearModel(), cfg)
+    f._gate.fill(1.0)
+    f._gates_open = True                          # compare the update itself, ungated
+    f.config  # noqa: B018
+    x = np.array(cfg.prior_mean)
+    P = np.diag(np.square(cfg.prior_std))
+    R = np.diag(cfg.meas_var)
+    Q = np.diag(cfg.rw_rate) * cfg.dt_s
+    p_true = np.array([0.3, -1.0, 1.2])
+    for _ in range(200):
+        u = rng.normal(size=6)
+        H = u.reshape(2, 3)
+        z = H @ p_true + rng.normal(0, 0.4, 2)
+        f.step(u, z)
+        f._gate.fill(1.0)
+        f._gates_open = True
+        S = H @ P @ H.T + R
+        K = P @ H.T @ np.linalg.inv(S)
+        x = x + K @ (z - H @ x)
+        P = P - K @ S @ K.T + Q
+    hi = f.coef[1:]
+    np.testing.assert_allclose(f.result.mean, x, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(hi.T @ hi, P, rtol=1e-8, atol=1e-14)
+
+
+def test_seed_mode_shrinks_the_covariance_faster_than_bayes():
+    rng = np.random.default_rng(5)
+    common = dict(prior_mean=(1.0, -2.0, 0.5), prior_std=(2.0, 1.0, 0.5), meas_var=(0.3, 0.2),
+                  excite_inv_vif_min=0.0)
+    seed = RegressionGpcEkf(_LinearModel(), GpcEkfConfig(mode="seed", **common))
+    exact = RegressionGpcEkf(_LinearModel(), GpcEkfConfig(mode="sqrt", **common))
+    for f in (seed, exact):
+        f._gate.fill(1.0)
+        f._gates_open = True
+    for _ in range(50):
+        u = rng.normal(size=6)
+        z = rng.normal(size=2)
+        for f in (seed, exact):
+            f.step(u, z)
+            f._gate.fill(1.0)
+            f._gates_open = True
+    # the missing K R K^T term: every variance smaller than Bayes
+    assert np.all(seed.result.std < exact.result.std)
+
+
+def test_po0_reduces_to_the_model_at_the_prior_mean():
+    cfg = hfltm_config("seed", po=0, q=1)
+    f = RegressionGpcEkf(Hfltm(), cfg)
+    d = hfltm_drive(seed=6, duration_s=0.2)
+    for k in range(d.u.shape[0]):
+        r = f.step(d.u[k], d.z[k])
+        np.testing.assert_allclose(r.predicted, Hfltm().predict(np.array(cfg.prior_mean), d.u[k])[0])
+    # zero covariance: the plain filter with parameters at their means does not move them
+    np.testing.assert_array_equal(r.mean, cfg.prior_mean)
+    assert np.all(r.std == 0)
+
+
+def test_nonfinite_inputs_are_skipped_and_counted(drive20):
+    f = RegressionGpcEkf(Hfltm(), hfltm_config("sqrt"))
+    for k in range(500):
+        f.step(drive20.u[k], drive20.z[k])
+    before = f.result.mean.copy()
+    u = drive20.u[500].copy()
+    u[2] = np.nan
+    z = drive20.z[500].copy()
+    r = f.step(u, z)
+    assert r.skipped == 1 and r.flags & EstimatorFlag.SKIPPED_NONFINITE_INPUT
+    np.testing.assert_array_equal(r.mean, before)
+    z[1] = np.inf
+    r = f.step(drive20.u[501], z)
+    assert r.skipped == 2
+    np.testing.assert_array_equal(r.mean, before)
+    # and the next good sample updates again
+    r = f.step(drive20.u[502], drive20.z[502])
+    assert not r.flags & EstimatorFlag.SKIPPED_NONFINITE_INPUT and r.steps == 501
+
+
+@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")
+def test_nonfinite_state_resets_to_prior_and_is_counted(drive20):
+    cfg = hfltm_config("sqrt")
+    f = RegressionGpcEkf(Hfltm(), cfg)
+    for k in range(100):
+        f.step(drive20.u[k], drive20.z[k])
+    f.coef[1, 3] = np.nan                         # corrupt the internal state
+    r = f.step(drive20.u[100], drive20.z[100])
+    assert r.resets == 1
+    assert r.flags & (EstimatorFlag.RESET_NOT_PD | EstimatorFlag.RESET_NONFINITE)
+    np.testing.assert_array_equal(r.mean, cfg.prior_mean)
+    # absurd but finite inputs never raise
+    r = f.step(np.full(6, 1e300), np.full(4, -1e300))
+    assert math.isfinite(r.nis) or r.skipped or r.resets
+    r = f.step(drive20.u[101], drive20.z[101])
+    assert np.all(np.isfinite(r.mean))
+
+
+def test_nis_is_consistent_in_sqrt_mode_when_r_is_the_true_noise(drive20):
+    f = RegressionGpcEkf(Hfltm(), hfltm_config("sqrt"))   # R = 30^2, the drive's noise
+    nis = np.empty(drive20.u.shape[0])
+    for k in range(drive20.u.shape[0]):
+        nis[k] = f.step(drive20.u[k], drive20.z[k]).nis
+    # chi-square with 4 degrees of freedom: mean 4
+    assert 3.5 < nis[10000:].mean() < 4.6
+
+
+def test_steady_cornering_is_not_excitation_but_varying_ay_is():
+    # Given a steady 3 m/s^2 left turn on a smooth road, the corner masses and roll
+    # heights enter as constants: they must not be called excited
+    steady = hfltm_drive(seed=7, duration_s=4.0, ax_std_mps2=0.0, ay_std_mps2=0.0, road_std_mps2=0.02)
+    steady.u[:, 5] = 3.0
+    from rt.estimation.synthetic import hfltm_forces_series
+    steady.z = hfltm_forces_series(Hfltm(), steady.truth, steady.u) + \
+        np.random.default_rng(8).normal(0, 30, steady.z.shape)
+    f = RegressionGpcEkf(Hfltm(), hfltm_config("sqrt"))
+    for k in range(steady.u.shape[0]):
+        r = f.step(steady.u[k], steady.z[k])
+    assert not r.excited[4] and not r.excited[0]
+    assert r.flags & EstimatorFlag.GATED
+    # Given the same with ay varying, the roll heights become excited
+    varied = hfltm_drive(seed=9, duration_s=4.0)
+    g = RegressionGpcEkf(Hfltm(), hfltm_config("sqrt"))
+    for k in range(varied.u.shape[0]):
+        r = g.step(varied.u[k], varied.z[k])
+    assert r.excited.all()
+    # and on a straight road the roll heights are gated by magnitude while masses learn
+    straight = hfltm_drive(seed=10, duration_s=4.0, ax_std_mps2=0.0, ay_std_mps2=0.0)
+    h = RegressionGpcEkf(Hfltm(), hfltm_config("sqrt"))
+    for k in range(straight.u.shape[0]):
+        r = h.step(straight.u[k], straight.z[k])
+    assert r.excited[:4].all() and not r.excited[4:].any()
+    np.testing.assert_array_equal(r.mean[4:], hfltm_config("sqrt").prior_mean[4:])
+
+
+def test_converged_flags_rise_after_convergence(drive20):
+    f = RegressionGpcEkf(Hfltm(), hfltm_config("sqrt"))
+    assert not f.result.converged.any()
+    run(f, drive20)
+    assert f.result.converged.all()
+
+
+def test_freeze_holds_parameters():
+    d = hfltm_drive(seed=11, duration_s=1.0)
+    f = RegressionGpcEkf(Hfltm(), hfltm_config("sqrt"))
+    run(f, d)
+    before = f.result.mean.copy()
+    f.freeze(True)
+    d2 = hfltm_drive(seed=12, duration_s=0.5, params=TRUE_HFLTM * 1.2)
+    run(f, d2)
+    assert f.result.flags & EstimatorFlag.FROZEN
+    np.testing.assert_array_equal(f.result.mean, before)
+
+
+@pytest.mark.parametrize("bad,match", [
+    (dict(prior_std=(1.0, 2.0)), "prior_std"),
+    (dict(meas_var=(10.0, -1.0, 10.0, 10.0)), "meas_var"),
+    (dict(mode="fast"), "mode"),
+    (dict(lower=(450.0,) * 4 + (-2.0,) * 5), "prior_mean"),
+    (dict(lower=(6000.0,) * 9), "lower < upper"),
+    (dict(excite_every=15), "excite_every"),
+])
+def test_config_errors_name_the_key(bad, match):
+    with pytest.raises(ValueError, match=match):
+        hfltm_config("sqrt").replace(**bad)
+
+
+def test_sqrt_mode_requires_po1():
+    with pytest.raises(ValueError, match="po = 1"):
+        hfltm_config("sqrt", po=2)
+
+
+@pytest.mark.parametrize("mode", ["seed", "sqrt"])
+def test_steady_state_step_allocates_nothing(drive20, mode):
+    f = RegressionGpcEkf(Hfltm(), hfltm_config(mode))
+    u, z = drive20.u[:11000].copy(), drive20.z[:11000].copy()
+    rows_u = [u[k] for k in range(11000)]          # views made before measuring
+    rows_z = [z[k] for k in range(11000)]
+    for k in range(1000):
+        f.step(rows_u[k], rows_z[k])
+    tracemalloc.start()
+    start, _ = tracemalloc.get_traced_memory()
+    for k in range(1000, 11000):
+        f.step(rows_u[k], rows_z[k])
+    end, _ = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    # nothing retained over 10 000 steps (a few hundred bytes are tracemalloc's own frames)
+    assert end - start < 1024, f"{(end - start) / 10000:.2f} bytes/step retained"
