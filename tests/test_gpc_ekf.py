@@ -41,9 +41,14 @@ def test_hfltm_masses_from_synthetic_load_transfer(drive20, mode, record_propert
         # and the heights within 0.05 m
         assert np.all(np.abs(at10[4:] - TRUE_HFLTM[4:]) < 0.05)
     else:
-        # The dissertation's update at Table 8.1 rates gets the sum but not the split
-        # (measured: 0.7 % and 5-6 % per corner): what the sqrt mode is for.
-        assert m_err < 0.015
+        # The dissertation's update at Table 8.1 rates collapses (the "paradox" [39]-[42]):
+        # within seconds the mass spread is far below the error, and the estimate only
+        # creeps (measured: 4 % sprung-mass error at 10 s, 12 % worst corner), which is
+        # what the sqrt mode exists to fix.
+        std_end = f.result.std[:4]                     # at 20 s
+        assert np.all(std_end < 1.0)
+        assert np.all(np.abs(at10[:4] - TRUE_HFLTM[:4]) > 5.0 * std_end)
+        assert m_err < 0.10
     assert f.result.resets == 0
 
 
