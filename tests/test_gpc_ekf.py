@@ -187,7 +187,7 @@ def test_nonfinite_inputs_are_skipped_and_counted(drive20):
     assert not r.flags & EstimatorFlag.SKIPPED_NONFINITE_INPUT and r.steps == 501
 
 
-@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")  # 1e300 inputs overflow on purpose
 def test_nonfinite_state_resets_to_prior_and_is_counted(drive20):
     cfg = hfltm_config("sqrt")
     f = RegressionGpcEkf(Hfltm(), cfg)
