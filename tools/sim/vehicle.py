@@ -1,0 +1,202 @@
+"""Vehicle description for the simulator, loadable from TOML.
+
+The default is a Land Rover Defender 110-like off-roader, the dissertation's test
+vehicle [4.1].  Figures and their sources:
+
+* wheelbase 2.794 m (110 in), track 1.486 m: Land Rover's published Defender 110
+  dimensions (ESTIMATION.md rounds them to 2.79 / 1.49);
+* 2400 kg total with about 500 kg unsprung: the issue's figures (beam axles with
+  hubs, wheels and tyres, 125 kg per corner);
+* sprung CG 1.35 m behind the front axle and 0.74 m from the left track line,
+  0.95 m high: LOG_FORMAT.md's example sidecar;
+* coil-spring wheel rates, dampers, roll-centre heights (Panhard rod front, A-frame
+  rear), anti-dive geometry, inertias: typical values for a beam-axle 4x4, our
+  choice, stated here so that a reader can change them;
+* soft and hard suspension settings, as on the dissertation's hydro-pneumatic
+  struts: hard = 1.8x spring rate and 2x damping;
+* strut Coulomb friction 120 N with 30 % more in compression than in rebound: the
+  dissertation names friction as its main error source.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+G = 9.80665
+
+
+@dataclass(frozen=True)
+class Suspension:
+    spring_front_Npm: float = 38000.0
+    spring_rear_Npm: float = 48000.0
+    damper_front_Nspm: float = 2600.0
+    damper_rear_Nspm: float = 3000.0
+    friction_N: float = 120.0
+    friction_asym: float = 0.3          # compression friction = (1 + asym) x rebound friction
+    friction_vel_mps: float = 0.01      # tanh smoothing of the Coulomb law
+    spring_track_m: float = 1.20        # lateral spacing of the struts (inside the wheels)
+    bump_travel_m: float = 0.12         # bump-stop contact, compression from static
+    bump_rate_Npm: float = 400000.0
+
+
+SOFT = Suspension()
+HARD = dataclasses.replace(SOFT, spring_front_Npm=SOFT.spring_front_Npm * 1.8,
+                           spring_rear_Npm=SOFT.spring_rear_Npm * 1.8,
+                           damper_front_Nspm=SOFT.damper_front_Nspm * 2.0,
+                           damper_rear_Nspm=SOFT.damper_rear_Nspm * 2.0)
+
+
+@dataclass(frozen=True)
+class Sensors:
+    rate_hz: float = 1000.0             # all channels; multi-rate logs leave the other rows empty
+    strut_force_noise_N: float = 20.0
+    strut_force_quant_N: float = 1.0
+    strut_disp_noise_m: float = 0.0005
+    accel_noise_mps2: float = 0.05      # strut-top and unsprung accelerometers
+    accel_bias_mps2: float = 0.02       # 1-sigma of a constant bias per accelerometer
+    imu_noise_mps2: float = 0.03
+    imu_bias_mps2: float = 0.01
+    gyro_noise_radps: float = 0.002
+    imu_offset_m: tuple[float, float, float] = (0.20, 0.05, -0.15)   # from the sprung CG, x y z
+
+
+@dataclass(frozen=True)
+class Vehicle:
+    name: str = "Defender 110-like"
+    wheelbase_m: float = 2.794
+    track_m: float = 1.486
+    sprung_mass_kg: float = 1900.0
+    unsprung_mass_kg: tuple[float, float, float, float] = (125.0, 125.0, 125.0, 125.0)
+    a_m: float = 1.35                   # sprung CG behind the front axle
+    l_m: float = 0.74                   # sprung CG from the left track line
+    cg_height_m: float = 0.95           # sprung CG above ground at static ride height
+    roll_inertia_kgm2: float = 950.0    # sprung, about the CG
+    pitch_inertia_kgm2: float = 3300.0
+    yaw_inertia_kgm2: float = 4200.0    # whole vehicle
+    axle_roll_inertia_kgm2: float = 80.0
+    wheel_radius_m: float = 0.40
+    tyre_rate_Npm: float = 260000.0
+    tyre_damping_Nspm: float = 300.0
+    tyre_mu: float = 0.95
+    tyre_shape_c: float = 1.3
+    tyre_cornering_per_rad: float = 7.0  # cornering stiffness / vertical load
+    roll_centre_front_m: float = 0.42   # Panhard rod height at the axle
+    panhard_angle_rad: float = math.radians(4.0)  # rod inclination: left/right asymmetry
+    roll_centre_rear_m: float = 0.55    # A-frame ball joint
+    pitch_centre_front_m: float = 0.35
+    pitch_centre_rear_m: float = 0.45
+    anti_dive_rad: float = math.radians(8.0)
+    anti_squat_rad: float = math.radians(6.0)
+    brake_front_share: float = 0.65
+    drive_front_share: float = 0.5
+    aero_cda_m2: float = 2.0
+    aero_height_m: float = 1.0
+    rolling_resistance: float = 0.015
+    steer_ratio: float = 17.0
+    suspension: Suspension = field(default_factory=Suspension)
+    sensors: Sensors = field(default_factory=Sensors)
+    payload_kg: float = 0.0             # added at payload_time_s at payload_pos_m
+    payload_time_s: float = math.inf
+    payload_pos_m: tuple[float, float, float] = (-0.6, 0.0, 1.0)   # from the sprung CG, x y z
+
+    @property
+    def b_m(self) -> float:
+        return self.wheelbase_m - self.a_m
+
+    @property
+    def r_m(self) -> float:
+        return self.track_m - self.l_m
+
+    @property
+    def total_mass_kg(self) -> float:
+        return self.sprung_mass_kg + sum(self.unsprung_mass_kg)
+
+    def with_suspension(self, setting: str) -> "Vehicle":
+        if setting not in ("soft", "hard"):
+            raise ValueError(f"suspension setting must be 'soft' or 'hard', got {setting!r}")
+        return dataclasses.replace(self, suspension=SOFT if setting == "soft" else HARD)
+
+    def validate(self) -> "Vehicle":
+        checks = [
+            ("wheelbase_m", 1.0 < self.wheelbase_m < 6.0, "between 1 and 6 m"),
+            ("track_m", 0.8 < self.track_m < 3.0, "between 0.8 and 3 m"),
+            ("sprung_mass_kg", 100.0 < self.sprung_mass_kg < 40000.0, "between 100 and 40000 kg"),
+            ("a_m", 0.0 < self.a_m < self.wheelbase_m, "between 0 and wheelbase_m"),
+            ("l_m", 0.0 < self.l_m < self.track_m, "between 0 and track_m"),
+            ("cg_height_m", 0.2 < self.cg_height_m < 3.0, "between 0.2 and 3 m"),
+            ("tyre_mu", 0.05 < self.tyre_mu < 2.0, "between 0.05 and 2"),
+            ("suspension.spring_track_m", 0.3 < self.suspension.spring_track_m <= self.track_m + 0.3,
+             "between 0.3 m and track_m + 0.3 m"),
+            ("sensors.rate_hz", 1.0 <= self.sensors.rate_hz <= 1000.0, "between 1 and 1000 Hz"),
+        ]
+        for key, ok, rule in checks:
+            if not ok:
+                obj: Any = self
+                for part in key.split("."):
+                    obj = getattr(obj, part)
+                raise ValueError(f"vehicle: {key} = {obj!r} is out of range: must be {rule}")
+        if len(self.unsprung_mass_kg) != 4 or min(self.unsprung_mass_kg) <= 0:
+            raise ValueError(f"vehicle: unsprung_mass_kg = {self.unsprung_mass_kg!r}: need 4 positive values (fl fr rl rr)")
+        return self
+
+    def sidecar(self) -> dict[str, Any]:
+        """The drive-log sidecar's ``vehicle`` and ``truth`` blocks (LOG_FORMAT.md)."""
+        return {
+            "vehicle": {
+                "wheelbase_m": self.wheelbase_m, "track_m": self.track_m,
+                "unsprung_mass_kg": dict(zip(("fl", "fr", "rl", "rr"), self.unsprung_mass_kg)),
+                "suspension_spring_track_m": self.suspension.spring_track_m,
+            },
+            "truth": {
+                "sprung_mass_kg": self.sprung_mass_kg, "a_m": self.a_m, "l_m": self.l_m,
+                "cg_height_m": self.cg_height_m,
+                "roll_centre_front_m": self.roll_centre_front_m, "roll_centre_rear_m": self.roll_centre_rear_m,
+                "payload_kg": self.payload_kg,
+                "payload_time_s": None if math.isinf(self.payload_time_s) else self.payload_time_s,
+            },
+        }
+
+
+def _merge(dc: Any, table: dict[str, Any], where: str) -> Any:
+    known = {f.name: f for f in dataclasses.fields(dc)}
+    changes = {}
+    for key, val in table.items():
+        if key not in known:
+            raise ValueError(f"{where}: unknown key {key!r} (known: {', '.join(sorted(known))})")
+        cur = getattr(dc, key)
+        if dataclasses.is_dataclass(cur):
+            if not isinstance(val, dict):
+                raise ValueError(f"{where}.{key}: expected a table")
+            changes[key] = _merge(cur, val, f"{where}.{key}")
+        elif isinstance(cur, tuple):
+            if not isinstance(val, (list, tuple)) or len(val) != len(cur):
+                raise ValueError(f"{where}.{key} = {val!r}: expected {len(cur)} numbers")
+            changes[key] = tuple(float(v) for v in val)
+        elif isinstance(cur, str):
+            changes[key] = str(val)
+        else:
+            if not isinstance(val, (int, float)) or isinstance(val, bool):
+                raise ValueError(f"{where}.{key} = {val!r}: expected a number")
+            changes[key] = float(val)
+    return dataclasses.replace(dc, **changes)
+
+
+def load_vehicle(path: str | Path | None = None, suspension: str | None = None) -> Vehicle:
+    """The default vehicle, overridden by a TOML file's ``[vehicle]`` table (and sub-tables)."""
+    v = Vehicle()
+    if path is not None:
+        try:
+            data = tomllib.loads(Path(path).read_text())
+        except FileNotFoundError:
+            raise ValueError(f"vehicle file not found: {path}") from None
+        except tomllib.TOMLDecodeError as e:
+            raise ValueError(f"{path}: not valid TOML: {e}") from None
+        table = data.get("vehicle", data)
+        v = _merge(v, table, f"{path}: [vehicle]")
+    if suspension is not None:
+        v = v.with_suspension(suspension)
+    return v.validate()
