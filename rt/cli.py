@@ -28,6 +28,12 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--steps", type=int, default=20000, help="timed steps per estimator (default 20000)")
     b.add_argument("--json", help="also write the figures to this JSON file")
     b.set_defaults(func=_bench)
+    from tools.sim.cli import add_parser as add_sim
+
+    add_sim(sub)
+    from tools.analysis.analyze import add_parser as add_analyze
+
+    add_analyze(sub)
     return ap
 
 

@@ -216,7 +216,8 @@ def test_nis_is_consistent_in_sqrt_mode_when_r_is_the_true_noise(drive20):
 
 def test_steady_cornering_is_not_excitation_but_varying_ay_is():
     # Given a steady 3 m/s^2 left turn on a smooth road, the corner masses and roll
-    # heights enter as constants: they must not be called excited
+    # heights enter as constants the data cannot tell apart: the masses (slow) must
+    # hold, the heights (fast) take the residual
     steady = hfltm_drive(seed=7, duration_s=4.0, ax_std_mps2=0.0, ay_std_mps2=0.0, road_std_mps2=0.02)
     steady.u[:, 5] = 3.0
     from rt.estimation.synthetic import hfltm_forces_series
@@ -225,8 +226,9 @@ def test_steady_cornering_is_not_excitation_but_varying_ay_is():
     f = RegressionGpcEkf(Hfltm(), hfltm_config("sqrt"))
     for k in range(steady.u.shape[0]):
         r = f.step(steady.u[k], steady.z[k])
-    assert not r.excited[4] and not r.excited[0]
+    assert not r.excited[:4].any() and r.excited[4] and r.excited[5]
     assert r.flags & EstimatorFlag.GATED
+    np.testing.assert_allclose(r.mean[:4], f.config.prior_mean[:4], atol=1e-9)
     # Given the same with ay varying, the roll heights become excited
     varied = hfltm_drive(seed=9, duration_s=4.0)
     g = RegressionGpcEkf(Hfltm(), hfltm_config("sqrt"))
@@ -239,7 +241,7 @@ def test_steady_cornering_is_not_excitation_but_varying_ay_is():
     for k in range(straight.u.shape[0]):
         r = h.step(straight.u[k], straight.z[k])
     assert r.excited[:4].all() and not r.excited[4:].any()
-    np.testing.assert_array_equal(r.mean[4:], hfltm_config("sqrt").prior_mean[4:])
+    np.testing.assert_allclose(r.mean[4:], hfltm_config("sqrt").prior_mean[4:], atol=1e-12)
 
 
 def test_converged_flags_rise_after_convergence(drive20):

@@ -106,6 +106,7 @@ class HfltmRls:
         self.rls = Rls(11, 4, lam=lam, theta0=theta0, p0=p0)
         self._phi = np.zeros((4, 11))
         self.mean = np.zeros(9)
+        self.predicted = np.zeros(4)        # Phi theta before this step's update (a-priori forces)
 
     def step(self, u: np.ndarray, z: np.ndarray) -> np.ndarray:
         """Update with inputs ``u`` = [az_fl..az_rr, ax, ay] and forces ``z``; returns the 9 HFLTM parameters."""
@@ -118,6 +119,7 @@ class HfltmRls:
         phi[0, 4], phi[1, 5], phi[2, 6], phi[3, 6] = -cy, cy, -cy, cy
         phi[0, 7], phi[1, 8], phi[2, 9], phi[3, 10] = -cx, -cx, cx, cx
         th = self.rls.update(phi, z)
+        np.subtract(z, self.rls._e, out=self.predicted)       # e = z - Phi theta_prior
         m = th[0:4]
         mf, mr, ml, mrr = m[0] + m[1], m[2] + m[3], m[0] + m[2], m[1] + m[3]
         out = self.mean

@@ -1,0 +1,129 @@
+"""Controller configuration: one TOML file, validated once at start.
+
+Every error names the key, the bad value and what is allowed.  Sections:
+
+``[vehicle]``    geometry the user knows before driving (wheelbase, track, unsprung masses);
+``[estimator]``  HFLTM gPC-EKF tuning: ``mode`` and any :class:`GpcEkfConfig` field;
+                 unset fields take :func:`rt.estimation.hfltm_config`'s defaults.
+
+The shipped default estimator mode is ``sqrt``: on the simulator's drives it is
+the one that meets the accuracy targets (see README); ``mode = "seed"`` gives the
+dissertation's update unchanged.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .estimation import GpcEkfConfig, hfltm_config
+
+CORNERS = ("fl", "fr", "rl", "rr")
+
+
+class ConfigError(ValueError):
+    pass
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    wheelbase_m: float = 2.794          # Defender 110 (the simulator's default vehicle)
+    track_m: float = 1.486
+    unsprung_mass_kg: tuple[float, float, float, float] = (125.0, 125.0, 125.0, 125.0)
+
+    def validate(self, where: str = "vehicle") -> "VehicleConfig":
+        _range(f"{where}.wheelbase_m", self.wheelbase_m, 1.0, 6.0)
+        _range(f"{where}.track_m", self.track_m, 0.8, 3.0)
+        for c, m in zip(CORNERS, self.unsprung_mass_kg):
+            _range(f"{where}.unsprung_mass_kg.{c}", m, 1.0, 2000.0)
+        return self
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+    estimator: GpcEkfConfig = field(default_factory=lambda: hfltm_config("sqrt"))
+    source: str = "built-in defaults"
+
+
+def _range(key: str, val: Any, lo: float, hi: float) -> None:
+    if not isinstance(val, (int, float)) or isinstance(val, bool) or not math.isfinite(val) or not lo <= val <= hi:
+        raise ConfigError(f"{key} = {val!r}: must be a number in [{lo:g}, {hi:g}]")
+
+
+def _vehicle_from(table: dict[str, Any], where: str) -> VehicleConfig:
+    known = {f.name for f in dataclasses.fields(VehicleConfig)}
+    kw: dict[str, Any] = {}
+    for k, v in table.items():
+        if k == "track_front_m" or k == "track_rear_m":
+            kw.setdefault("track_m", 0.0)
+            continue
+        if k not in known:
+            continue                      # the vehicle table is shared with the simulator's own keys
+        if k == "unsprung_mass_kg":
+            if isinstance(v, dict):
+                missing = [c for c in CORNERS if c not in v]
+                if missing:
+                    raise ConfigError(f"{where}.unsprung_mass_kg: missing corner(s) {', '.join(missing)}")
+                v = tuple(v[c] for c in CORNERS)
+            elif isinstance(v, (list, tuple)) and len(v) == 4:
+                v = tuple(v)
+            else:
+                raise ConfigError(f"{where}.unsprung_mass_kg = {v!r}: give {{fl=, fr=, rl=, rr=}} in kg")
+            for c, m in zip(CORNERS, v):
+                _range(f"{where}.unsprung_mass_kg.{c}", m, 1.0, 2000.0)
+            v = tuple(float(m) for m in v)
+        else:
+            _range(f"{where}.{k}", v, -1e9, 1e9)
+            v = float(v)
+        kw[k] = v
+    if "track_front_m" in table or "track_rear_m" in table:
+        tf = table.get("track_front_m", table.get("track_rear_m"))
+        tr = table.get("track_rear_m", tf)
+        _range(f"{where}.track_front_m", tf, 0.8, 3.0)
+        _range(f"{where}.track_rear_m", tr, 0.8, 3.0)
+        kw["track_m"] = 0.5 * (float(tf) + float(tr))   # the HFLTM has one track width
+    return VehicleConfig(**kw).validate(where)
+
+
+def _estimator_from(table: dict[str, Any], where: str) -> GpcEkfConfig:
+    table = dict(table)
+    mode = table.pop("mode", "sqrt")
+    if mode not in ("seed", "sqrt"):
+        raise ConfigError(f"{where}.mode = {mode!r}: must be 'seed' or 'sqrt'")
+    known = {f.name for f in dataclasses.fields(GpcEkfConfig)}
+    for k in table:
+        if k not in known:
+            raise ConfigError(f"{where}.{k}: unknown key (known: mode, {', '.join(sorted(known))})")
+    try:
+        return hfltm_config(mode, **table)
+    except (ValueError, TypeError) as e:
+        raise ConfigError(f"{where}: {e}") from None
+
+
+def vehicle_from_sidecar(side: dict[str, Any]) -> VehicleConfig | None:
+    veh = side.get("vehicle")
+    if not isinstance(veh, dict):
+        return None
+    return _vehicle_from(veh, "sidecar vehicle")
+
+
+def load_config(path: str | Path | None = None) -> ControllerConfig:
+    if path is None:
+        return ControllerConfig()
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"config file not found: {p}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{p}: not valid TOML: {e}") from None
+    for section in data:
+        if section not in ("vehicle", "estimator", "stability", "calibration", "bus", "loop", "diagnostics"):
+            raise ConfigError(f"{p}: unknown section [{section}]")
+    veh = _vehicle_from(data.get("vehicle", {}), f"{p}: vehicle")
+    est = _estimator_from(data.get("estimator", {}), f"{p}: estimator")
+    return ControllerConfig(vehicle=veh, estimator=est, source=str(p))

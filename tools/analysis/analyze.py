@@ -1,0 +1,479 @@
+"""``rt analyze LOG``: the real-time estimator over a recorded drive, scored and plotted.
+
+It drives exactly the :class:`rt.pipeline.Pipeline` that the real-time loop drives,
+one log row per step, so what it reports is what the controller would have done.
+
+Outputs (in ``--out-dir``, default ``<log stem>_analysis/`` beside the log):
+
+* ``estimates.csv.gz``: every ``--every``-th row: each parameter's mean and standard
+  deviation, derived sprung mass / a / l with their standard deviations, the
+  predicted strut forces, NIS, excitation and convergence flags;
+* figures after the dissertation's 8.1-8.5: strut force estimate vs measurement,
+  sprung mass, horizontal CG, roll- and pitch-centre heights, each with +-2 sigma;
+* with truth in the sidecar: scores (mass error %, a and l errors in cm, strut-force
+  RMS/peak per corner, convergence time);
+* ``--summary-json FILE``: a machine-readable summary (schema in the README).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rt.config import ConfigError, ControllerConfig, load_config, vehicle_from_sidecar
+from rt.estimation import Hfltm
+from rt.estimation.rls import HfltmRls
+from rt.logio import CORNERS, DriveLog, LogError, read_log, sidecar_path, write_log
+from rt.pipeline import Pipeline
+
+PARAMS = Hfltm.params
+
+
+@dataclass
+class EstimatorRun:
+    name: str
+    t_s: np.ndarray                       # decimated times
+    mean: np.ndarray                      # (k, 9)
+    std: np.ndarray | None                # (k, 9)
+    geometry: dict[str, np.ndarray]       # sprung_mass_kg, a_m, l_m (k,)
+    geometry_std: dict[str, np.ndarray] | None
+    predicted_N: np.ndarray               # (T, 4) a-priori strut forces, every row
+    nis: np.ndarray | None = None
+    excited: np.ndarray | None = None
+    converged: np.ndarray | None = None
+    wall_s: float = 0.0
+    resets: int = 0
+    skipped: int = 0
+
+
+@dataclass
+class Analysis:
+    log: DriveLog
+    config: ControllerConfig
+    runs: dict[str, EstimatorRun]
+    scores: dict[str, dict[str, Any]] = field(default_factory=dict)
+    rows_used: int = 0
+
+
+def _held(log: DriveLog, names: list[str]) -> tuple[np.ndarray, int]:
+    """Sample-and-hold multi-rate columns; returns the array and the first row where all have a value."""
+    import pandas as pd
+
+    df = pd.DataFrame({n: log.columns[n] for n in names}).ffill()
+    arr = df.to_numpy(dtype=float)
+    ok = np.isfinite(arr).all(axis=1)
+    if not ok.any():
+        raise LogError(f"{log.path}: no row where all of {', '.join(names)} have a value")
+    return arr, int(np.argmax(ok))
+
+
+def run_pipeline(log: DriveLog, config: ControllerConfig, every: int = 10, progress: bool = False) -> tuple[EstimatorRun, int]:
+    names = ([f"strut_force_{c}_N" for c in CORNERS] + [f"az_body_{c}_mps2" for c in CORNERS]
+             + ["ax_mps2", "ay_mps2"])
+    arr, first = _held(log, names)
+    F = np.ascontiguousarray(arr[:, 0:4])
+    AZ = np.ascontiguousarray(arr[:, 4:8])
+    AX = arr[:, 8].tolist()
+    AY = arr[:, 9].tolist()
+    T = arr.shape[0]
+    pipe = Pipeline(config)
+    est = pipe.estimator
+    idx = np.arange(first, T, every)
+    mean = np.full((idx.size, 9), np.nan)
+    std = np.full((idx.size, 9), np.nan)
+    nis = np.full(idx.size, np.nan)
+    exc = np.zeros((idx.size, 9), dtype=bool)
+    conv = np.zeros((idx.size, 9), dtype=bool)
+    geo = {k: np.full(idx.size, np.nan) for k in ("sprung_mass_kg", "a_m", "l_m")}
+    geo_std = {k: np.full(idx.size, np.nan) for k in ("sprung_mass_kg", "a_m", "l_m")}
+    pred = np.full((T, 4), np.nan)
+    rows_F = list(F)
+    rows_AZ = list(AZ)
+    rows_pred = list(pred)
+    bar = _bar(progress, log.duration_s, "estimate")
+    step, copyto = pipe.step, np.copyto
+    j = 0
+    next_rec = idx[0] if idx.size else T
+    t_wall = time.perf_counter()
+    for k in range(first, T):
+        r = step(rows_F[k], rows_AZ[k], AX[k], AY[k])
+        copyto(rows_pred[k], r.predicted)
+        if k == next_rec:
+            mean[j] = r.mean
+            std[j] = r.std
+            nis[j] = r.nis
+            exc[j] = r.excited
+            conv[j] = r.converged
+            g = pipe.geometry()
+            for key in geo:
+                geo[key][j] = g[key]
+            if j % 10 == 0 or k + every >= T:
+                gs = pipe.geometry_std()
+                for key in geo_std:
+                    geo_std[key][j] = gs[key]
+            j += 1
+            next_rec = idx[j] if j < idx.size else T
+            if bar is not None and j % 1000 == 0:
+                bar.update(log.t_s[k] - log.t_s[first] - bar.n)
+    wall = time.perf_counter() - t_wall
+    if bar is not None:
+        bar.update(log.duration_s - bar.n)
+        bar.close()
+    for key in geo_std:                    # the spread is computed every 10th record: hold it between
+        s = geo_std[key]
+        good = np.isfinite(s)
+        if good.any():
+            fill = np.maximum.accumulate(np.where(good, np.arange(s.size), 0))
+            geo_std[key] = s[fill]
+    res = est.result
+    return EstimatorRun("gpc-ekf " + config.estimator.mode, log.t_s[idx], mean, std, geo, geo_std, pred, nis,
+                        exc, conv, wall, res.resets, res.skipped), first
+
+
+def run_rls(log: DriveLog, config: ControllerConfig, every: int = 10, progress: bool = False) -> EstimatorRun:
+    names = ([f"az_body_{c}_mps2" for c in CORNERS] + ["ax_mps2", "ay_mps2"]
+             + [f"strut_force_{c}_N" for c in CORNERS])
+    arr, first = _held(log, names)
+    U = arr[:, 0:6]
+    Z = arr[:, 6:10]
+    T = arr.shape[0]
+    est = HfltmRls(Hfltm(wheelbase_m=config.vehicle.wheelbase_m, track_m=config.vehicle.track_m))
+    idx = np.arange(first, T, every)
+    mean = np.full((idx.size, 9), np.nan)
+    pred = np.full((T, 4), np.nan)
+    bar = _bar(progress, log.duration_s, "rls")
+    j = 0
+    t0 = time.perf_counter()
+    rows_U, rows_Z = list(U), list(Z)
+    for k in range(first, T):
+        p = est.step(rows_U[k], rows_Z[k])
+        pred[k] = est.predicted
+        if j < idx.size and k == idx[j]:
+            mean[j] = p
+            j += 1
+    wall = time.perf_counter() - t0
+    if bar is not None:
+        bar.update(log.duration_s)
+        bar.close()
+    veh = config.vehicle
+    m = mean[:, :4].sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        geo = {"sprung_mass_kg": m, "a_m": (mean[:, 2] + mean[:, 3]) * veh.wheelbase_m / m,
+               "l_m": (mean[:, 1] + mean[:, 3]) * veh.track_m / m}
+    return EstimatorRun("rls", log.t_s[idx], mean, None, geo, None, pred, wall_s=wall, skipped=est.rls.skipped)
+
+
+def _bar(progress: bool, total: float, desc: str):
+    if not progress:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=round(total, 1), unit="s", desc=desc, file=sys.stderr,
+                bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} s of log [{elapsed}<{remaining}]")
+
+
+def truth_series(log: DriveLog) -> dict[str, Any]:
+    """Truth for scoring: from the sidecar, with a payload step if the simulator recorded one."""
+    tr = log.truth()
+    if "sprung_mass_kg" not in tr:
+        return {}
+    t = log.t_s
+    out = {}
+    for key in ("sprung_mass_kg", "a_m", "l_m"):
+        if key in tr and tr[key] is not None:
+            out[key] = np.full(t.size, float(tr[key]))
+    after = tr.get("after_payload")
+    tp = tr.get("payload_time_s")
+    if after and tp is not None:
+        for key, val in after.items():
+            if key in out:
+                out[key][t >= float(tp)] = float(val)
+    return out
+
+
+def score(log: DriveLog, run: EstimatorRun, first: int, warmup_s: float = 10.0) -> dict[str, Any]:
+    t = log.t_s
+    s: dict[str, Any] = {}
+    meas = np.column_stack([log.columns[f"strut_force_{c}_N"] for c in CORNERS])
+    use = (t >= t[first] + warmup_s) & np.isfinite(meas).all(axis=1) & np.isfinite(run.predicted_N).all(axis=1)
+    if use.sum() < 10:                                    # short log: score all of it
+        use = np.isfinite(meas).all(axis=1) & np.isfinite(run.predicted_N).all(axis=1)
+    err = run.predicted_N[use] - meas[use]
+    s["strut_force_rms_N"] = {c: float(np.sqrt(np.mean(err[:, i] ** 2))) for i, c in enumerate(CORNERS)}
+    s["strut_force_peak_N"] = {c: float(np.max(np.abs(err[:, i]))) for i, c in enumerate(CORNERS)}
+    s["strut_force_scored_from_s"] = float(t[use][0]) if use.any() else None
+    fin = run.mean[-1]
+    g = {k: float(v[-1]) for k, v in run.geometry.items()}
+    s["estimates"] = {
+        "sprung_mass_kg": g["sprung_mass_kg"], "a_m": g["a_m"], "l_m": g["l_m"],
+        "corner_mass_kg": dict(zip(CORNERS, map(float, fin[:4]))),
+        "roll_centre_m": {"fl": float(fin[4]), "fr": float(fin[5]), "r": float(fin[6])},
+        "pitch_centre_m": {"f": float(fin[7]), "r": float(fin[8])},
+    }
+    truth = truth_series(log)
+    if truth:
+        idx = np.searchsorted(t, run.t_s)
+        idx = np.clip(idx, 0, t.size - 1)
+        m_true = truth["sprung_mass_kg"][idx]
+        m_est = run.geometry["sprung_mass_kg"]
+        s["sprung_mass_err_pct"] = float(100.0 * (m_est[-1] - m_true[-1]) / m_true[-1])
+        if "a_m" in truth:
+            s["a_err_cm"] = float(100.0 * (run.geometry["a_m"][-1] - truth["a_m"][idx][-1]))
+        if "l_m" in truth:
+            s["l_err_cm"] = float(100.0 * (run.geometry["l_m"][-1] - truth["l_m"][idx][-1]))
+        rel = np.abs(m_est - m_true) / m_true
+        outside = np.nonzero(~(rel <= 0.02))[0]
+        if outside.size == 0:
+            s["convergence_time_s"] = float(run.t_s[0] - t[first])
+        elif outside[-1] + 1 < rel.size:
+            s["convergence_time_s"] = float(run.t_s[outside[-1] + 1] - t[first])
+        else:
+            s["convergence_time_s"] = None               # never settled within 2 %
+    s["x_realtime"] = float(log.duration_s / run.wall_s) if run.wall_s > 0 else None
+    s["resets"] = run.resets
+    s["skipped_steps"] = run.skipped
+    return s
+
+
+def analyze(log: DriveLog, config: ControllerConfig, every: int = 10, compare: tuple[str, ...] = (),
+            progress: bool = False) -> Analysis:
+    main, first = run_pipeline(log, config, every, progress)
+    runs = {main.name: main}
+    for name in compare:
+        if name == "rls":
+            runs["rls"] = run_rls(log, config, every, progress)
+        else:
+            raise ValueError(f"unknown estimator to compare: {name!r} (registered: rls)")
+    a = Analysis(log, config, runs, rows_used=log.n_rows - first)
+    for name, run in runs.items():
+        a.scores[name] = score(log, run, first)
+    return a
+
+
+def write_estimates(a: Analysis, path: Path) -> Path:
+    run = next(iter(a.runs.values()))
+    cols: dict[str, np.ndarray] = {"t_s": run.t_s}
+    for i, p in enumerate(PARAMS):
+        unit = "kg" if p.startswith("m_") else "m"
+        cols[f"{p}_{unit}"] = run.mean[:, i]
+        cols[f"{p}_std_{unit}"] = run.std[:, i]
+    for key, val in run.geometry.items():
+        cols[key] = val
+        base, unit = key.rsplit("_", 1)
+        cols[f"{base}_std_{unit}"] = run.geometry_std[key]
+    idx = np.clip(np.searchsorted(a.log.t_s, run.t_s), 0, a.log.n_rows - 1)
+    for i, c in enumerate(CORNERS):
+        cols[f"pred_strut_force_{c}_N"] = run.predicted_N[idx, i]
+    cols["nis"] = run.nis
+    for i, p in enumerate(PARAMS):
+        cols[f"excited_{p}"] = run.excited[:, i].astype(float)
+    for i, p in enumerate(PARAMS):
+        cols[f"converged_{p}"] = run.converged[:, i].astype(float)
+    return write_log(path, cols, None)
+
+
+def plot(a: Analysis, out_dir: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    run = a.runs[next(iter(a.runs))]
+    t_log = a.log.t_s
+    truth = truth_series(a.log)
+    stem = out_dir
+    paths = []
+
+    def band(ax, t, m, s, label, color):
+        ax.plot(t, m, color=color, lw=1.2, label=label)
+        if s is not None:
+            ax.fill_between(t, m - 2 * s, m + 2 * s, color=color, alpha=0.2, lw=0, label=f"{label} ±2σ")
+
+    def finish(fig, ax, name, ylabel, title):
+        ax.set_xlabel("time (s)")
+        ax.set_ylabel(ylabel)
+        ax.set_title(title)
+        ax.grid(alpha=0.3)
+        ax.legend(loc="best", fontsize=8)
+        fig.tight_layout()
+        p = stem / name
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        paths.append(p)
+
+    # Fig 8.1: strut force estimate vs measurement (front left), whole run and a zoom
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(9, 6))
+    meas = a.log.columns["strut_force_fl_N"]
+    ax1.plot(t_log, meas, color="0.6", lw=0.6, label="measured")
+    for name, r in a.runs.items():
+        ax1.plot(t_log, r.predicted_N[:, 0], lw=0.8, label=f"{name} estimate")
+    ax1.set_ylabel("strut force FL (N)")
+    ax1.set_title(f"Front-left strut force: {a.log.path.name}")
+    ax1.legend(fontsize=8)
+    ax1.grid(alpha=0.3)
+    mid = t_log[0] + 0.5 * (t_log[-1] - t_log[0])
+    w = (t_log >= mid) & (t_log <= mid + 5.0)
+    ax2.plot(t_log[w], meas[w], color="0.6", lw=0.8, label="measured")
+    for name, r in a.runs.items():
+        ax2.plot(t_log[w], r.predicted_N[w, 0], lw=1.0, label=f"{name} estimate")
+    finish(fig, ax2, "fig_strut_force.png", "strut force FL (N)", "5 s zoom")
+
+    # Fig 8.2: sprung mass
+    fig, ax = plt.subplots(figsize=(9, 4))
+    band(ax, run.t_s, run.geometry["sprung_mass_kg"], run.geometry_std["sprung_mass_kg"], run.name, "C0")
+    for name, r in a.runs.items():
+        if r is not run:
+            ax.plot(r.t_s, r.geometry["sprung_mass_kg"], lw=1.0, color="C3", label=name)
+    if "sprung_mass_kg" in truth:
+        ax.plot(t_log, truth["sprung_mass_kg"], "k--", lw=1.0, label="truth")
+    finish(fig, ax, "fig_mass.png", "sprung mass (kg)", "Sprung mass estimate")
+
+    # Fig 8.3: horizontal CG
+    fig, ax = plt.subplots(figsize=(9, 4))
+    band(ax, run.t_s, run.geometry["a_m"], run.geometry_std["a_m"], "a (front axle to CG)", "C0")
+    band(ax, run.t_s, run.geometry["l_m"], run.geometry_std["l_m"], "l (left track to CG)", "C1")
+    for key in ("a_m", "l_m"):
+        if key in truth:
+            ax.plot(t_log, truth[key], "k--", lw=0.8)
+    finish(fig, ax, "fig_cg.png", "distance (m)", "Horizontal CG position (dashed: truth)")
+
+    # Fig 8.4 / 8.5: roll and pitch centre heights
+    for fname, idx, title in (("fig_roll_centres.png", (4, 5, 6), "Roll-centre heights (effective)"),
+                              ("fig_pitch_centres.png", (7, 8), "Pitch-centre heights (effective)")):
+        fig, ax = plt.subplots(figsize=(9, 4))
+        for n_, i in enumerate(idx):
+            band(ax, run.t_s, run.mean[:, i], run.std[:, i], PARAMS[i], f"C{n_}")
+        finish(fig, ax, fname, "height (m)", title)
+    return paths
+
+
+def summary_json(a: Analysis) -> dict[str, Any]:
+    main = next(iter(a.runs))
+    s = dict(a.scores[main])
+    out: dict[str, Any] = {
+        "schema": "rt.analyze.summary/1",
+        "log": str(a.log.path),
+        "duration_s": a.log.duration_s,
+        "estimator": main,
+        "config": a.config.source,
+    }
+    out.update(s)
+    if len(a.runs) > 1:
+        out["compare"] = {k: v for k, v in a.scores.items() if k != main}
+    return out
+
+
+def print_report(a: Analysis, file=sys.stdout) -> None:
+    names = list(a.runs)
+    sc = a.scores
+    print(f"\n{a.log.path.name}: {a.log.duration_s:.1f} s, {a.rows_used} rows, vehicle L = "
+          f"{a.config.vehicle.wheelbase_m} m, B = {a.config.vehicle.track_m} m", file=file)
+    w = max(14, *(len(n) for n in names))
+    print(f"{'':28s}" + "".join(f"{n:>{w}s}" for n in names), file=file)
+
+    def row(label, get, fmt):
+        vals = []
+        for n in names:
+            try:
+                v = get(sc[n])
+            except (KeyError, TypeError):
+                v = None
+            vals.append(f"{fmt.format(v):>{w}s}" if v is not None else f"{'-':>{w}s}")
+        print(f"{label:28s}" + "".join(vals), file=file)
+
+    row("sprung mass (kg)", lambda s: s["estimates"]["sprung_mass_kg"], "{:.1f}")
+    row("sprung mass error (%)", lambda s: s["sprung_mass_err_pct"], "{:+.2f}")
+    row("a (m)", lambda s: s["estimates"]["a_m"], "{:.3f}")
+    row("a error (cm)", lambda s: s["a_err_cm"], "{:+.1f}")
+    row("l (m)", lambda s: s["estimates"]["l_m"], "{:.3f}")
+    row("l error (cm)", lambda s: s["l_err_cm"], "{:+.1f}")
+    for c in CORNERS:
+        row(f"strut force RMS {c} (N)", lambda s, c=c: s["strut_force_rms_N"][c], "{:.0f}")
+    for c in CORNERS:
+        row(f"strut force peak {c} (N)", lambda s, c=c: s["strut_force_peak_N"][c], "{:.0f}")
+    row("convergence time (s)", lambda s: s["convergence_time_s"], "{:.1f}")
+    row("x real time", lambda s: s["x_realtime"], "{:.0f}")
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "analyze", help="run the estimator over a drive log: estimates CSV, figures, scores",
+        description="Run the real-time estimator (the same Pipeline the controller runs) over a drive log "
+                    "(LOG_FORMAT.md), much faster than real time, and write an estimates CSV, figures "
+                    "like the dissertation's 8.1-8.5 and, when the sidecar has truth, scores.",
+        epilog="Example: rt sim dynamic-lap -o lap.csv.gz && rt analyze lap.csv.gz --compare rls")
+    p.add_argument("log", help="drive log (.csv or .csv.gz; sidecar .json beside it)")
+    p.add_argument("--config", help="controller TOML (vehicle, estimator); default: the sidecar's vehicle")
+    p.add_argument("-o", "--out-dir", help="output folder (default: <log stem>_analysis beside the log)")
+    p.add_argument("--compare", action="append", default=[], metavar="NAME",
+                   help="also run a baseline on the same log and tabulate it (registered: rls)")
+    p.add_argument("--every", type=int, default=10, help="write every N-th row of estimates (default 10)")
+    p.add_argument("--summary-json", metavar="FILE", help="write a machine-readable summary")
+    p.add_argument("--no-plots", action="store_true", help="skip the figures")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        if args.every < 1:
+            raise ValueError("--every must be >= 1")
+        log = read_log(args.log)
+        if args.config:
+            cfg = load_config(args.config)
+        else:
+            cfg = ControllerConfig()
+            veh = vehicle_from_sidecar(log.sidecar)
+            if veh is not None:
+                cfg = ControllerConfig(vehicle=veh, estimator=cfg.estimator, source="sidecar vehicle + defaults")
+            else:
+                print(f"rt analyze: {log.path.name} has no sidecar vehicle: using the default vehicle geometry",
+                      file=sys.stderr)
+        if args.summary_json and Path(args.summary_json).resolve() == sidecar_path(log.path).resolve():
+            raise ValueError(f"--summary-json {args.summary_json} is the log's own sidecar: choose another name")
+        for name in args.compare:
+            if name != "rls":
+                raise ValueError(f"--compare {name}: unknown estimator (registered: rls)")
+    except (LogError, ConfigError, ValueError) as e:
+        print(f"rt analyze: {e}", file=sys.stderr)
+        return 2
+    t0 = time.perf_counter()
+    a = analyze(log, cfg, args.every, tuple(args.compare), progress=not args.no_progress)
+    out = Path(args.out_dir) if args.out_dir else _default_out(log.path)
+    out.mkdir(parents=True, exist_ok=True)
+    est_path = write_estimates(a, out / "estimates.csv.gz")
+    figs = [] if args.no_plots else plot(a, out)
+    print_report(a)
+    print(f"\nestimates: {est_path}")
+    for f in figs:
+        print(f"figure:    {f}")
+    if args.summary_json:
+        Path(args.summary_json).write_text(json.dumps(_clean(summary_json(a)), indent=2) + "\n")
+        print(f"summary:   {args.summary_json}")
+    print(f"total wall time {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def _default_out(path: Path) -> Path:
+    name = path.name
+    for suf in (".csv.gz", ".csv"):
+        if name.endswith(suf):
+            name = name[: -len(suf)]
+    return path.with_name(name + "_analysis")
+
+
+def _clean(x):
+    if isinstance(x, dict):
+        return {k: _clean(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_clean(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
