@@ -26,7 +26,8 @@ class Pipeline:
         veh = config.vehicle
         self.model = Hfltm(wheelbase_m=veh.wheelbase_m, track_m=veh.track_m)
         self.estimator = RegressionGpcEkf(self.model, config.estimator)
-        self._u = np.zeros(6)
+        self._u = self.estimator.u              # write straight into the filter's buffers
+        self._z = self.estimator.z
         self._u_az = self._u[0:4]
 
     def reset(self) -> None:
@@ -38,7 +39,8 @@ class Pipeline:
         np.copyto(self._u_az, az_body_mps2)
         u[4] = ax_mps2
         u[5] = ay_mps2
-        return self.estimator.step(u, strut_force_N)
+        np.copyto(self._z, strut_force_N)
+        return self.estimator.step_in_place()
 
     def geometry(self, mean: np.ndarray | None = None) -> dict[str, float]:
         """Total sprung mass and CG position [124]-[125] from the corner masses."""

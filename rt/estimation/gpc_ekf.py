@@ -297,8 +297,8 @@ class RegressionGpcEkf:
         if cfg.po >= 1:
             self._prior[1:1 + n] = np.diag(cfg.prior_std)   # linear terms: psi_{1+d} <-> germ d
         # --- inputs ------------------------------------------------------------------------
-        self._u = np.zeros(len(model.inputs))
-        self._z = np.zeros(m)
+        self.u = self._u = np.zeros(len(model.inputs))    # input buffer (see step_in_place)
+        self.z = self._z = np.zeros(m)                      # measurement buffer
         # --- samples: N collocation rows, the mean, then mean + delta_d e_d ------------------
         self._P_all = np.zeros((N + 1 + n, n))
         self._P_smp = self._P_all[:N]
@@ -351,15 +351,15 @@ class RegressionGpcEkf:
         self._ones_h = np.ones(S - 1)
         if self._sqrt:
             # Joseph form as one product: P' = Z^T Z, Z = [(I-KH) factor ; sqrt(R) K^T]
-            self._Z = np.zeros((S - 1 + m, n))
+            self._Z = np.zeros((S - 1 + m + n, n))
             self._Ztop = self._Z[:S - 1]
-            self._Zbot = self._Z[S - 1:]
+            self._Zmid = self._Z[S - 1:S - 1 + m]
+            self._Z[S - 1 + m:] = np.diag(np.sqrt(np.asarray(cfg.rw_rate) * cfg.dt_s))
             self._ZT = self._Z.T
             self._sqrtR = np.sqrt(np.asarray(cfg.meas_var))[:, None].copy()
             self._Pc = np.zeros((n, n))
             self._PcT = self._Pc.T
             self._Pc_diag = np.diagonal(self._Pc)
-            self._Qdt = np.diag(np.asarray(cfg.rw_rate) * cfg.dt_s)
         # --- excitation (sampled every excite_decim steps) -------------------------------
         self._lam_x = math.exp(-cfg.dt_s * cfg.excite_decim / cfg.excite_window_s)
         self._jacT = np.zeros((n, m))
@@ -423,8 +423,18 @@ class RegressionGpcEkf:
     def step(self, u: np.ndarray, z: np.ndarray) -> EstimateResult:
         """One update with inputs ``u`` and measurement ``z``; never raises."""
         try:
-            return self._step(u, z)
+            np.copyto(self.u, u)
+            np.copyto(self.z, z)
+            return self._step()
         except Exception:  # noqa: BLE001 - the loop must never see an exception
+            self._reset_for(_RESET_NONFINITE)
+            return self.result
+
+    def step_in_place(self) -> EstimateResult:
+        """:meth:`step` on the inputs already written into ``self.u`` and ``self.z``."""
+        try:
+            return self._step()
+        except Exception:  # noqa: BLE001
             self._reset_for(_RESET_NONFINITE)
             return self.result
 
@@ -435,11 +445,22 @@ class RegressionGpcEkf:
         r.resets += 1
         r.flags = flag
 
-    def _step(self, u: np.ndarray, z: np.ndarray) -> EstimateResult:
+    def _bad_step(self, info: int) -> EstimateResult:
+        """Classify a failed step (rare path): bad state -> reset, bad input -> skip."""
+        r = self.result
+        if not math.isfinite(float(self.coef.sum())):
+            self._reset_for(_RESET_NONFINITE)
+        elif not math.isfinite(float(np.dot(self._nu, self._nu))) or not math.isfinite(float(self._Yc.sum())):
+            # a NaN/inf (or overflow) in u or z that reaches the outputs: skip the step
+            r.skipped += 1
+            r.flags = _SKIPPED
+        else:
+            self._reset_for(_RESET_NOT_PD if info != 0 else _RESET_NONFINITE)
+        return r
+
+    def _step(self) -> EstimateResult:
         r = self.result
         dot, mul, sub, add = np.dot, np.multiply, np.subtract, np.add
-        np.copyto(self._u, u)
-        np.copyto(self._z, z)
         self._k += 1
         sample = self._k % self._decim == 0
         # 1. samples P = A coef (+ improvement 2), the mean row, finite-difference rows
@@ -455,31 +476,22 @@ class RegressionGpcEkf:
         # 3. projections Ycoef = A# Y; coef = A# P = coef + A# add
         dot(self._A_pinv, self._Y_smp, out=self._Yc)
         sub(self._z, self._Yc0, out=self._nu)
-        if not math.isfinite(float(dot(self._nu, self._nu))):
-            if not math.isfinite(float(self.coef.sum())):
-                self._reset_for(_RESET_NONFINITE)       # the state itself went bad
-                return r
-            # a NaN/inf (or overflow) in u or z that reaches the outputs: skip the step
-            r.skipped += 1
-            r.flags = _SKIPPED
-            return r
-        if self._add_on:
+        if self._add_on:                    # the projected improvement-2 addition [51]
             add(self.coef, self._add_coef, out=self.coef)
-        flags = self._bound_flag
-        if sample:
-            self._sample_sensitivities()
         # 4. gain K = C_py (C_yy + R)^-1   [38], and w = (C_yy + R)^-1 nu for the NIS
         dot(self._YhT, self._Yh, out=self._Cyy)
         add(self._Cyy, self._R, out=self._Sf)
         dot(self._hiT, self._Yh, out=self._K)
         np.copyto(self._w, self._nu)
         _, _, info = lapack.dposv(self._Sf, self._B, lower=1, overwrite_a=1, overwrite_b=1)
-        if info != 0:
-            self._reset_for(_RESET_NOT_PD)
-            return r
-        K = self._K
         nis = float(dot(self._nu, self._w))
+        if info != 0 or not math.isfinite(nis):
+            return self._bad_step(info)
         r.nis = nis
+        K = self._K
+        flags = self._bound_flag
+        if sample:
+            self._sample_sensitivities()
         if nis > self._nis_gate:
             # an outlier (pothole, kerb strike, a glitch): shrink the gain as if R were
             # inflated by NIS / gate; the Joseph form stays a valid covariance for any gain
@@ -499,10 +511,10 @@ class RegressionGpcEkf:
         dot(self._Yh, self._KT, out=self._dhi)
         if self._sqrt:
             sub(self._hi, self._dhi, out=self._Ztop)                     # (I - KH) factor
-            mul(self._KT, self._sqrtR, out=self._Zbot)                   # sqrt(R) K^T
-            dot(self._ZT, self._Z, out=self._Pc)                         # Joseph: (I-KH)P(I-KH)^T + K R K^T
-            add(self._Pc, self._Qdt, out=self._Pc)                       # + Q dt (random walk)
-            np.copyto(self._var, self._Pc_diag)
+            mul(self._KT, self._sqrtR, out=self._Zmid)                   # sqrt(R) K^T
+            # Z = [(I-KH) factor; sqrt(R) K^T; sqrt(Q dt)]:  Z^T Z = (I-KH)P(I-KH)^T + K R K^T + Q dt
+            dot(self._ZT, self._Z, out=self._Pc)
+            np.sqrt(self._Pc_diag, out=r.std)
             _, info = lapack.dpotrf(self._PcT, lower=1, overwrite_a=1, clean=1)
             if info != 0:
                 self._reset_for(_RESET_NOT_PD)
@@ -512,11 +524,11 @@ class RegressionGpcEkf:
             sub(self._hi, self._dhi, out=self._hi)                       # coef[1:] -= Ycoef[1:] K^T  [37]
             mul(self._hi, self._hi, out=self._sq)
             dot(self._ones_h, self._sq, out=self._var)
+            np.sqrt(self._var, out=r.std)
         np.clip(self._mean, self._lower, self._upper, out=self._mean)
-        if not math.isfinite(float(dot(self._var, self._mean))):
+        if not math.isfinite(float(dot(r.std, self._mean))):
             self._reset_for(_RESET_NONFINITE)
             return r
-        np.sqrt(self._var, out=r.std)
         # The periodic work is spread over distinct steps so that no single step
         # carries all of it (it would set the p99): sensitivities on k % decim == 0,
         # excitation on k % every == 1, convergence and bounds on k % every == 2.

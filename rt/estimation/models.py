@@ -123,50 +123,46 @@ class Hfltm:
         ]
 
     def bind(self, P: np.ndarray, u: np.ndarray, out: np.ndarray) -> Callable[[], None]:
-        """In-place evaluator: one (N, 9) x (9, 20) product and ten ufuncs, no allocation."""
+        """In-place evaluator: three products and three ufuncs, no allocation.
+
+        ``v = M u`` gives ``[zdd, az_i, k_roll_i ay, k_pitch_i ax]`` (``k`` carry the
+        signs, 1/B or 1/L and 1/g); ``blocks = P W`` gives per corner the own mass,
+        axle mass, side mass, roll height and pitch height; the products are summed
+        per corner by one more matrix product.
+        """
         n_rows = P.shape[0]
-        # W maps parameters to five (N, 4) blocks: own mass, axle mass, roll height,
-        # side mass, pitch height, per corner.
-        W = np.zeros((9, 20))
-        roll_k = np.empty(4)
-        pitch_k = np.empty(4)
+        W = np.zeros((9, 20))                 # columns: own | axle | side || h_r | h_p, 4 corners each
+        M = np.zeros((13, 6))
+        M[0, 0:4] = 0.25                      # zdd = mean(az)      [117]
         for c, (axle, hr, sr, side, hp, sp) in enumerate(self._ROWS):
             W[c, c] = 1.0
             W[axle[0], 4 + c] = W[axle[1], 4 + c] = 1.0
-            W[hr, 8 + c] = 1.0
-            W[side[0], 12 + c] = W[side[1], 12 + c] = 1.0
+            W[side[0], 8 + c] = W[side[1], 8 + c] = 1.0
+            W[hr, 12 + c] = 1.0
             W[hp, 16 + c] = 1.0
-            roll_k[c] = sr / (self.track_m * G_MPS2)
-            pitch_k[c] = sp / (self.wheelbase_m * G_MPS2)
-        # [zdd, ay, ax] = M u
-        M = np.zeros((3, 6))
-        M[0, 0:4] = 0.25
-        M[1, 5] = 1.0
-        M[2, 4] = 1.0
-        blocks = np.empty((n_rows, 20))
-        b_own, b_axle, b_hr, b_side, b_hp = (blocks[:, 4 * i:4 * i + 4] for i in range(5))
-        tmp = np.empty((n_rows, 4))
-        s = np.empty(3)
-        zdd, ay, ax = s[0:1], s[1:2], s[2:3]
-        az = u[0:4]
-        cr = np.empty(4)
-        cp = np.empty(4)
-        dot, mul, add = np.dot, np.multiply, np.add
+            M[1 + c, c] = 1.0                                        # az_i
+            M[5 + c, 5] = sr / (self.track_m * G_MPS2)               # sign Ay / B
+            M[9 + c, 4] = sp / (self.wheelbase_m * G_MPS2)           # sign Ax / L
+        S = np.zeros((12, 4))
+        for c in range(4):
+            S[c, c] = S[4 + c, c] = S[8 + c, c] = 1.0
+        W1 = np.ascontiguousarray(W[:, :12])
+        W2 = np.ascontiguousarray(W[:, 12:])
+        v = np.zeros(13)
+        zdd, scale, coef = v[0:1], v[1:13], v[5:13]
+        prod = np.empty((n_rows, 12))         # contiguous, so the last product needs no copy
+        heights = np.empty((n_rows, 8))
+        masses = prod[:, 4:12]
+        dot, mul = np.dot, np.multiply
 
         def run() -> None:
-            dot(M, u, out=s)
-            mul(roll_k, zdd, out=cr)
-            mul(cr, ay, out=cr)                 # sign zdd Ay / B per corner
-            mul(pitch_k, zdd, out=cp)
-            mul(cp, ax, out=cp)                 # sign zdd Ax / L per corner
-            dot(P, W, out=blocks)
-            mul(b_own, az, out=out)             # m_i az_i
-            mul(b_axle, b_hr, out=tmp)
-            mul(tmp, cr, out=tmp)
-            add(out, tmp, out=out)              # -+ (m_i+m_j) zdd/B Ay h_r
-            mul(b_side, b_hp, out=tmp)
-            mul(tmp, cp, out=tmp)
-            add(out, tmp, out=out)              # -+ (m_i+m_k) zdd/L Ax h_p
+            dot(M, u, out=v)
+            mul(coef, zdd, out=coef)          # sign zdd Ay / B, sign zdd Ax / L
+            dot(P, W1, out=prod)              # own, axle and side masses
+            dot(P, W2, out=heights)           # roll and pitch heights
+            mul(masses, heights, out=masses)  # (m_i + m_j) h
+            mul(prod, scale, out=prod)        # m_i az_i, (m_i + m_j) h zdd A / B ...
+            dot(prod, S, out=out)             # sum per corner
 
         return run
 
