@@ -42,6 +42,12 @@ class Pipeline:
         np.copyto(self._z, strut_force_N)
         return self.estimator.step_in_place()
 
+    def step_uz(self, u: np.ndarray, z: np.ndarray) -> EstimateResult:
+        """The same step from a ready input vector ``u = [az_fl, az_fr, az_rl, az_rr, ax, ay]``."""
+        np.copyto(self._u, u)
+        np.copyto(self._z, z)
+        return self.estimator.step_in_place()
+
     def geometry(self, mean: np.ndarray | None = None) -> dict[str, float]:
         """Total sprung mass and CG position [124]-[125] from the corner masses."""
         m = self.estimator.result.mean if mean is None else mean

@@ -308,6 +308,7 @@ class RegressionGpcEkf:
         self._Y_smp = self._Y_all[:N]
         self._Y_mean = self._Y_all[N:N + 1]
         self._Y_fd = self._Y_all[N + 1:]
+        self._Y_tail = self._Y_all[N:]
         self._eval = model.bind(self._P_all, self._u, self._Y_all)
         self._A = np.ascontiguousarray(self.basis.A)
         self._A_pinv = np.ascontiguousarray(self.basis.A_pinv)
@@ -323,7 +324,7 @@ class RegressionGpcEkf:
         self._add = np.ascontiguousarray(self._A @ add_coef)
         self._add_on = (not self._sqrt) and S > 1 and bool(np.any(np.asarray(cfg.c_add) > 0))
         self._fd_diag = np.diag(scale)
-        self._fd_inv = (1.0 / scale)[:, None].copy()
+        self._jac_op = np.hstack([-(1.0 / scale)[:, None], np.diag(1.0 / scale)])   # acts on [Y_mean; Y_fd]
         # --- Kalman algebra -----------------------------------------------------------------
         self._Yc = np.zeros((S, m))
         self._Yc0 = self._Yc[0]
@@ -342,6 +343,7 @@ class RegressionGpcEkf:
         self._dhi = np.zeros((S - 1, n))
         self._gate = np.ones((n, 1))
         self._gate0 = self._gate[:, 0]
+        self._gate_full = np.zeros((n, m))          # same shape as K: no broadcasting per step
         self._gates_open = False
         self._lower = np.asarray(cfg.lower, dtype=float)
         self._upper = np.asarray(cfg.upper, dtype=float)
@@ -356,7 +358,7 @@ class RegressionGpcEkf:
             self._Zmid = self._Z[S - 1:S - 1 + m]
             self._Z[S - 1 + m:] = np.diag(np.sqrt(np.asarray(cfg.rw_rate) * cfg.dt_s))
             self._ZT = self._Z.T
-            self._sqrtR = np.sqrt(np.asarray(cfg.meas_var))[:, None].copy()
+            self._DsqrtR = np.diag(np.sqrt(np.asarray(cfg.meas_var)))
             self._Pc = np.zeros((n, n))
             self._PcT = self._Pc.T
             self._Pc_diag = np.diagonal(self._Pc)
@@ -367,8 +369,13 @@ class RegressionGpcEkf:
         self._J = np.zeros((n, n))
         self._J_diag = np.diagonal(self._J)
         self._Jstep = np.zeros((n, n))
-        self._Jn = np.zeros((n, n), order="F")
+        self._Jn = np.zeros((n, n))                 # symmetric: LAPACK gets it as is
         self._Jn_diag = np.diagonal(self._Jn)
+        self._JnT = self._Jn.T                      # F-contiguous view for LAPACK, in place
+        self._Jtmp = np.zeros((n, n))
+        self._Dn = np.zeros((n, n))
+        self._Dn_diag = self._Dn.reshape(n * n)[::n + 1]
+        self._jd = np.zeros(n)
         self._ridge = np.eye(n) * 1e-6
         self._jw = 0.0
         self._rms_min2 = np.asarray(cfg.excite_rms_min, dtype=float) ** 2
@@ -384,7 +391,6 @@ class RegressionGpcEkf:
         self._conv_drift = np.asarray(cfg.conv_drift, dtype=float)
         self._conv_std = np.asarray(cfg.conv_std, dtype=float)
         self._tmp_n = np.zeros(n)
-        self._tmp_col = self._tmp_n[:, None]
         self._btmp_n = np.zeros(n, dtype=bool)
         self.result = EstimateResult(
             mean=self._mean, std=np.zeros(n), predicted=self._Yc0, innovation=self._nu,
@@ -404,6 +410,7 @@ class RegressionGpcEkf:
         self._jw = 0.0
         np.copyto(self._ema, self._mean)
         self._gate.fill(0.0)
+        self._gate_full.fill(0.0)
         self._gates_open = False
         r = self.result
         r.excited.fill(False)
@@ -503,7 +510,7 @@ class RegressionGpcEkf:
             flags |= _FROZEN
             K.fill(0.0)
         elif not self._gates_open:
-            mul(K, self._gate, out=K)
+            mul(K, self._gate_full, out=K)
             flags |= _GATED
         # 6. update
         dot(K, self._nu, out=self._dmean)
@@ -511,7 +518,7 @@ class RegressionGpcEkf:
         dot(self._Yh, self._KT, out=self._dhi)
         if self._sqrt:
             sub(self._hi, self._dhi, out=self._Ztop)                     # (I - KH) factor
-            mul(self._KT, self._sqrtR, out=self._Zmid)                   # sqrt(R) K^T
+            dot(self._DsqrtR, self._KT, out=self._Zmid)                  # sqrt(R) K^T
             # Z = [(I-KH) factor; sqrt(R) K^T; sqrt(Q dt)]:  Z^T Z = (I-KH)P(I-KH)^T + K R K^T + Q dt
             dot(self._ZT, self._Z, out=self._Pc)
             np.sqrt(self._Pc_diag, out=r.std)
@@ -525,7 +532,8 @@ class RegressionGpcEkf:
             mul(self._hi, self._hi, out=self._sq)
             dot(self._ones_h, self._sq, out=self._var)
             np.sqrt(self._var, out=r.std)
-        np.clip(self._mean, self._lower, self._upper, out=self._mean)
+        np.maximum(self._mean, self._lower, out=self._mean)             # bounds (np.clip costs 4 us)
+        np.minimum(self._mean, self._upper, out=self._mean)
         if not math.isfinite(float(dot(r.std, self._mean))):
             self._reset_for(_RESET_NONFINITE)
             return r
@@ -543,8 +551,8 @@ class RegressionGpcEkf:
 
     def _sample_sensitivities(self) -> None:
         """J = lam J + Jac^T Jac from the finite-difference rows; EMA of the mean."""
-        np.subtract(self._Y_fd, self._Y_mean, out=self._jacT)
-        np.multiply(self._jacT, self._fd_inv, out=self._jacT)          # dY/dp_d, one row per parameter
+        # dY/dp_d = (Y(mean + delta_d e_d) - Y(mean)) / delta_d, one row per parameter
+        np.dot(self._jac_op, self._Y_tail, out=self._jacT)
         np.dot(self._jacT, self._jacTT, out=self._Jstep)
         np.multiply(self._J, self._lam_x, out=self._J)
         np.add(self._J, self._Jstep, out=self._J)
@@ -559,25 +567,30 @@ class RegressionGpcEkf:
         r = self.result
         J = self._J
         # magnitude: mean-square sensitivity over the window
+        np.copyto(self._jd, self._J_diag)
         np.multiply(self._rms_min2, self._jw, out=self._tmp_n)
-        np.greater_equal(self._J_diag, self._tmp_n, out=r.excited)
+        np.greater_equal(self._jd, self._tmp_n, out=r.excited)
         if self._vif_on:
             # confounding: 1/VIF_d = 1 / (Jn^-1)_dd, Jn = D^-1/2 J D^-1/2 (+ ridge)
-            np.sqrt(self._J_diag, out=self._tmp_n)
+            np.sqrt(self._jd, out=self._tmp_n)
             np.add(self._tmp_n, 1e-300, out=self._tmp_n)
-            np.divide(J, self._tmp_n, out=self._Jn)
-            np.divide(self._Jn, self._tmp_col, out=self._Jn)
+            np.reciprocal(self._tmp_n, out=self._tmp_n)
+            np.copyto(self._Dn_diag, self._tmp_n)
+            np.dot(self._Dn, J, out=self._Jtmp)
+            np.dot(self._Jtmp, self._Dn, out=self._Jn)
             np.add(self._Jn, self._ridge, out=self._Jn)
-            _, info = lapack.dpotrf(self._Jn, lower=1, overwrite_a=1, clean=1)
+            _, info = lapack.dpotrf(self._JnT, lower=1, overwrite_a=1, clean=1)
             if info == 0:
-                _, info = lapack.dpotri(self._Jn, lower=1, overwrite_c=1)
+                _, info = lapack.dpotri(self._JnT, lower=1, overwrite_c=1)
             if info == 0:
-                np.reciprocal(self._Jn_diag, out=self._tmp_n)
+                np.copyto(self._tmp_n, self._Jn_diag)
+                np.reciprocal(self._tmp_n, out=self._tmp_n)
                 np.greater_equal(self._tmp_n, self._ivif_min, out=self._btmp_n)
                 np.logical_and(r.excited, self._btmp_n, out=r.excited)
             else:
                 r.excited.fill(False)
         np.copyto(self._gate0, r.excited)
+        np.copyto(self._gate_full, self._gate)
         self._gates_open = bool(r.excited.all())
 
     def _refresh_convergence(self) -> None:

@@ -146,24 +146,38 @@ class Hfltm:
         S = np.zeros((12, 4))
         for c in range(4):
             S[c, c] = S[4 + c, c] = S[8 + c, c] = 1.0
-        W1 = np.ascontiguousarray(W[:, :12])
-        W2 = np.ascontiguousarray(W[:, 12:])
+        # No broadcasting ufuncs on the hot path (each sets up an iterator: ~1.5 us and a
+        # few kB of transient buffers).  The samples are processed transposed, one row per
+        # quantity, so that every block is contiguous; the per-step scalings form one
+        # (12 x 4) matrix filled by a product with a fixed 0/1 scatter matrix.
+        WT = np.ascontiguousarray(W.T)        # (20, 9)
+        T12 = np.zeros((48, 12))              # vec(D12) = T12 [az; c8], D12 = [diag(az); diag(c8) S8]
+        for c in range(4):
+            T12[4 * c + c, c] = 1.0                       # row c      <- az_c        (own mass)
+            T12[4 * (4 + c) + c, 4 + c] = 1.0             # row 4+c    <- roll term of corner c
+            T12[4 * (8 + c) + c, 8 + c] = 1.0             # row 8+c    <- pitch term of corner c
+        O8 = np.ones((8, 1))
         v = np.zeros(13)
-        zdd, scale, coef = v[0:1], v[1:13], v[5:13]
-        prod = np.empty((n_rows, 12))         # contiguous, so the last product needs no copy
-        heights = np.empty((n_rows, 8))
-        masses = prod[:, 4:12]
+        zdd, scale, c8 = v[0:1], v[1:13], v[5:13]
+        z8 = np.zeros(8)
+        D12 = np.zeros((12, 4))
+        D12T = D12.T                          # BLAS takes the transposed view as is
+        D12f = D12.reshape(48)
+        PT = P.T
+        blocks = np.empty((20, n_rows))
+        prod, m8, h8 = blocks[0:12], blocks[4:12], blocks[12:20]
+        outT = np.empty((4, n_rows))
         dot, mul = np.dot, np.multiply
 
         def run() -> None:
-            dot(M, u, out=v)
-            mul(coef, zdd, out=coef)          # sign zdd Ay / B, sign zdd Ax / L
-            dot(P, W1, out=prod)              # own, axle and side masses
-            dot(P, W2, out=heights)           # roll and pitch heights
-            mul(masses, heights, out=masses)  # (m_i + m_j) h
-            mul(prod, scale, out=prod)        # m_i az_i, (m_i + m_j) h zdd A / B ...
-            dot(prod, S, out=out)             # sum per corner
-
+            dot(M, u, out=v)                  # [zdd, az_i, sign Ay/B, sign Ax/L]
+            dot(O8, zdd, out=z8)
+            mul(c8, z8, out=c8)               # sign zdd Ay / B, sign zdd Ax / L per corner
+            dot(T12, scale, out=D12f)
+            dot(WT, PT, out=blocks)           # own mass, axle/side mass sums, heights; per sample
+            mul(m8, h8, out=m8)               # (m_i + m_j) h
+            dot(D12T, prod, out=outT)         # m_i az_i + load transfers, per corner
+            np.copyto(out, outT.T)
         return run
 
 

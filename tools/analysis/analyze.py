@@ -78,10 +78,8 @@ def run_pipeline(log: DriveLog, config: ControllerConfig, every: int = 10, progr
     names = ([f"strut_force_{c}_N" for c in CORNERS] + [f"az_body_{c}_mps2" for c in CORNERS]
              + ["ax_mps2", "ay_mps2"])
     arr, first = _held(log, names)
-    F = np.ascontiguousarray(arr[:, 0:4])
-    AZ = np.ascontiguousarray(arr[:, 4:8])
-    AX = arr[:, 8].tolist()
-    AY = arr[:, 9].tolist()
+    Z = np.ascontiguousarray(arr[:, 0:4])
+    U = np.ascontiguousarray(arr[:, 4:10])       # az_fl..az_rr, ax, ay: the pipeline's input order
     T = arr.shape[0]
     pipe = Pipeline(config)
     est = pipe.estimator
@@ -94,16 +92,16 @@ def run_pipeline(log: DriveLog, config: ControllerConfig, every: int = 10, progr
     geo = {k: np.full(idx.size, np.nan) for k in ("sprung_mass_kg", "a_m", "l_m")}
     geo_std = {k: np.full(idx.size, np.nan) for k in ("sprung_mass_kg", "a_m", "l_m")}
     pred = np.full((T, 4), np.nan)
-    rows_F = list(F)
-    rows_AZ = list(AZ)
+    rows_Z = list(Z)
+    rows_U = list(U)
     rows_pred = list(pred)
     bar = _bar(progress, log.duration_s, "estimate")
-    step, copyto = pipe.step, np.copyto
+    step, copyto = pipe.step_uz, np.copyto
     j = 0
     next_rec = idx[0] if idx.size else T
     t_wall = time.perf_counter()
     for k in range(first, T):
-        r = step(rows_F[k], rows_AZ[k], AX[k], AY[k])
+        r = step(rows_U[k], rows_Z[k])
         copyto(rows_pred[k], r.predicted)
         if k == next_rec:
             mean[j] = r.mean
