@@ -240,8 +240,19 @@ def score(log: DriveLog, run: EstimatorRun, first: int, warmup_s: float = 10.0) 
     return s
 
 
+def config_for_log(log: DriveLog, config: ControllerConfig) -> ControllerConfig:
+    """The filter's time step (random-walk rates, windows) set to the log's sample period."""
+    import dataclasses
+
+    dt = float(np.median(np.diff(log.t_s))) if log.n_rows > 1 else config.estimator.dt_s
+    if abs(dt - config.estimator.dt_s) > 0.01 * config.estimator.dt_s:
+        config = dataclasses.replace(config, estimator=config.estimator.replace(dt_s=dt))
+    return config
+
+
 def analyze(log: DriveLog, config: ControllerConfig, every: int = 10, compare: tuple[str, ...] = (),
             progress: bool = False) -> Analysis:
+    config = config_for_log(log, config)
     main, first = run_pipeline(log, config, every, progress)
     runs = {main.name: main}
     for name in compare:

@@ -1,0 +1,49 @@
+"""Issue acceptance on simulated drives, default tuning, no per-drive tuning.
+
+Each drive is simulated fresh from a fixed seed (deterministic), then analysed with
+the same code as ``rt analyze``.  Takes about a minute.
+"""
+import pytest
+
+from rt.config import ControllerConfig, vehicle_from_sidecar
+from rt.logio import DriveLog
+from tools.analysis.analyze import analyze
+from tools.sim.maneuvers import MANEUVERS
+from tools.sim.simulator import simulate
+from tools.sim.vehicle import load_vehicle
+
+
+def _scores(maneuver, suspension="soft", seed=1):
+    veh = load_vehicle(suspension=suspension)
+    res = simulate(veh, MANEUVERS[maneuver](seed=seed), seed=seed)
+    log = DriveLog(path=__import__("pathlib").Path(f"{maneuver}.csv.gz"), columns=res.columns, sidecar=res.sidecar)
+    a = analyze(log, ControllerConfig(vehicle=vehicle_from_sidecar(res.sidecar)))
+    return next(iter(a.scores.values()))
+
+
+def test_dynamic_lap_soft(record_property):
+    s = _scores("dynamic-lap")
+    for k in ("sprung_mass_err_pct", "a_err_cm", "l_err_cm"):
+        record_property(k, s[k])
+    record_property("fl_rms_N", s["strut_force_rms_N"]["fl"])
+    print("lap soft:", {k: s[k] for k in ("sprung_mass_err_pct", "a_err_cm", "l_err_cm")}, s["strut_force_rms_N"])
+    assert abs(s["sprung_mass_err_pct"]) < 2.0
+    assert s["strut_force_rms_N"]["fl"] < 116.0             # the dissertation's soft-suspension figure
+
+
+def test_dynamic_lap_hard(record_property):
+    s = _scores("dynamic-lap", suspension="hard")
+    record_property("fl_rms_N", s["strut_force_rms_N"]["fl"])
+    print("lap hard:", s["sprung_mass_err_pct"], s["strut_force_rms_N"])
+    assert abs(s["sprung_mass_err_pct"]) < 2.0
+    assert s["strut_force_rms_N"]["fl"] < 254.0             # the dissertation's hard-suspension figure
+
+
+@pytest.mark.parametrize("maneuver", ["rural", "urban"])
+def test_general_driving_cg(maneuver, record_property):
+    s = _scores(maneuver)
+    record_property("a_err_cm", s["a_err_cm"])
+    record_property("l_err_cm", s["l_err_cm"])
+    print(maneuver, s["a_err_cm"], s["l_err_cm"], s["sprung_mass_err_pct"])
+    assert abs(s["a_err_cm"]) < 3.0 and abs(s["l_err_cm"]) < 3.0
+    assert abs(s["sprung_mass_err_pct"]) < 2.0
