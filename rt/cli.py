@@ -34,6 +34,9 @@ def build_parser() -> argparse.ArgumentParser:
     from tools.analysis.analyze import add_parser as add_analyze
 
     add_analyze(sub)
+    from tools.calibrate.calibrate import add_parser as add_calibrate
+
+    add_calibrate(sub)
     return ap
 
 

@@ -20,6 +20,8 @@ from pathlib import Path
 from typing import Any
 
 from .estimation import GpcEkfConfig, hfltm_config
+from .stability.mapping import FEATURES, MappingConfig
+from .stability.warnings import StabilityConfig
 
 CORNERS = ("fl", "fr", "rl", "rr")
 
@@ -46,7 +48,15 @@ class VehicleConfig:
 class ControllerConfig:
     vehicle: VehicleConfig = field(default_factory=VehicleConfig)
     estimator: GpcEkfConfig = field(default_factory=lambda: hfltm_config("sqrt"))
+    mapping: MappingConfig = field(default_factory=MappingConfig)      # empty: Table 9.1 defaults
+    stability: StabilityConfig = field(default_factory=StabilityConfig)
     source: str = "built-in defaults"
+
+    def __post_init__(self) -> None:
+        if not self.mapping.coef:
+            object.__setattr__(self, "mapping", MappingConfig.dissertation(self.vehicle.unsprung_mass_kg))
+        self.mapping.validate()
+        self.stability.validate()
 
 
 def _range(key: str, val: Any, lo: float, hi: float) -> None:
@@ -126,4 +136,45 @@ def load_config(path: str | Path | None = None) -> ControllerConfig:
             raise ConfigError(f"{p}: unknown section [{section}]")
     veh = _vehicle_from(data.get("vehicle", {}), f"{p}: vehicle")
     est = _estimator_from(data.get("estimator", {}), f"{p}: estimator")
-    return ControllerConfig(vehicle=veh, estimator=est, source=str(p))
+    stab = _dataclass_from(StabilityConfig, data.get("stability", {}), f"{p}: stability")
+    mapping = _mapping_from(data.get("calibration"), veh, f"{p}: calibration")
+    try:
+        return ControllerConfig(vehicle=veh, estimator=est, mapping=mapping, stability=stab, source=str(p))
+    except ValueError as e:
+        raise ConfigError(f"{p}: {e}") from None
+
+
+def _dataclass_from(cls, table: dict[str, Any], where: str):
+    known = {f.name for f in dataclasses.fields(cls)}
+    kw = {}
+    for k, v in table.items():
+        if k not in known:
+            raise ConfigError(f"{where}.{k}: unknown key (known: {', '.join(sorted(known))})")
+        _range(f"{where}.{k}", v, -1e9, 1e9)
+        kw[k] = float(v)
+    try:
+        return cls(**kw).validate()
+    except ValueError as e:
+        raise ConfigError(f"{where}: {e}") from None
+
+
+def _mapping_from(table: dict[str, Any] | None, veh: VehicleConfig, where: str) -> MappingConfig:
+    if not table:
+        return MappingConfig.dissertation(veh.unsprung_mass_kg)
+    rows = []
+    for c in CORNERS:
+        row = table.get(c)
+        if not isinstance(row, dict):
+            raise ConfigError(f"{where}.{c}: missing table of coefficients ({', '.join(FEATURES)})")
+        unknown = set(row) - set(FEATURES)
+        if unknown:
+            raise ConfigError(f"{where}.{c}: unknown coefficient(s) {', '.join(sorted(unknown))}")
+        vals = []
+        for f in FEATURES:
+            v = row.get(f, 0.0)
+            _range(f"{where}.{c}.{f}", v, -1e7, 1e7)
+            vals.append(float(v))
+        rows.append(tuple(vals))
+    h_s = table.get("h_s_m", 0.21)
+    _range(f"{where}.h_s_m", h_s, 0.01, 2.0)
+    return MappingConfig(coef=tuple(rows), h_s_m=float(h_s), source=str(table.get("source", where)))

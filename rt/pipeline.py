@@ -1,24 +1,48 @@
-"""The one place that wires estimation (and, as it lands, stability) per sample.
+"""The one place that wires estimation -> normal-force mapping -> stability, per sample.
 
 The real-time loop and ``rt analyze`` both drive a :class:`Pipeline`: typed sensor
-samples in, estimates out.  No I/O and no clock here; the caller owns both.
+samples in, estimates, normal forces and warnings out.  No I/O and no clock here;
+the caller owns both and passes the sample period.
 """
 from __future__ import annotations
+
+import math
+from dataclasses import dataclass
 
 import numpy as np
 
 from .config import ControllerConfig
 from .estimation import EstimateResult, Hfltm, RegressionGpcEkf, derived_geometry
+from .stability.mapping import NormalForceMapping, static_loads
+from .stability.warnings import StabilityMonitor, StabilityResult
 
-__all__ = ["Pipeline"]
+__all__ = ["Pipeline", "PipelineResult"]
+
+_G_STD_EVERY = 50          # steps between refreshes of the mass/CG spread and the force band
+
+
+@dataclass
+class PipelineResult:
+    estimate: EstimateResult
+    stability: StabilityResult
+    normal_force_N: np.ndarray          # mapped, unfiltered
+    normal_force_std_N: np.ndarray      # from the gPC samples, refreshed every 50 steps
+    static_N: np.ndarray
+    sprung_mass_kg: float = math.nan
+    a_m: float = math.nan
+    l_m: float = math.nan
+    sigma_m_kg: float = math.nan
+    sigma_a_m: float = math.nan
+    sigma_l_m: float = math.nan
+    valid: bool = False
 
 
 class Pipeline:
-    """Per-sample processing: HFLTM gPC-EKF over strut forces and accelerations.
+    """Per-sample processing; ``step`` returns one reused :class:`PipelineResult`.
 
-    ``step(strut_force_N, az_body_mps2, ax_mps2, ay_mps2)`` takes arrays of four
-    (corner order fl fr rl rr) and two scalars and returns the estimator's result
-    (the filter's own buffers: copy what you keep).
+    Inputs: ``u = [az_body_fl, az_body_fr, az_body_rl, az_body_rr, ax, ay]`` (m/s^2),
+    ``z`` strut forces (N), ``az_unsprung`` (m/s^2, 4) and ``disp`` (m, 4) when
+    available, the sample period ``dt_s``, and whether the inputs are fresh.
     """
 
     def __init__(self, config: ControllerConfig) -> None:
@@ -26,28 +50,108 @@ class Pipeline:
         veh = config.vehicle
         self.model = Hfltm(wheelbase_m=veh.wheelbase_m, track_m=veh.track_m)
         self.estimator = RegressionGpcEkf(self.model, config.estimator)
+        self.mapping = NormalForceMapping(config.mapping, veh.wheelbase_m, veh.track_m, veh.unsprung_mass_kg)
+        self.monitor = StabilityMonitor(config.stability, veh.track_m)
         self._u = self.estimator.u              # write straight into the filter's buffers
         self._z = self.estimator.z
         self._u_az = self._u[0:4]
+        self._g = np.full(4, 9.80665)
+        self._zero4 = np.zeros(4)
+        self._static = np.zeros(4)
+        self._k = 0
+        self._latched = False
+        self._resets_seen = 0
+        self._std_limit = 2.0 * float(max(config.estimator.conv_std[:4]))
+        self.result = PipelineResult(self.estimator.result, self.monitor.result, self.mapping.result.force_N,
+                                     self.mapping.result.std_N, self._static)
+        self._refresh_spread()
 
     def reset(self) -> None:
         self.estimator.reset()
+        self.monitor.reset()
+        self._k = 0
+        self._latched = False
+        self._refresh_spread()
 
-    def step(self, strut_force_N: np.ndarray, az_body_mps2: np.ndarray, ax_mps2: float,
-             ay_mps2: float) -> EstimateResult:
-        u = self._u
-        np.copyto(self._u_az, az_body_mps2)
-        u[4] = ax_mps2
-        u[5] = ay_mps2
-        np.copyto(self._z, strut_force_N)
-        return self.estimator.step_in_place()
-
-    def step_uz(self, u: np.ndarray, z: np.ndarray) -> EstimateResult:
-        """The same step from a ready input vector ``u = [az_fl, az_fr, az_rl, az_rr, ax, ay]``."""
+    # ---------------------------------------------------------------------------------
+    def step(self, u: np.ndarray, z: np.ndarray, az_unsprung: np.ndarray | None = None,
+             disp: np.ndarray | None = None, dt_s: float | None = None, inputs_valid: bool = True,
+             yaw_rate: float | None = None) -> PipelineResult:
         np.copyto(self._u, u)
         np.copyto(self._z, z)
-        return self.estimator.step_in_place()
+        return self._step(az_unsprung, disp, dt_s, inputs_valid, yaw_rate)
 
+    def step_in_place(self, az_unsprung=None, disp=None, dt_s=None, inputs_valid=True,
+                      yaw_rate=None) -> PipelineResult:
+        """:meth:`step` on inputs already written into ``estimator.u`` and ``estimator.z``."""
+        return self._step(az_unsprung, disp, dt_s, inputs_valid, yaw_rate)
+
+    def _step(self, az_unsprung, disp, dt_s, inputs_valid, yaw_rate) -> PipelineResult:
+        res = self.result
+        est = self.estimator.step_in_place()
+        self._k += 1
+        veh = self.config.vehicle
+        m = est.mean
+        mf, mr = m[0] + m[1], m[2] + m[3]
+        ms = mf + mr
+        res.sprung_mass_kg = ms
+        res.a_m = mr * veh.wheelbase_m / ms if ms > 0 else math.nan          # [124]
+        res.l_m = (m[1] + m[3]) * veh.track_m / ms if ms > 0 else math.nan   # [125]
+        if self._k % _G_STD_EVERY == 0:
+            self._refresh_spread(az_unsprung, disp)
+        u = self._u
+        azu = self._g if az_unsprung is None else az_unsprung
+        dt = dt_s if dt_s is not None else self.config.estimator.dt_s
+        force = self.mapping.map(self._z, azu, disp, float(u[4]), float(u[5]), ms, res.a_m, res.l_m, dt, yaw_rate)
+        roll = 0.0
+        if disp is not None:
+            # body roll from the strut displacements: left side up compresses the right struts
+            roll = float((disp[1] + disp[3]) - (disp[0] + disp[2])) / (2.0 * veh.track_m)
+        # Valid once all corner masses have converged, and until the estimator resets,
+        # a mass spread grows past twice its convergence bound, or an input goes stale:
+        # a latch, so the warning output does not flicker with the converged flags.
+        conv = est.converged
+        if est.resets != self._resets_seen:
+            self._resets_seen = est.resets
+            self._latched = False
+        if conv[0] and conv[1] and conv[2] and conv[3]:
+            self._latched = True
+        elif self._latched and float(est.std[:4].max()) > self._std_limit:
+            self._latched = False
+        valid = bool(inputs_valid and self._latched)
+        res.valid = valid
+        self.monitor.step(dt, force, self._static,
+                          float(u[5]), roll, res.l_m, veh.track_m - res.l_m, res.sigma_l_m, valid)
+        return res
+
+    def _refresh_spread(self, az_unsprung=None, disp=None) -> None:
+        """Mass/CG standard deviations, static loads and the normal-force band (periodic)."""
+        res = self.result
+        veh = self.config.vehicle
+        g = self.geometry()
+        if not math.isfinite(g["a_m"]):
+            return
+        np.copyto(self._static, static_loads(g["sprung_mass_kg"], g["a_m"], g["l_m"], veh.wheelbase_m,
+                                             veh.track_m, veh.unsprung_mass_kg))
+        gs, P = self._geometry_samples()
+        res.sigma_m_kg, res.sigma_a_m, res.sigma_l_m = gs
+        if self._k > 0:
+            u = self._u
+            self.mapping.band(self._z, self._g if az_unsprung is None else az_unsprung, disp, float(u[4]),
+                              float(u[5]), P[0], P[1], P[2], self.estimator.basis.A_pinv)
+
+    def _geometry_samples(self):
+        est = self.estimator
+        P = est.samples()
+        veh = self.config.vehicle
+        m = P[:, :4].sum(axis=1)
+        a = (P[:, 2] + P[:, 3]) * veh.wheelbase_m / m
+        l_ = (P[:, 1] + P[:, 3]) * veh.track_m / m
+        coef = est.basis.A_pinv @ np.column_stack([m, a, l_])
+        std = np.sqrt((coef[1:] ** 2).sum(axis=0))
+        return (float(std[0]), float(std[1]), float(std[2])), (m, a, l_)
+
+    # ---------------------------------------------------------------------------------
     def geometry(self, mean: np.ndarray | None = None) -> dict[str, float]:
         """Total sprung mass and CG position [124]-[125] from the corner masses."""
         m = self.estimator.result.mean if mean is None else mean
@@ -60,12 +164,5 @@ class Pipeline:
         The derived functions are evaluated at every collocation sample and projected
         back onto the basis, so their spread includes the corner-mass correlations.
         """
-        est = self.estimator
-        P = est.samples()
-        veh = self.config.vehicle
-        m = P[:, :4].sum(axis=1)
-        a = (P[:, 2] + P[:, 3]) * veh.wheelbase_m / m
-        l_ = (P[:, 1] + P[:, 3]) * veh.track_m / m
-        coef = est.basis.A_pinv @ np.column_stack([m, a, l_])
-        std = np.sqrt((coef[1:] ** 2).sum(axis=0))
-        return {"sprung_mass_kg": float(std[0]), "a_m": float(std[1]), "l_m": float(std[2])}
+        (sm, sa, sl), _ = self._geometry_samples()
+        return {"sprung_mass_kg": sm, "a_m": sa, "l_m": sl}

@@ -37,6 +37,10 @@ def test_summary_json_schema(lap_summary):
     assert set(s["strut_force_rms_N"]) == {"fl", "fr", "rl", "rr"}
     assert s["x_realtime"] > 1.0
     assert "rls" in s["compare"]
+    assert set(s["normal_force_rms_N"]) == {"fl", "fr", "rl", "rr"}
+    w = s["warnings"]
+    for k in ("first_caution_s", "first_warning_s", "first_critical_s", "counts", "false_warnings"):
+        assert k in w
 
 
 def test_scores_on_the_checked_in_lap(lap_summary):
@@ -69,11 +73,15 @@ def test_analyze_runs_exactly_the_pipeline():
     run = next(iter(a.runs.values()))
     p = Pipeline(cfg)
     c = log.columns
+    C = ("fl", "fr", "rl", "rr")
     for k in range(log.n_rows):
-        r = p.step(np.array([c[f"strut_force_{x}_N"][k] for x in ("fl", "fr", "rl", "rr")]),
-                   np.array([c[f"az_body_{x}_mps2"][k] for x in ("fl", "fr", "rl", "rr")]),
-                   c["ax_mps2"][k], c["ay_mps2"][k])
-    np.testing.assert_array_equal(run.mean[-1], r.mean)          # bit-identical
+        u = np.array([c[f"az_body_{x}_mps2"][k] for x in C] + [c["ax_mps2"][k], c["ay_mps2"][k]])
+        z = np.array([c[f"strut_force_{x}_N"][k] for x in C])
+        r = p.step(u, z, np.array([c[f"az_unsprung_{x}_mps2"][k] for x in C]),
+                   np.array([c[f"strut_disp_{x}_m"][k] for x in C]), 0.001, True, c["yaw_rate_radps"][k])
+    np.testing.assert_array_equal(run.mean[-1], r.estimate.mean)          # bit-identical
+    np.testing.assert_array_equal(run.normal_force_N[-1], r.normal_force_N)
+    assert run.level[-1] == r.stability.level
 
 
 def test_multirate_log_is_sampled_and_held(tmp_path):

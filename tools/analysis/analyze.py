@@ -51,6 +51,12 @@ class EstimatorRun:
     wall_s: float = 0.0
     resets: int = 0
     skipped: int = 0
+    normal_force_N: np.ndarray | None = None        # (T, 4) mapped, every row
+    normal_force_std_N: np.ndarray | None = None    # (k, 4)
+    level: np.ndarray | None = None                 # (T,) rollover level per row (Level values)
+    traction: np.ndarray | None = None              # (T, 4)
+    stability: dict | None = None                   # decimated indices
+    entries: dict | None = None
 
 
 @dataclass
@@ -77,9 +83,17 @@ def _held(log: DriveLog, names: list[str]) -> tuple[np.ndarray, int]:
 def run_pipeline(log: DriveLog, config: ControllerConfig, every: int = 10, progress: bool = False) -> tuple[EstimatorRun, int]:
     names = ([f"strut_force_{c}_N" for c in CORNERS] + [f"az_body_{c}_mps2" for c in CORNERS]
              + ["ax_mps2", "ay_mps2"])
-    arr, first = _held(log, names)
+    has_unspr = all(log.has(f"az_unsprung_{c}_mps2") for c in CORNERS)
+    has_disp = all(log.has(f"strut_disp_{c}_m") for c in CORNERS)
+    has_yaw = log.has("yaw_rate_radps")
+    opt = ([f"az_unsprung_{c}_mps2" for c in CORNERS] if has_unspr else []) + \
+          ([f"strut_disp_{c}_m" for c in CORNERS] if has_disp else []) + (["yaw_rate_radps"] if has_yaw else [])
+    arr, first = _held(log, names + opt)
     Z = np.ascontiguousarray(arr[:, 0:4])
     U = np.ascontiguousarray(arr[:, 4:10])       # az_fl..az_rr, ax, ay: the pipeline's input order
+    AZU = np.ascontiguousarray(arr[:, 10:14]) if has_unspr else None
+    D = np.ascontiguousarray(arr[:, 10 + 4 * has_unspr:14 + 4 * has_unspr]) if has_disp else None
+    YR = arr[:, -1].tolist() if has_yaw else [None] * arr.shape[0]
     T = arr.shape[0]
     pipe = Pipeline(config)
     est = pipe.estimator
@@ -91,31 +105,44 @@ def run_pipeline(log: DriveLog, config: ControllerConfig, every: int = 10, progr
     conv = np.zeros((idx.size, 9), dtype=bool)
     geo = {k: np.full(idx.size, np.nan) for k in ("sprung_mass_kg", "a_m", "l_m")}
     geo_std = {k: np.full(idx.size, np.nan) for k in ("sprung_mass_kg", "a_m", "l_m")}
+    nf_std = np.full((idx.size, 4), np.nan)
+    stab = {k: np.full(idx.size, np.nan) for k in ("ltr", "ltr_front", "ltr_rear", "margin", "threshold_low_g",
+                                                   "min_ttl_s")}
     pred = np.full((T, 4), np.nan)
-    rows_Z = list(Z)
-    rows_U = list(U)
-    rows_pred = list(pred)
+    nforce = np.full((T, 4), np.nan)
+    level = np.full(T, -1, dtype=np.int8)
+    traction = np.zeros((T, 4), dtype=bool)
+    rows_Z, rows_U, rows_pred, rows_nf, rows_tr = list(Z), list(U), list(pred), list(nforce), list(traction)
+    rows_azu = list(AZU) if AZU is not None else [None] * T
+    rows_d = list(D) if D is not None else [None] * T
+    tt = log.t_s
+    dts = np.diff(tt, prepend=tt[0] - (tt[1] - tt[0] if T > 1 else config.estimator.dt_s)).tolist()
     bar = _bar(progress, log.duration_s, "estimate")
-    step, copyto = pipe.step_uz, np.copyto
+    step, copyto = pipe.step, np.copyto
     j = 0
     next_rec = idx[0] if idx.size else T
     t_wall = time.perf_counter()
     for k in range(first, T):
-        r = step(rows_U[k], rows_Z[k])
+        res = step(rows_U[k], rows_Z[k], rows_azu[k], rows_d[k], dts[k], True, YR[k])
+        r = res.estimate
+        st = res.stability
         copyto(rows_pred[k], r.predicted)
+        copyto(rows_nf[k], res.normal_force_N)
+        copyto(rows_tr[k], st.traction)
+        level[k] = st.level
         if k == next_rec:
             mean[j] = r.mean
             std[j] = r.std
             nis[j] = r.nis
             exc[j] = r.excited
             conv[j] = r.converged
-            g = pipe.geometry()
-            for key in geo:
-                geo[key][j] = g[key]
-            if j % 10 == 0 or k + every >= T:
-                gs = pipe.geometry_std()
-                for key in geo_std:
-                    geo_std[key][j] = gs[key]
+            geo["sprung_mass_kg"][j], geo["a_m"][j], geo["l_m"][j] = res.sprung_mass_kg, res.a_m, res.l_m
+            geo_std["sprung_mass_kg"][j], geo_std["a_m"][j], geo_std["l_m"][j] = \
+                res.sigma_m_kg, res.sigma_a_m, res.sigma_l_m
+            nf_std[j] = res.normal_force_std_N
+            stab["ltr"][j], stab["ltr_front"][j], stab["ltr_rear"][j] = st.ltr, st.ltr_front, st.ltr_rear
+            stab["margin"][j], stab["threshold_low_g"][j] = st.margin, st.threshold_low_g
+            stab["min_ttl_s"][j] = float(st.ttl_s.min())
             j += 1
             next_rec = idx[j] if j < idx.size else T
             if bar is not None and j % 1000 == 0:
@@ -124,15 +151,16 @@ def run_pipeline(log: DriveLog, config: ControllerConfig, every: int = 10, progr
     if bar is not None:
         bar.update(log.duration_s - bar.n)
         bar.close()
-    for key in geo_std:                    # the spread is computed every 10th record: hold it between
-        s = geo_std[key]
-        good = np.isfinite(s)
-        if good.any():
-            fill = np.maximum.accumulate(np.where(good, np.arange(s.size), 0))
-            geo_std[key] = s[fill]
-    res = est.result
-    return EstimatorRun("gpc-ekf " + config.estimator.mode, log.t_s[idx], mean, std, geo, geo_std, pred, nis,
-                        exc, conv, wall, res.resets, res.skipped), first
+    res_e = est.result
+    run = EstimatorRun("gpc-ekf " + config.estimator.mode, log.t_s[idx], mean, std, geo, geo_std, pred, nis,
+                       exc, conv, wall, res_e.resets, res_e.skipped)
+    run.normal_force_N = nforce
+    run.normal_force_std_N = nf_std
+    run.level = level
+    run.traction = traction
+    run.stability = stab
+    run.entries = dict(pipe.monitor.result.entries)
+    return run, first
 
 
 def run_rls(log: DriveLog, config: ControllerConfig, every: int = 10, progress: bool = False) -> EstimatorRun:
@@ -234,6 +262,8 @@ def score(log: DriveLog, run: EstimatorRun, first: int, warmup_s: float = 10.0) 
             s["convergence_time_s"] = float(run.t_s[outside[-1] + 1] - t[first])
         else:
             s["convergence_time_s"] = None               # never settled within 2 %
+    if run.normal_force_N is not None:
+        s.update(score_stability(log, run, first, use))
     s["x_realtime"] = float(log.duration_s / run.wall_s) if run.wall_s > 0 else None
     s["resets"] = run.resets
     s["skipped_steps"] = run.skipped
@@ -248,6 +278,50 @@ def config_for_log(log: DriveLog, config: ControllerConfig) -> ControllerConfig:
     if abs(dt - config.estimator.dt_s) > 0.01 * config.estimator.dt_s:
         config = dataclasses.replace(config, estimator=config.estimator.replace(dt_s=dt))
     return config
+
+
+def score_stability(log: DriveLog, run: EstimatorRun, first: int, use: np.ndarray) -> dict[str, Any]:
+    """Normal-force errors against the wheel-force truth, and the warning timeline."""
+    from rt.stability.warnings import Level
+
+    t = log.t_s
+    out: dict[str, Any] = {}
+    truth_cols = [f"true_tire_fz_{c}_N" for c in CORNERS]
+    if all(c in log.columns for c in truth_cols):
+        T = np.column_stack([log.columns[c] for c in truth_cols])
+        ok = use & np.isfinite(T).all(axis=1) & np.isfinite(run.normal_force_N).all(axis=1)
+        e = run.normal_force_N[ok] - T[ok]
+        if e.size:
+            out["normal_force_rms_N"] = {c: float(np.sqrt(np.mean(e[:, i] ** 2))) for i, c in enumerate(CORNERS)}
+            out["normal_force_peak_N"] = {c: float(np.max(np.abs(e[:, i]))) for i, c in enumerate(CORNERS)}
+    lv = run.level
+    first_t = {}
+    for name, L in (("caution", Level.CAUTION), ("warning", Level.WARNING), ("critical", Level.CRITICAL)):
+        hit = np.nonzero((lv >= int(L)) & (lv != int(Level.INVALID)))[0]
+        first_t[f"first_{name}_s"] = float(t[hit[0]]) if hit.size else None
+    valid = np.nonzero((lv >= 0) & (lv != int(Level.INVALID)))[0]
+    out["warnings"] = dict(first_t, counts={k: int(v) for k, v in (run.entries or {}).items() if k != "none"},
+                           valid_from_s=float(t[valid[0]]) if valid.size else None)
+    lifts = {c: v for c, v in (log.truth().get("wheel_lift_s") or {}).items() if v is not None}
+    if lifts:
+        t_lift = min(lifts.values())
+        out["first_wheel_lift_s"] = t_lift
+        for name in ("warning", "critical"):
+            tw = first_t[f"first_{name}_s"]
+            out[f"{name}_lead_s"] = None if tw is None else float(t_lift - tw)
+    # false warnings: episodes at warning or above that end without a wheel lift during
+    # them or within 1 s after
+    hi = (lv >= int(Level.WARNING)) & (lv != int(Level.INVALID))
+    edges = np.diff(np.concatenate([[0], hi.astype(np.int8), [0]]))
+    starts, ends = np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0]
+    lift_times = np.array(sorted(lifts.values())) if lifts else np.array([])
+    false = 0
+    for k0, k1 in zip(starts, ends):
+        t0, t1 = t[k0], t[min(k1, t.size - 1)] + 1.0
+        if not np.any((lift_times >= t0) & (lift_times <= t1)):
+            false += 1
+    out["warnings"]["false_warnings"] = false
+    return out
 
 
 def analyze(log: DriveLog, config: ControllerConfig, every: int = 10, compare: tuple[str, ...] = (),

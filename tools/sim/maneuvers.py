@@ -151,7 +151,7 @@ def double_lane_change(seed: int, duration_s: float | None = None) -> Maneuver:
 def fishhook(seed: int, duration_s: float | None = None, amplitude_rad: float = math.radians(7.0)) -> Maneuver:
     # NHTSA fishhook shape: ramp left, hold 0.25 s, ramp right to -A, hold
     def steer(t: float, s: float) -> float:
-        t0, rate = 2.0, math.radians(40.0)        # road-wheel rate (about 680 deg/s at the handwheel)
+        t0, rate = 8.0, math.radians(40.0)        # 8 s straight lead-in; road-wheel rate ~680 deg/s at the handwheel
         t1 = t0 + amplitude_rad / rate
         t2 = t1 + 0.25
         t3 = t2 + 2 * amplitude_rad / rate
@@ -165,15 +165,15 @@ def fishhook(seed: int, duration_s: float | None = None, amplitude_rad: float = 
             return amplitude_rad - rate * (t - t2)
         return -amplitude_rad
 
-    return Maneuver(name="fishhook", duration_s=duration_s or 8.0, speed_ref=lambda t, s: 18.0, steer=steer,
+    return Maneuver(name="fishhook", duration_s=duration_s or 14.0, speed_ref=lambda t, s: 18.0, steer=steer,
                     initial_speed_mps=18.0, stop_after_lift_s=1.0, notes="65 km/h, 7 deg road-wheel")
 
 
 def j_turn(seed: int, duration_s: float | None = None, amplitude_rad: float = math.radians(8.0)) -> Maneuver:
     def steer(t: float, s: float) -> float:
-        return 0.0 if t < 2.0 else min(amplitude_rad, math.radians(40.0) * (t - 2.0))
+        return 0.0 if t < 8.0 else min(amplitude_rad, math.radians(40.0) * (t - 8.0))
 
-    return Maneuver(name="j-turn", duration_s=duration_s or 7.0, speed_ref=lambda t, s: 18.0, steer=steer,
+    return Maneuver(name="j-turn", duration_s=duration_s or 13.0, speed_ref=lambda t, s: 18.0, steer=steer,
                     initial_speed_mps=18.0, stop_after_lift_s=1.0, notes="65 km/h step to 8 deg road-wheel")
 
 

@@ -1,0 +1,226 @@
+"""Stability indices, time to wheel lift and the warning state machine [151]-[164].
+
+Indices, from the mapped normal forces ``F`` (low-passed at ``force_filter_hz``):
+
+* load transfer ratio (rollover coefficient) ``LTR = (W_l - W_r) / W`` overall and
+  per axle [158] (positive when the right side carries more, i.e. ``ay > 0``);
+* static stability factor ``SSF = B / (2 h)`` [152] with the configured total CG
+  height;
+* lateral-acceleration threshold [162]-[163]: a left turn (``ay > 0``) lifts the left
+  wheels when ``Ay = r / h - phi``, a right turn when ``Ay = l / h + phi`` (``phi``
+  body roll, ISO: left side up positive); the margin is ``|Ay| / threshold``; the
+  conservative threshold uses ``r - 2 sigma_r`` (``l - 2 sigma_l``) from the
+  estimator's CG uncertainty;
+* time to wheel lift per wheel: the smoothed force over its smoothed rate of fall,
+  counted only once the wheel has lost most of its load (below ``ttl_load_frac`` of
+  its static share), so that ordinary load swings do not predict lifts.
+
+Defaults are the issue's (caution at |LTR| >= 0.6 or lift predicted within 1.5 s,
+warning at 0.75 or 0.75 s, critical at 0.9 or any wheel below 5 % of its static
+load) plus one of ours: critical also when a lift is predicted within 0.3 s, because
+the force filter and the entry debounce would otherwise make ``critical`` arrive
+with the lift rather than before it.
+
+Warnings: a rollover level ``none < caution < warning < critical`` and per-wheel
+traction flags, with a debounce to enter a level (``enter_s``, so a pothole's
+momentary unloading is not a rollover), hysteresis on LTR and a minimum hold time
+before stepping down; and ``invalid`` whenever the inputs are stale or the
+estimator has not converged: a warning system must say when it cannot judge.
+"""
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..estimation.models import G_MPS2
+
+
+class Level(enum.IntEnum):
+    NONE = 0
+    CAUTION = 1
+    WARNING = 2
+    CRITICAL = 3
+    INVALID = 7
+
+
+@dataclass(frozen=True)
+class StabilityConfig:
+    caution_ltr: float = 0.60
+    warning_ltr: float = 0.75
+    critical_ltr: float = 0.90
+    caution_ttl_s: float = 1.5
+    warning_ttl_s: float = 0.75
+    critical_load_frac: float = 0.05       # any wheel below 5 % of its static load
+    critical_ttl_s: float = 0.3            # or a lift predicted within this (ours: the filters lag)
+    ltr_context: float = 0.5               # load/lift conditions raise the rollover level only above this |LTR|
+    traction_load_frac: float = 0.30       # traction warning below 30 % of the static share
+    ttl_load_frac: float = 0.50            # time to lift counted below 50 % of the static share
+    ltr_hysteresis: float = 0.05
+    hold_s: float = 0.5                    # minimum time at a level before stepping down
+    enter_s: float = 0.05                  # a condition must hold this long to raise the level
+    force_filter_hz: float = 15.0
+    rate_filter_hz: float = 3.0
+    cg_height_m: float = 0.84              # total CG height for SSF and the ay threshold
+
+    def validate(self) -> "StabilityConfig":
+        if not 0 < self.ltr_context <= self.caution_ltr < self.warning_ltr < self.critical_ltr <= 1.0:
+            raise ValueError("stability: need 0 < caution_ltr < warning_ltr < critical_ltr <= 1, got "
+                             f"{self.caution_ltr}, {self.warning_ltr}, {self.critical_ltr}")
+        if not 0 < self.critical_ttl_s < self.warning_ttl_s < self.caution_ttl_s <= 10:
+            raise ValueError("stability: need 0 < critical_ttl_s < warning_ttl_s < caution_ttl_s <= 10 s, got "
+                             f"{self.critical_ttl_s}, {self.warning_ttl_s}, {self.caution_ttl_s}")
+        for key in ("critical_load_frac", "traction_load_frac", "ttl_load_frac"):
+            v = getattr(self, key)
+            if not 0 < v < 1:
+                raise ValueError(f"stability.{key} = {v}: must be in (0, 1)")
+        for key in ("hold_s", "enter_s", "ltr_hysteresis"):
+            v = getattr(self, key)
+            if not 0 <= v <= 5:
+                raise ValueError(f"stability.{key} = {v}: must be in [0, 5]")
+        for key in ("force_filter_hz", "rate_filter_hz"):
+            v = getattr(self, key)
+            if not 0.1 <= v <= 200:
+                raise ValueError(f"stability.{key} = {v}: must be in [0.1, 200] Hz")
+        if not 0.2 <= self.cg_height_m <= 3.0:
+            raise ValueError(f"stability.cg_height_m = {self.cg_height_m}: must be in [0.2, 3] m")
+        return self
+
+
+@dataclass
+class StabilityResult:
+    level: int = int(Level.INVALID)
+    ltr: float = 0.0
+    ltr_front: float = 0.0
+    ltr_rear: float = 0.0
+    ssf: float = 0.0
+    threshold_g: float = math.nan          # lateral threshold in the current turn direction
+    threshold_low_g: float = math.nan      # conservative (2 sigma) threshold
+    margin: float = 0.0                    # |Ay| / threshold_low
+    ttl_s: np.ndarray = field(default_factory=lambda: np.full(4, np.inf))
+    traction: np.ndarray = field(default_factory=lambda: np.zeros(4, dtype=bool))
+    force_N: np.ndarray = field(default_factory=lambda: np.zeros(4))   # filtered normal forces
+    min_load_frac: float = 1.0
+    entries: dict = field(default_factory=lambda: {lv.name.lower(): 0 for lv in Level})
+
+
+class StabilityMonitor:
+    """``step(dt_s, force_N, static_N, ay_mps2, roll_rad, l_m, r_m, sigma_l_m, valid)``."""
+
+    def __init__(self, config: StabilityConfig, track_m: float) -> None:
+        self.config = config.validate()
+        self.B = track_m
+        self.result = StabilityResult()
+        self.reset()
+
+    def reset(self) -> None:
+        r = self.result
+        self._init = False
+        self._f = np.zeros(4)
+        self._df = np.zeros(4)
+        self._prev = np.zeros(4)
+        self._level = int(Level.INVALID)
+        self._since = 0.0                   # time at the current level
+        self._pending = 0                   # level whose entry condition is being debounced
+        self._pending_t = 0.0
+        self._traction_t = np.zeros(4)
+        r.level = int(Level.INVALID)
+
+    def _lowpass(self, dt: float, hz: float) -> float:
+        return 1.0 - math.exp(-2.0 * math.pi * hz * dt)
+
+    def step(self, dt_s: float, force_N: np.ndarray, static_N: np.ndarray, ay_mps2: float, roll_rad: float,
+             l_m: float, r_m: float, sigma_l_m: float, valid: bool) -> StabilityResult:
+        cfg, r = self.config, self.result
+        if not self._init:
+            np.copyto(self._f, force_N)
+            np.copyto(self._prev, force_N)
+            self._init = True
+        a_f = self._lowpass(dt_s, cfg.force_filter_hz)
+        a_d = self._lowpass(dt_s, cfg.rate_filter_hz)
+        f, df = self._f, self._df
+        for i in range(4):
+            fi = f[i] + a_f * (float(force_N[i]) - f[i])
+            rate = (fi - self._prev[i]) / dt_s if dt_s > 0 else 0.0
+            self._prev[i] = fi
+            f[i] = fi
+            df[i] = df[i] + a_d * (rate - df[i])
+        np.copyto(r.force_N, f)
+        fl, fr, rl, rr = f[0], f[1], f[2], f[3]
+        w = fl + fr + rl + rr
+        r.ltr = (fr + rr - fl - rl) / w if w > 0 else 0.0
+        wf, wr = fl + fr, rl + rr
+        r.ltr_front = (fr - fl) / wf if wf > 0 else 0.0
+        r.ltr_rear = (rr - rl) / wr if wr > 0 else 0.0
+        h = cfg.cg_height_m
+        r.ssf = self.B / (2.0 * h)
+        Ay = ay_mps2 / G_MPS2
+        if Ay >= 0:
+            r.threshold_g = r_m / h - roll_rad
+            r.threshold_low_g = (r_m - 2.0 * sigma_l_m) / h - roll_rad
+        else:
+            r.threshold_g = l_m / h + roll_rad
+            r.threshold_low_g = (l_m - 2.0 * sigma_l_m) / h + roll_rad
+        r.margin = abs(Ay) / r.threshold_low_g if r.threshold_low_g > 0 else math.inf
+        min_frac = 1.0
+        ttl_min = math.inf
+        for i in range(4):
+            s = float(static_N[i])
+            frac = f[i] / s if s > 0 else 1.0
+            min_frac = min(min_frac, frac)
+            ttl = math.inf
+            if frac < cfg.ttl_load_frac and df[i] < 0.0:
+                ttl = max(0.0, f[i]) / -df[i]
+            r.ttl_s[i] = ttl
+            ttl_min = min(ttl_min, ttl)
+            low = frac < cfg.traction_load_frac or ttl < cfg.caution_ttl_s
+            # the traction flag needs its condition for enter_s, like the levels
+            self._traction_t[i] = self._traction_t[i] + dt_s if low else 0.0
+            r.traction[i] = bool(valid and self._traction_t[i] >= cfg.enter_s)
+        r.min_load_frac = min_frac
+        # --- level from the conditions --------------------------------------------------
+        a = abs(r.ltr)
+        # A wheel unloading counts toward rollover only together with a lateral load
+        # transfer: a wheel hopping over a pothole is a traction event, not a rollover.
+        if a < cfg.ltr_context:
+            min_frac_r, ttl_r = 1.0, math.inf
+        else:
+            min_frac_r, ttl_r = min_frac, ttl_min
+        if not valid:
+            target = int(Level.INVALID)
+        elif a >= cfg.critical_ltr or min_frac_r < cfg.critical_load_frac or ttl_r <= cfg.critical_ttl_s:
+            target = int(Level.CRITICAL)
+        elif a >= cfg.warning_ltr or ttl_r <= cfg.warning_ttl_s:
+            target = int(Level.WARNING)
+        elif a >= cfg.caution_ltr or ttl_r <= cfg.caution_ttl_s:
+            target = int(Level.CAUTION)
+        else:
+            target = int(Level.NONE)
+        self._since += dt_s
+        cur = self._level
+        if target == int(Level.INVALID) or cur == int(Level.INVALID):
+            new = target                                   # say at once that we cannot judge, or can again
+        elif target > cur:
+            if self._pending != target:
+                self._pending, self._pending_t = target, 0.0
+            self._pending_t += dt_s
+            new = target if self._pending_t >= cfg.enter_s else cur
+        else:
+            self._pending, self._pending_t = 0, 0.0
+            # step down only after the hold time and with hysteresis on LTR
+            hyst_ok = a < self._ltr_floor(cur) - cfg.ltr_hysteresis
+            new = target if (self._since >= cfg.hold_s and hyst_ok) else cur
+        if new != cur:
+            self._level = new
+            self._since = 0.0
+            self._pending, self._pending_t = 0, 0.0
+            r.entries[Level(new).name.lower()] += 1
+        r.level = self._level
+        return r
+
+    def _ltr_floor(self, level: int) -> float:
+        cfg = self.config
+        return {int(Level.CRITICAL): cfg.critical_ltr, int(Level.WARNING): cfg.warning_ltr,
+                int(Level.CAUTION): cfg.caution_ltr}.get(level, 0.0)
