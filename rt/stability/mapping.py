@@ -127,6 +127,7 @@ class NormalForceMapping:
         self.result = MappingResult()
         self._tmp = np.zeros((4, N_FEATURES))
         self._ones = np.ones(N_FEATURES)
+        self._coef_rows = [list(map(float, row)) for row in self.coef]
         self._prev_d = np.zeros(4)
         self._dv = np.zeros(4)
         self._vel = np.zeros(4)
@@ -162,14 +163,40 @@ class NormalForceMapping:
 
     def map(self, sf_N, az_unsprung_mps2, disp_m, ax_mps2, ay_mps2, sprung_mass_kg, a_m, l_m,
             dt_s: float = 0.001, yaw_rate_radps: float | None = None) -> np.ndarray:
-        """Normal forces (N, 4) into ``self.result.force_N``."""
+        """Normal forces (N, 4) into ``self.result.force_N``.
+
+        The same sum as ``features(...) @ coef`` per wheel (tested equal), written with
+        Python floats: for four wheels that is three times faster than numpy calls.
+        """
         vel = self.strut_velocity(disp_m, dt_s)
         racc = self.yaw_acceleration(yaw_rate_radps, dt_s)
-        phi = features(sf_N, az_unsprung_mps2, disp_m, ax_mps2, ay_mps2, sprung_mass_kg + self.m_u,
-                       a_m, l_m, self.L, self.B, self.config.h_s_m, self._phi, vel, racc)
-        np.multiply(phi, self.coef, out=self._tmp)
-        np.dot(self._tmp, self._ones, out=self.result.force_N)        # row sums (np.sum(axis) costs 4 us)
-        return self.result.force_N
+        sf = sf_N.tolist()
+        azu = az_unsprung_mps2.tolist()
+        L, B = self.L, self.B
+        m = sprung_mass_kg + self.m_u
+        b, r = L - a_m, B - l_m
+        k = m / (L * B)
+        roll = (-b * k * ay_mps2, b * k * ay_mps2, -a_m * k * ay_mps2, a_m * k * ay_mps2)
+        pitch = (-r * k * ax_mps2, -l_m * k * ax_mps2, r * k * ax_mps2, l_m * k * ax_mps2)
+        sgn = 1.0 if ay_mps2 > 0 else (-1.0 if ay_mps2 < 0 else 0.0)
+        if disp_m is not None:
+            d = disp_m.tolist()
+            eh = sgn * (d[0] + d[1] + d[2] + d[3]) / self.config.h_s_m
+            er = sgn * (d[2] - d[3]) / B
+            v = vel.tolist()
+            fr = [math.tanh(x / FRICTION_VEL_MPS) for x in v]
+        else:
+            eh = er = 0.0
+            fr = [0.0, 0.0, 0.0, 0.0]
+        out = self.result.force_N
+        C = self._coef_rows
+        for i in range(4):
+            c = C[i]
+            j = PARTNER[i]
+            ro = roll[i]
+            out[i] = (c[0] * sf[i] + c[1] * sf[j] + c[2] * azu[i] + c[3] * azu[j] + c[4] * ro
+                      + c[5] * pitch[i] + c[6] * ro * eh + c[7] * ro * er + c[8] * fr[i] + c[9] * racc + c[10])
+        return out
 
     def band(self, sf_N, az_unsprung_mps2, disp_m, ax_mps2, ay_mps2, sprung_kg: np.ndarray,
              a_m: np.ndarray, l_m: np.ndarray, A_pinv: np.ndarray) -> np.ndarray:

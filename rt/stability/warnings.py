@@ -118,14 +118,12 @@ class StabilityMonitor:
     def reset(self) -> None:
         r = self.result
         self._init = False
-        self._f = np.zeros(4)
-        self._df = np.zeros(4)
-        self._prev = np.zeros(4)
         self._level = int(Level.INVALID)
         self._since = 0.0                   # time at the current level
         self._pending = 0                   # level whose entry condition is being debounced
         self._pending_t = 0.0
-        self._traction_t = np.zeros(4)
+        self._traction_t = [0.0, 0.0, 0.0, 0.0]
+        self._dt_cached = -1.0
         r.level = int(Level.INVALID)
 
     def _lowpass(self, dt: float, hz: float) -> float:
@@ -134,21 +132,27 @@ class StabilityMonitor:
     def step(self, dt_s: float, force_N: np.ndarray, static_N: np.ndarray, ay_mps2: float, roll_rad: float,
              l_m: float, r_m: float, sigma_l_m: float, valid: bool) -> StabilityResult:
         cfg, r = self.config, self.result
+        fin = force_N.tolist()
         if not self._init:
-            np.copyto(self._f, force_N)
-            np.copyto(self._prev, force_N)
+            self._fl = list(fin)
+            self._prevl = list(fin)
+            self._dfl = [0.0, 0.0, 0.0, 0.0]
             self._init = True
-        a_f = self._lowpass(dt_s, cfg.force_filter_hz)
-        a_d = self._lowpass(dt_s, cfg.rate_filter_hz)
-        f, df = self._f, self._df
+        if dt_s != self._dt_cached:                      # filter gains depend only on dt
+            self._dt_cached = dt_s
+            self._a_f = self._lowpass(dt_s, cfg.force_filter_hz)
+            self._a_d = self._lowpass(dt_s, cfg.rate_filter_hz)
+        a_f, a_d = self._a_f, self._a_d
+        f, df, prev = self._fl, self._dfl, self._prevl
+        inv_dt = 1.0 / dt_s if dt_s > 0 else 0.0
         for i in range(4):
-            fi = f[i] + a_f * (float(force_N[i]) - f[i])
-            rate = (fi - self._prev[i]) / dt_s if dt_s > 0 else 0.0
-            self._prev[i] = fi
+            fi = f[i] + a_f * (fin[i] - f[i])
+            df[i] += a_d * ((fi - prev[i]) * inv_dt - df[i])
+            prev[i] = fi
             f[i] = fi
-            df[i] = df[i] + a_d * (rate - df[i])
-        np.copyto(r.force_N, f)
-        fl, fr, rl, rr = f[0], f[1], f[2], f[3]
+        fo = r.force_N
+        fo[0], fo[1], fo[2], fo[3] = f
+        fl, fr, rl, rr = f
         w = fl + fr + rl + rr
         r.ltr = (fr + rr - fl - rl) / w if w > 0 else 0.0
         wf, wr = fl + fr, rl + rr
@@ -166,19 +170,23 @@ class StabilityMonitor:
         r.margin = abs(Ay) / r.threshold_low_g if r.threshold_low_g > 0 else math.inf
         min_frac = 1.0
         ttl_min = math.inf
+        st = static_N.tolist()
+        tt = self._traction_t
         for i in range(4):
-            s = float(static_N[i])
+            s = st[i]
             frac = f[i] / s if s > 0 else 1.0
-            min_frac = min(min_frac, frac)
+            if frac < min_frac:
+                min_frac = frac
             ttl = math.inf
             if frac < cfg.ttl_load_frac and df[i] < 0.0:
-                ttl = max(0.0, f[i]) / -df[i]
+                ttl = (f[i] if f[i] > 0 else 0.0) / -df[i]
             r.ttl_s[i] = ttl
-            ttl_min = min(ttl_min, ttl)
+            if ttl < ttl_min:
+                ttl_min = ttl
             low = frac < cfg.traction_load_frac or ttl < cfg.caution_ttl_s
             # the traction flag needs its condition for enter_s, like the levels
-            self._traction_t[i] = self._traction_t[i] + dt_s if low else 0.0
-            r.traction[i] = bool(valid and self._traction_t[i] >= cfg.enter_s)
+            tt[i] = tt[i] + dt_s if low else 0.0
+            r.traction[i] = valid and tt[i] >= cfg.enter_s
         r.min_load_frac = min_frac
         # --- level from the conditions --------------------------------------------------
         a = abs(r.ltr)

@@ -1,0 +1,134 @@
+"""Stability: mapping signs and equivalence, static loads, indices, the warning state machine."""
+import math
+
+import numpy as np
+import pytest
+
+from rt.estimation.models import G_MPS2
+from rt.stability.mapping import FEATURES, MappingConfig, NormalForceMapping, features, static_loads
+from rt.stability.warnings import Level, StabilityConfig, StabilityMonitor
+
+L, B, MU = 2.794, 1.486, (125.0, 125.0, 125.0, 125.0)
+
+
+def test_dissertation_mapping_signs():
+    m = NormalForceMapping(MappingConfig.dissertation(MU), L, B, MU)
+    sf = np.array([4700.0, 4700.0, 4500.0, 4500.0])
+    g = np.full(4, G_MPS2)
+    base = m.map(sf, g, None, 0.0, 0.0, 1900.0, 1.35, 0.74).copy()
+    # at rest: strut force plus the unsprung weight
+    np.testing.assert_allclose(base, sf + np.array(MU) * G_MPS2)
+    left = m.map(sf, g, None, 0.0, 3.0, 1900.0, 1.35, 0.74) - base
+    assert left[0] < 0 < left[1] and left[2] < 0 < left[3]          # ay > 0 unloads the left wheels
+    accel = m.map(sf, g, None, 2.0, 0.0, 1900.0, 1.35, 0.74) - base
+    assert accel[0] < 0 and accel[1] < 0 and accel[2] > 0 and accel[3] > 0
+    # [147]: the front-left roll share is b / (L B) h_rc m ay
+    b = L - 1.35
+    assert left[0] == pytest.approx(-b / (L * B) * 0.57 * (1900 + 500) * 3.0)
+
+
+def test_fast_map_equals_feature_product():
+    rng = np.random.default_rng(0)
+    coef = rng.normal(size=(4, len(FEATURES)))
+    cfg = MappingConfig(coef=tuple(map(tuple, coef)))
+    m = NormalForceMapping(cfg, L, B, MU)
+    phi = np.zeros((4, len(FEATURES)))
+    for _ in range(20):
+        sf, azu, d = rng.normal(5000, 500, 4), rng.normal(9.8, 1, 4), rng.normal(0, 0.02, 4)
+        ax, ay, r = rng.normal(0, 2), rng.normal(0, 3), rng.normal(0, 0.3)
+        got = m.map(sf, azu, d, ax, ay, 1900.0, 1.3, 0.75, 0.001, r).copy()
+        features(sf, azu, d, ax, ay, 1900.0 + 500.0, 1.3, 0.75, L, B, cfg.h_s_m, phi, m._vel, m._racc)
+        np.testing.assert_allclose(got, (phi * coef).sum(axis=1), rtol=1e-12)
+
+
+def test_static_loads_sum_to_the_weight_and_follow_the_cg():
+    s = static_loads(1900.0, 1.35, 0.74, L, B, MU)
+    assert s.sum() == pytest.approx((1900 + 500) * G_MPS2)
+    assert (s[2] + s[3] - 2 * 125 * G_MPS2) / (1900 * G_MPS2) * L == pytest.approx(1.35)
+
+
+def _monitor(**kw):
+    return StabilityMonitor(StabilityConfig(**kw), B)
+
+
+def _run(mon, forces, ay=0.0, dt=0.001, valid=True, static=None):
+    static = np.full(4, 6000.0) if static is None else static
+    r = None
+    for f in forces:
+        r = mon.step(dt, np.asarray(f, dtype=float), static, ay, 0.0, 0.74, 0.746, 0.01, valid)
+    return r
+
+
+def test_ltr_and_threshold():
+    mon = _monitor()
+    r = _run(mon, [[3000, 9000, 3000, 9000]] * 500, ay=5.0)
+    assert r.ltr == pytest.approx(0.5, abs=1e-6)
+    assert r.ltr_front == pytest.approx(0.5, abs=1e-6)
+    assert r.ssf == pytest.approx(B / (2 * 0.84))
+    assert r.threshold_g == pytest.approx(0.746 / 0.84)              # left turn: r / h
+    assert r.threshold_low_g < r.threshold_g
+    assert r.margin == pytest.approx((5.0 / G_MPS2) / r.threshold_low_g)
+
+
+def test_levels_rise_with_ltr_and_need_the_debounce():
+    mon = _monitor(ttl_load_frac=0.01)          # LTR alone here; time to lift has its own test
+    _run(mon, [[6000] * 4] * 100)
+    assert mon.result.level == Level.NONE
+    # 30 ms of LTR 0.8 is shorter than the 50 ms debounce: no warning
+    r = _run(mon, [[1200, 10800, 1200, 10800]] * 30)
+    assert r.level == Level.NONE
+    r = _run(mon, [[1200, 10800, 1200, 10800]] * 200)
+    assert r.level == Level.WARNING
+    r = _run(mon, [[300, 11700, 300, 11700]] * 200)
+    assert r.level == Level.CRITICAL
+    assert r.entries["warning"] == 1 and r.entries["critical"] == 1
+
+
+def test_hold_time_and_hysteresis_before_stepping_down():
+    mon = _monitor(hold_s=0.5, ttl_load_frac=0.01)
+    _run(mon, [[6000] * 4] * 100)
+    _run(mon, [[1200, 10800, 1200, 10800]] * 300)                    # warning (LTR 0.8) for ~0.25 s
+    r = _run(mon, [[6000] * 4] * 100)                                # quiet, but the hold has not elapsed
+    assert r.level == Level.WARNING
+    r = _run(mon, [[6000] * 4] * 600)
+    assert r.level == Level.NONE
+    _run(mon, [[1200, 10800, 1200, 10800]] * 300)
+    r = _run(mon, [[1680, 10320, 1680, 10320]] * 1000)               # LTR 0.72: inside the 0.70-0.75 band
+    assert r.level == Level.WARNING
+    r = _run(mon, [[2400, 9600, 2400, 9600]] * 1000)                 # LTR 0.6: below the band
+    assert r.level == Level.CAUTION
+
+
+def test_invalid_inputs_say_so_at_once():
+    mon = _monitor(ttl_load_frac=0.01)
+    _run(mon, [[1200, 10800, 1200, 10800]] * 300)
+    r = _run(mon, [[1200, 10800, 1200, 10800]], valid=False)
+    assert r.level == Level.INVALID and not r.traction.any()
+    r = _run(mon, [[6000] * 4] * 800)                                # back, after the hold time
+    assert r.level == Level.NONE
+
+
+def test_pothole_unloading_is_traction_not_rollover():
+    mon = _monitor()
+    _run(mon, [[6000] * 4] * 200)
+    r = _run(mon, [[0, 6000, 6000, 6000]] * 150)                     # one wheel off the ground, LTR small
+    assert r.level == Level.NONE
+    assert r.traction[0] and not r.traction[1:].any()
+
+
+def test_time_to_lift_predicts_a_falling_wheel():
+    mon = _monitor()
+    _run(mon, [[6000] * 4] * 200, ay=2.0)
+    # the left wheels fall 10 kN/s while the right ones gain: lift in well under a second
+    fl = np.linspace(6000, 2000, 400)
+    forces = np.column_stack([fl, 12000 - fl, fl, 12000 - fl])
+    r = _run(mon, forces, ay=6.0)
+    assert math.isfinite(r.ttl_s[0]) and 0.05 < r.ttl_s[0] < 0.5
+    assert r.level >= Level.WARNING
+
+
+@pytest.mark.parametrize("bad", [dict(caution_ltr=0.8), dict(critical_ttl_s=1.0), dict(hold_s=-1.0),
+                                 dict(cg_height_m=10.0), dict(traction_load_frac=1.5)])
+def test_config_errors(bad):
+    with pytest.raises(ValueError, match="stability"):
+        StabilityConfig(**bad).validate()
