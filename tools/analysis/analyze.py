@@ -354,6 +354,15 @@ def write_estimates(a: Analysis, path: Path) -> Path:
     idx = np.clip(np.searchsorted(a.log.t_s, run.t_s), 0, a.log.n_rows - 1)
     for i, c in enumerate(CORNERS):
         cols[f"pred_strut_force_{c}_N"] = run.predicted_N[idx, i]
+    if run.normal_force_N is not None:
+        for i, c in enumerate(CORNERS):
+            cols[f"normal_force_{c}_N"] = run.normal_force_N[idx, i]
+            cols[f"normal_force_std_{c}_N"] = run.normal_force_std_N[:, i]
+        for key, val in run.stability.items():
+            cols[key] = val
+        cols["rollover_level"] = run.level[idx].astype(float)
+        for i, c in enumerate(CORNERS):
+            cols[f"traction_{c}"] = run.traction[idx, i].astype(float)
     cols["nis"] = run.nis
     for i, p in enumerate(PARAMS):
         cols[f"excited_{p}"] = run.excited[:, i].astype(float)
@@ -434,6 +443,60 @@ def plot(a: Analysis, out_dir: Path) -> list[Path]:
         for n_, i in enumerate(idx):
             band(ax, run.t_s, run.mean[:, i], run.std[:, i], PARAMS[i], f"C{n_}")
         finish(fig, ax, fname, "height (m)", title)
+    if run.normal_force_N is not None:
+        paths += _plot_stability(a, run, out_dir, plt)
+    return paths
+
+
+def _plot_stability(a: Analysis, run: EstimatorRun, out_dir: Path, plt) -> list[Path]:
+    from rt.stability.warnings import Level
+
+    t = a.log.t_s
+    paths = []
+    fig, axes = plt.subplots(4, 1, figsize=(9, 9), sharex=True)
+    has_truth = all(f"true_tire_fz_{c}_N" in a.log.columns for c in CORNERS)
+    for i, (ax, c) in enumerate(zip(axes, CORNERS)):
+        if has_truth:
+            ax.plot(t, a.log.columns[f"true_tire_fz_{c}_N"], color="0.55", lw=0.6, label="wheel-force truth")
+        ax.plot(t, run.normal_force_N[:, i], color="C0", lw=0.7, label="mapped")
+        ax.set_ylabel(f"Fz {c} (N)")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8, loc="upper right")
+    axes[0].set_title(f"Tyre normal force per wheel: {a.log.path.name}")
+    axes[-1].set_xlabel("time (s)")
+    fig.tight_layout()
+    p = out_dir / "fig_normal_forces.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(9, 5), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
+    ax1.plot(run.t_s, run.stability["ltr"], lw=0.9, label="LTR")
+    ax1.plot(run.t_s, run.stability["margin"], lw=0.9, label="|Ay| / threshold (2σ)")
+    cfg = a.config.stability
+    for y, name in ((cfg.caution_ltr, "caution"), (cfg.warning_ltr, "warning"), (cfg.critical_ltr, "critical")):
+        ax1.axhline(y, color="0.5", ls=":", lw=0.8)
+        ax1.axhline(-y, color="0.5", ls=":", lw=0.8)
+    lifts = {c: v for c, v in (a.log.truth().get("wheel_lift_s") or {}).items() if v is not None}
+    for c, tl in lifts.items():
+        for ax in (ax1, ax2):
+            ax.axvline(tl, color="C3", lw=1.0)
+        ax1.text(tl, 1.02, f"{c} lifts", color="C3", fontsize=8, rotation=90, va="bottom")
+    ax1.set_ylim(-1.1, 1.3)
+    ax1.set_ylabel("load transfer ratio")
+    ax1.legend(fontsize=8, loc="upper left")
+    ax1.grid(alpha=0.3)
+    ax1.set_title("Rollover indices and warning level")
+    lv = run.level.astype(float)
+    lv[lv == int(Level.INVALID)] = -1
+    ax2.step(t, lv, where="post", color="k", lw=0.9)
+    ax2.set_yticks([-1, 0, 1, 2, 3], ["invalid", "none", "caution", "warning", "critical"])
+    ax2.set_xlabel("time (s)")
+    ax2.grid(alpha=0.3)
+    fig.tight_layout()
+    p = out_dir / "fig_warnings.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
     return paths
 
 
@@ -481,6 +544,12 @@ def print_report(a: Analysis, file=sys.stdout) -> None:
         row(f"strut force RMS {c} (N)", lambda s, c=c: s["strut_force_rms_N"][c], "{:.0f}")
     for c in CORNERS:
         row(f"strut force peak {c} (N)", lambda s, c=c: s["strut_force_peak_N"][c], "{:.0f}")
+    for c in CORNERS:
+        row(f"normal force RMS {c} (N)", lambda s, c=c: s["normal_force_rms_N"][c], "{:.0f}")
+    row("first warning (s)", lambda s: s["warnings"]["first_warning_s"], "{:.2f}")
+    row("first critical (s)", lambda s: s["warnings"]["first_critical_s"], "{:.2f}")
+    row("warning lead on lift (s)", lambda s: s["warning_lead_s"], "{:.2f}")
+    row("false warnings", lambda s: s["warnings"]["false_warnings"], "{}")
     row("convergence time (s)", lambda s: s["convergence_time_s"], "{:.1f}")
     row("x real time", lambda s: s["x_realtime"], "{:.0f}")
 
