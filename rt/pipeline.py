@@ -157,12 +157,3 @@ class Pipeline:
         m = self.estimator.result.mean if mean is None else mean
         veh = self.config.vehicle
         return derived_geometry(m[:4], veh.wheelbase_m, veh.track_m)
-
-    def geometry_std(self) -> dict[str, float]:
-        """Standard deviations of the derived quantities, through the gPC samples.
-
-        The derived functions are evaluated at every collocation sample and projected
-        back onto the basis, so their spread includes the corner-mass correlations.
-        """
-        (sm, sa, sl), _ = self._geometry_samples()
-        return {"sprung_mass_kg": sm, "a_m": sa, "l_m": sl}

@@ -223,12 +223,3 @@ class GpcBasis:
         for d in range(self.n):
             out *= tables[d][:, self.indices[:, d]]
         return out
-
-    def germ_std(self) -> np.ndarray:
-        """Standard deviation of each germ coordinate's linear basis function's argument.
-
-        For the update of improvement 2 [51]: adding ``c * mu_d`` to samples adds
-        ``c * E[mu_d psi_1]`` to the linear coefficient; for Legendre that is
-        ``c / sqrt(3)``.
-        """
-        return np.array([np.std(self.points[:, d]) for d in range(self.n)])
