@@ -18,7 +18,7 @@ from .stability.warnings import StabilityMonitor, StabilityResult
 
 __all__ = ["Pipeline", "PipelineResult"]
 
-_G_STD_EVERY = 50          # steps between refreshes of the mass/CG spread and the force band
+_G_STD_EVERY = 100         # steps between refreshes of the mass/CG spread and the force band (10 Hz)
 
 
 @dataclass
@@ -26,7 +26,7 @@ class PipelineResult:
     estimate: EstimateResult
     stability: StabilityResult
     normal_force_N: np.ndarray          # mapped, unfiltered
-    normal_force_std_N: np.ndarray      # from the gPC samples, refreshed every 50 steps
+    normal_force_std_N: np.ndarray      # from the gPC samples, refreshed every 100 steps
     static_N: np.ndarray
     sprung_mass_kg: float = math.nan
     a_m: float = math.nan

@@ -132,3 +132,23 @@ def test_time_to_lift_predicts_a_falling_wheel():
 def test_config_errors(bad):
     with pytest.raises(ValueError, match="stability"):
         StabilityConfig(**bad).validate()
+
+
+def test_uncertainty_band_equals_the_per_sample_mapping():
+    from rt.estimation.gpc import GpcBasis
+
+    rng = np.random.default_rng(1)
+    coef = rng.normal(size=(4, len(FEATURES)))
+    m = NormalForceMapping(MappingConfig(coef=tuple(map(tuple, coef))), L, B, MU)
+    basis = GpcBasis(9, 1, 2)
+    ms, a, l_ = 1900 + rng.normal(0, 20, 20), 1.35 + rng.normal(0, .02, 20), 0.74 + rng.normal(0, .02, 20)
+    sf, azu, d = rng.normal(5000, 500, 4), rng.normal(9.8, 1, 4), rng.normal(0, 0.02, 4)
+    std = m.band(sf, azu, d, 1.0, 2.0, ms, a, l_, basis.A_pinv).copy()
+    phi = np.zeros((4, len(FEATURES)))
+    F = np.empty((20, 4))
+    for k in range(20):
+        features(sf, azu, d, 1.0, 2.0, ms[k] + 500, a[k], l_[k], L, B, 0.21, phi, None, 0.0)
+        F[k] = (phi * coef).sum(axis=1)
+    c = basis.A_pinv @ F
+    np.testing.assert_allclose(std, np.sqrt((c[1:] ** 2).sum(axis=0)), rtol=1e-10)
+    assert np.all(std > 0)

@@ -200,15 +200,26 @@ class NormalForceMapping:
 
     def band(self, sf_N, az_unsprung_mps2, disp_m, ax_mps2, ay_mps2, sprung_kg: np.ndarray,
              a_m: np.ndarray, l_m: np.ndarray, A_pinv: np.ndarray) -> np.ndarray:
-        """Per-wheel standard deviation from the estimator's collocation samples of (m, a, l)."""
-        F = np.empty((sprung_kg.size, 4))
-        phi = np.zeros((4, N_FEATURES))
-        for k in range(sprung_kg.size):
-            features(sf_N, az_unsprung_mps2, disp_m, ax_mps2, ay_mps2, sprung_kg[k] + self.m_u, a_m[k], l_m[k],
-                     self.L, self.B, self.config.h_s_m, phi, self._vel if self._have_prev else None, self._racc)
-            F[k] = (phi * self.coef).sum(axis=1)
-        c = A_pinv @ F
-        np.sqrt((c[1:] ** 2).sum(axis=0), out=self.result.std_N)
+        """Per-wheel standard deviation from the estimator's collocation samples of (m, a, l).
+
+        Only the roll and pitch features depend on (m, a, l), so the mapped force of every
+        sample is the current force plus those terms' change, vectorised over samples.
+        """
+        L, B = self.L, self.B
+        m = sprung_kg + self.m_u
+        k = m / (L * B)
+        b, r = L - a_m, B - l_m
+        roll = np.column_stack([-b, b, -a_m, a_m]) * (k * ay_mps2)[:, None]
+        pitch = np.column_stack([-r, -l_m, r, l_m]) * (k * ax_mps2)[:, None]
+        sgn = 1.0 if ay_mps2 > 0 else (-1.0 if ay_mps2 < 0 else 0.0)
+        eh = er = 0.0
+        if disp_m is not None:
+            eh = sgn * float(np.sum(disp_m)) / self.config.h_s_m
+            er = sgn * float(disp_m[2] - disp_m[3]) / B
+        c = self.coef
+        F = roll * (c[:, 4] + c[:, 6] * eh + c[:, 7] * er) + pitch * c[:, 5]
+        coef = A_pinv @ F
+        np.sqrt((coef[1:] ** 2).sum(axis=0), out=self.result.std_N)
         return self.result.std_N
 
 
