@@ -102,7 +102,8 @@ class Pipeline:
         u = self._u
         azu = self._g if az_unsprung is None else az_unsprung
         dt = dt_s if dt_s is not None else self.config.estimator.dt_s
-        force = self.mapping.map(self._z, azu, disp, float(u[4]), float(u[5]), ms, res.a_m, res.l_m, dt, yaw_rate)
+        force = self.mapping.map(self._z, azu, disp, float(u[4]), float(u[5]), ms, res.a_m, res.l_m, dt, yaw_rate,
+                                 self._u_az if az_unsprung is not None else None)
         roll = 0.0
         if disp is not None:
             # body roll from the strut displacements: left side up compresses the right struts

@@ -46,17 +46,18 @@ def _pct_static(log, cfg, record_property, name):
     return e["rms_pct_static"]
 
 
-@pytest.mark.parametrize("maneuver,seed", [("dynamic-lap", 2), ("constant-radius-ccw", 1), ("urban", 1)])
+@pytest.mark.parametrize("maneuver,seed", [("dynamic-lap", 2), ("constant-radius-ccw", 1), ("urban", 1),
+                                           ("rural", 1)])
 def test_normal_force_within_2_percent_of_static(calibrated, maneuver, seed, record_property):
     pct = _pct_static(_log(maneuver, seed), calibrated, record_property, maneuver)
     assert np.all(pct <= 2.0)
 
 
-@pytest.mark.parametrize("maneuver,bound", [("sine-sweep", 3.0), ("rural", 4.0)])
+@pytest.mark.parametrize("maneuver,bound", [("sine-sweep", 3.0)])
 def test_normal_force_where_2_percent_is_not_reached(calibrated, maneuver, bound, record_property):
-    # Measured: sine sweep 1.5-1.9 % front but 2.5 % rear; rural (ISO class C, potholes)
-    # 3.2-3.5 %, from tyre dynamics the strut-based mapping cannot see.  Guard the level
-    # reached; the 2 % target is open for these two (closing note).
+    # Measured: sine sweep 0.8-0.9 % front but 2.4-2.5 % rear after calibrating on the lap
+    # alone.  Guard the level reached; the 2 % target is open for the rear wheels in
+    # the sweep (closing note).
     pct = _pct_static(_log(maneuver, 1), calibrated, record_property, maneuver)
     assert np.all(pct <= bound)
 

@@ -41,9 +41,9 @@ import numpy as np
 
 from ..estimation.models import G_MPS2
 
-N_FEATURES = 11
+N_FEATURES = 12
 FEATURES = ("sf_own", "sf_partner", "az_unsprung", "az_unsprung_partner", "roll", "pitch", "eta_height",
-            "eta_roll", "friction", "yaw_acc", "const")
+            "eta_roll", "friction", "yaw_acc", "body_roll", "const")
 FRICTION_VEL_MPS = 0.02          # tanh scale of the strut-velocity friction feature
 PARTNER = (1, 0, 3, 2)
 SIGN_Y = np.array([-1.0, 1.0, -1.0, 1.0])
@@ -61,7 +61,7 @@ class MappingConfig:
     @staticmethod
     def dissertation(unsprung_mass_kg: tuple[float, float, float, float], h_rc_m: float = 0.57,
                      h_pc_m: float = 0.96, h_s_m: float = 0.21) -> "MappingConfig":
-        rows = tuple((1.0, 0.0, float(m_u), 0.0, h_rc_m, h_pc_m, 0.0, 0.0, 0.0, 0.0, 0.0)
+        rows = tuple((1.0, 0.0, float(m_u), 0.0, h_rc_m, h_pc_m, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
                      for m_u in unsprung_mass_kg)
         return MappingConfig(coef=rows, h_s_m=h_s_m)
 
@@ -88,6 +88,8 @@ def features(sf_N: np.ndarray, az_unsprung_mps2: np.ndarray, disp_m: np.ndarray,
     sgn = 1.0 if ay_mps2 > 0 else (-1.0 if ay_mps2 < 0 else 0.0)
     d_sum = float(disp_m[0] + disp_m[1] + disp_m[2] + disp_m[3]) if disp_m is not None else 0.0
     d_roll = float(disp_m[2] - disp_m[3]) if disp_m is not None else 0.0
+    phi_d = (float(disp_m[1] + disp_m[3] - disp_m[0] - disp_m[2]) / (2.0 * track_m)
+             if disp_m is not None else 0.0)
     for i in range(4):
         roll = SIGN_Y[i] * roll_share[i] / (L * B) * m * ay_mps2
         row = out[i]
@@ -104,7 +106,10 @@ def features(sf_N: np.ndarray, az_unsprung_mps2: np.ndarray, disp_m: np.ndarray,
         # yaw acceleration: the share of the axles' lateral link forces that turns the body
         # (I_z r' / L) rather than accelerating it, which ay does not carry
         row[9] = yaw_acc_radps2
-        row[10] = 1.0
+        # body roll from the displacements: the share of the measured ay that is gravity
+        # (g sin phi) rather than lateral acceleration
+        row[10] = SIGN_Y[i] * roll_share[i] / (L * B) * m * G_MPS2 * phi_d
+        row[11] = 1.0
     return out
 
 
@@ -135,18 +140,36 @@ class NormalForceMapping:
         self._prev_r: float | None = None
         self._racc = 0.0
 
-    def strut_velocity(self, disp_m: np.ndarray | None, dt_s: float) -> np.ndarray | None:
-        """Low-passed (5 ms) finite difference of the strut displacements."""
+    def strut_velocity(self, disp_m: np.ndarray | None, dt_s: float,
+                       az_body_mps2: np.ndarray | None = None,
+                       az_unsprung_mps2: np.ndarray | None = None) -> np.ndarray | None:
+        """Strut compression velocity for the friction feature.
+
+        With both accelerometers, a complementary filter: the relative acceleration
+        ``az_unsprung - az_body`` integrated (fast, but drifts) and pulled toward the
+        differentiated displacement (slow, noisy) with a 50 ms time constant; without
+        them, the displacement difference low-passed at 5 ms.
+        """
         if disp_m is None or dt_s <= 0:
             return None
         if not self._have_prev:
             np.copyto(self._prev_d, disp_m)
             self._have_prev = True
-        alpha = 1.0 - math.exp(-dt_s / 0.005)
         np.subtract(disp_m, self._prev_d, out=self._dv)
-        np.multiply(self._dv, alpha / dt_s, out=self._dv)
-        np.multiply(self._vel, 1.0 - alpha, out=self._vel)
-        np.add(self._vel, self._dv, out=self._vel)
+        np.multiply(self._dv, 1.0 / dt_s, out=self._dv)              # raw displacement rate
+        if az_body_mps2 is not None and az_unsprung_mps2 is not None:
+            k = dt_s / 0.05
+            np.subtract(self._dv, self._vel, out=self._dv)
+            np.multiply(self._dv, k, out=self._dv)                    # pull toward the rate
+            np.add(self._vel, self._dv, out=self._vel)
+            np.subtract(az_unsprung_mps2, az_body_mps2, out=self._dv)
+            np.multiply(self._dv, dt_s, out=self._dv)                 # integrate the relative accel
+            np.add(self._vel, self._dv, out=self._vel)
+        else:
+            alpha = 1.0 - math.exp(-dt_s / 0.005)
+            np.multiply(self._dv, alpha, out=self._dv)
+            np.multiply(self._vel, 1.0 - alpha, out=self._vel)
+            np.add(self._vel, self._dv, out=self._vel)
         np.copyto(self._prev_d, disp_m)
         return self._vel
 
@@ -162,13 +185,14 @@ class NormalForceMapping:
         return self._racc
 
     def map(self, sf_N, az_unsprung_mps2, disp_m, ax_mps2, ay_mps2, sprung_mass_kg, a_m, l_m,
-            dt_s: float = 0.001, yaw_rate_radps: float | None = None) -> np.ndarray:
+            dt_s: float = 0.001, yaw_rate_radps: float | None = None,
+            az_body_mps2: np.ndarray | None = None) -> np.ndarray:
         """Normal forces (N, 4) into ``self.result.force_N``.
 
         The same sum as ``features(...) @ coef`` per wheel (tested equal), written with
         Python floats: for four wheels that is three times faster than numpy calls.
         """
-        vel = self.strut_velocity(disp_m, dt_s)
+        vel = self.strut_velocity(disp_m, dt_s, az_body_mps2, az_unsprung_mps2)
         racc = self.yaw_acceleration(yaw_rate_radps, dt_s)
         sf = sf_N.tolist()
         azu = az_unsprung_mps2.tolist()
@@ -176,7 +200,8 @@ class NormalForceMapping:
         m = sprung_mass_kg + self.m_u
         b, r = L - a_m, B - l_m
         k = m / (L * B)
-        roll = (-b * k * ay_mps2, b * k * ay_mps2, -a_m * k * ay_mps2, a_m * k * ay_mps2)
+        share = (-b * k, b * k, -a_m * k, a_m * k)
+        roll = (share[0] * ay_mps2, share[1] * ay_mps2, share[2] * ay_mps2, share[3] * ay_mps2)
         pitch = (-r * k * ax_mps2, -l_m * k * ax_mps2, r * k * ax_mps2, l_m * k * ax_mps2)
         sgn = 1.0 if ay_mps2 > 0 else (-1.0 if ay_mps2 < 0 else 0.0)
         if disp_m is not None:
@@ -185,8 +210,9 @@ class NormalForceMapping:
             er = sgn * (d[2] - d[3]) / B
             v = vel.tolist()
             fr = [math.tanh(x / FRICTION_VEL_MPS) for x in v]
+            phi_g = G_MPS2 * (d[1] + d[3] - d[0] - d[2]) / (2.0 * B)
         else:
-            eh = er = 0.0
+            eh = er = phi_g = 0.0
             fr = [0.0, 0.0, 0.0, 0.0]
         out = self.result.force_N
         C = self._coef_rows
@@ -195,7 +221,8 @@ class NormalForceMapping:
             j = PARTNER[i]
             ro = roll[i]
             out[i] = (c[0] * sf[i] + c[1] * sf[j] + c[2] * azu[i] + c[3] * azu[j] + c[4] * ro
-                      + c[5] * pitch[i] + c[6] * ro * eh + c[7] * ro * er + c[8] * fr[i] + c[9] * racc + c[10])
+                      + c[5] * pitch[i] + c[6] * ro * eh + c[7] * ro * er + c[8] * fr[i] + c[9] * racc
+                      + c[10] * share[i] * phi_g + c[11])
         return out
 
     def band(self, sf_N, az_unsprung_mps2, disp_m, ax_mps2, ay_mps2, sprung_kg: np.ndarray,
@@ -209,15 +236,17 @@ class NormalForceMapping:
         m = sprung_kg + self.m_u
         k = m / (L * B)
         b, r = L - a_m, B - l_m
-        roll = np.column_stack([-b, b, -a_m, a_m]) * (k * ay_mps2)[:, None]
+        share = np.column_stack([-b, b, -a_m, a_m]) * k[:, None]
+        roll = share * ay_mps2
         pitch = np.column_stack([-r, -l_m, r, l_m]) * (k * ax_mps2)[:, None]
         sgn = 1.0 if ay_mps2 > 0 else (-1.0 if ay_mps2 < 0 else 0.0)
-        eh = er = 0.0
+        eh = er = phi_g = 0.0
         if disp_m is not None:
             eh = sgn * float(np.sum(disp_m)) / self.config.h_s_m
             er = sgn * float(disp_m[2] - disp_m[3]) / B
+            phi_g = G_MPS2 * float(disp_m[1] + disp_m[3] - disp_m[0] - disp_m[2]) / (2.0 * B)
         c = self.coef
-        F = roll * (c[:, 4] + c[:, 6] * eh + c[:, 7] * er) + pitch * c[:, 5]
+        F = roll * (c[:, 4] + c[:, 6] * eh + c[:, 7] * er) + pitch * c[:, 5] + share * (phi_g * c[:, 10])
         coef = A_pinv @ F
         np.sqrt((coef[1:] ** 2).sum(axis=0), out=self.result.std_N)
         return self.result.std_N
