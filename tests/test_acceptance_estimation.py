@@ -3,6 +3,8 @@
 Each drive is simulated fresh from a fixed seed (deterministic), then analysed with
 the same code as ``rt analyze``.  Takes about a minute.
 """
+import pathlib
+
 import pytest
 
 from rt.config import ControllerConfig, vehicle_from_sidecar
@@ -16,7 +18,7 @@ from tools.sim.vehicle import load_vehicle
 def _scores(maneuver, suspension="soft", seed=1):
     veh = load_vehicle(suspension=suspension)
     res = simulate(veh, MANEUVERS[maneuver](seed=seed), seed=seed)
-    log = DriveLog(path=__import__("pathlib").Path(f"{maneuver}.csv.gz"), columns=res.columns, sidecar=res.sidecar)
+    log = DriveLog(path=pathlib.Path(f"{maneuver}.csv.gz"), columns=res.columns, sidecar=res.sidecar)
     a = analyze(log, ControllerConfig(vehicle=vehicle_from_sidecar(res.sidecar)))
     return next(iter(a.scores.values()))
 

@@ -113,7 +113,6 @@ def test_sqrt_mode_equals_the_exact_linear_kalman_filter():
     f = RegressionGpcEkf(_LinearModel(), cfg)
     f._gate.fill(1.0)
     f._gates_open = True                          # compare the update itself, ungated
-    f.config  # noqa: B018
     x = np.array(cfg.prior_mean)
     P = np.diag(np.square(cfg.prior_std))
     R = np.diag(cfg.meas_var)

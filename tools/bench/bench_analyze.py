@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import pathlib
 import platform
 import sys
 import time
@@ -34,7 +35,7 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     res = simulate(load_vehicle(), MANEUVERS["rural"](seed=1, duration_s=args.duration), seed=1)
     sim_wall = time.perf_counter() - t0
-    log = DriveLog(path=__import__("pathlib").Path("rural.csv.gz"), columns=res.columns, sidecar=res.sidecar)
+    log = DriveLog(path=pathlib.Path("rural.csv.gz"), columns=res.columns, sidecar=res.sidecar)
     cfg = ControllerConfig(vehicle=vehicle_from_sidecar(res.sidecar))
     t0 = time.perf_counter()
     a = analyze(log, cfg)
