@@ -61,6 +61,8 @@ class Pipeline:
         self._k = 0
         self._latched = False
         self._resets_seen = 0
+        self._L, self._B = veh.wheelbase_m, veh.track_m
+        self._dt = config.estimator.dt_s
         self._std_limit = 2.0 * float(max(config.estimator.conv_std[:4]))
         self.result = PipelineResult(self.estimator.result, self.monitor.result, self.mapping.result.force_N,
                                      self.mapping.result.std_N, self._static)
@@ -87,42 +89,43 @@ class Pipeline:
         return self._step(az_unsprung, disp, dt_s, inputs_valid, yaw_rate)
 
     def _step(self, az_unsprung, disp, dt_s, inputs_valid, yaw_rate) -> PipelineResult:
+        # Scalars are taken out as Python floats once: numpy scalar arithmetic is several
+        # times slower, and this stage runs at 1 kHz.
         res = self.result
         est = self.estimator.step_in_place()
         self._k += 1
-        veh = self.config.vehicle
-        m = est.mean
-        mf, mr = m[0] + m[1], m[2] + m[3]
-        ms = mf + mr
-        res.sprung_mass_kg = ms
-        res.a_m = mr * veh.wheelbase_m / ms if ms > 0 else math.nan          # [124]
-        res.l_m = (m[1] + m[3]) * veh.track_m / ms if ms > 0 else math.nan   # [125]
+        L, B = self._L, self._B
+        m0, m1, m2, m3 = est.mean.tolist()[:4]
+        ms = m0 + m1 + m2 + m3
+        a_m = (m2 + m3) * L / ms if ms > 0 else math.nan                    # [124]
+        l_m = (m1 + m3) * B / ms if ms > 0 else math.nan                    # [125]
+        res.sprung_mass_kg, res.a_m, res.l_m = ms, a_m, l_m
         if self._k % _G_STD_EVERY == 0:
             self._refresh_spread(az_unsprung, disp)
-        u = self._u
+        ax, ay = self._u[4:6].tolist()
         azu = self._g if az_unsprung is None else az_unsprung
-        dt = dt_s if dt_s is not None else self.config.estimator.dt_s
-        force = self.mapping.map(self._z, azu, disp, float(u[4]), float(u[5]), ms, res.a_m, res.l_m, dt, yaw_rate,
+        dt = dt_s if dt_s is not None else self._dt
+        force = self.mapping.map(self._z, azu, disp, ax, ay, ms, a_m, l_m, dt, yaw_rate,
                                  self._u_az if az_unsprung is not None else None)
         roll = 0.0
         if disp is not None:
             # body roll from the strut displacements: left side up compresses the right struts
-            roll = float((disp[1] + disp[3]) - (disp[0] + disp[2])) / (2.0 * veh.track_m)
+            d0, d1, d2, d3 = disp.tolist()
+            roll = ((d1 + d3) - (d0 + d2)) / (2.0 * B)
         # Valid once all corner masses have converged, and until the estimator resets,
         # a mass spread grows past twice its convergence bound, or an input goes stale:
         # a latch, so the warning output does not flicker with the converged flags.
-        conv = est.converged
         if est.resets != self._resets_seen:
             self._resets_seen = est.resets
             self._latched = False
-        if conv[0] and conv[1] and conv[2] and conv[3]:
+        c0, c1, c2, c3 = est.converged.tolist()[:4]
+        if c0 and c1 and c2 and c3:
             self._latched = True
-        elif self._latched and float(est.std[:4].max()) > self._std_limit:
+        elif self._latched and max(est.std.tolist()[:4]) > self._std_limit:
             self._latched = False
         valid = bool(inputs_valid and self._latched)
         res.valid = valid
-        self.monitor.step(dt, force, self._static,
-                          float(u[5]), roll, res.l_m, veh.track_m - res.l_m, res.sigma_l_m, valid)
+        self.monitor.step(dt, force, self._static, ay, roll, l_m, B - l_m, res.sigma_l_m, valid)
         return res
 
     def _refresh_spread(self, az_unsprung=None, disp=None) -> None:
