@@ -132,8 +132,11 @@ def load_config(path: str | Path | None = None) -> ControllerConfig:
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{p}: not valid TOML: {e}") from None
     for section in data:
-        if section not in ("vehicle", "estimator", "stability", "calibration", "bus", "loop", "diagnostics"):
-            raise ConfigError(f"{p}: unknown section [{section}]")
+        if section not in ("vehicle", "estimator", "stability", "calibration"):
+            # [bus], [loop] and [diagnostics] belong to the CAN runtime, which is not here
+            # yet: refuse them rather than accept settings that would silently do nothing
+            raise ConfigError(f"{p}: unknown section [{section}] (known: vehicle, estimator, stability, "
+                              f"calibration)")
     veh = _vehicle_from(data.get("vehicle", {}), f"{p}: vehicle")
     est = _estimator_from(data.get("estimator", {}), f"{p}: estimator")
     stab = _dataclass_from(StabilityConfig, data.get("stability", {}), f"{p}: stability")

@@ -47,3 +47,12 @@ def test_cli_errors(tmp_path, capsys):
     bad.write_text("[calibration.fl]\nsf_owm = 1.0\n")
     with pytest.raises(ValueError, match="unknown coefficient"):
         load_config(bad)
+
+
+def test_unsupported_config_sections_are_refused(tmp_path):
+    p = tmp_path / "c.toml"
+    p.write_text("[bus]\ninterface = 'socketcan'\n")
+    with pytest.raises(ValueError, match=r"unknown section \[bus\]"):
+        load_config(p)
+    p.write_text("[stability]\nwarning_ltr = 0.7\n")
+    assert load_config(p).stability.warning_ltr == 0.7
