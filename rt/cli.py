@@ -37,6 +37,9 @@ def build_parser() -> argparse.ArgumentParser:
     from tools.calibrate.calibrate import add_parser as add_calibrate
 
     add_calibrate(sub)
+    from .run import add_parser as add_run
+
+    add_run(sub)
     return ap
 
 

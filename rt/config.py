@@ -5,6 +5,10 @@ Every error names the key, the bad value and what is allowed.  Sections:
 ``[vehicle]``    geometry the user knows before driving (wheelbase, track, unsprung masses);
 ``[estimator]``  HFLTM gPC-EKF tuning: ``mode`` and any :class:`GpcEkfConfig` field;
                  unset fields take :func:`rt.estimation.hfltm_config`'s defaults.
+``[stability]``  warning thresholds (:class:`StabilityConfig`).
+``[calibration.fl|fr|rl|rr]`` the normal-force mapping (``rt calibrate`` writes it).
+``[bus]``        the CAN interface (:class:`BusConfig`).
+``[loop]``       the fixed-rate loop and its real-time setup (:class:`LoopConfig`).
 
 The shipped default estimator mode is ``sqrt``: on the simulator's drives it is
 the one that meets the accuracy targets (see README); ``mode = "seed"`` gives the
@@ -44,12 +48,65 @@ class VehicleConfig:
         return self
 
 
+INTERFACES = ("socketcan", "virtual", "udp_multicast")
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    interface: str = "virtual"            # socketcan | virtual | udp_multicast
+    channel: str = "rt"                   # can0 / vcan0 / a virtual channel / a multicast group ("rt": default group)
+    dbc: str = ""                         # empty: the shipped dbc/rt.dbc
+    receive_buffer_bytes: int = 1 << 20   # SO_RCVBUF on socketcan; ~1 s of full sensor traffic (5 kframes/s)
+    tx_retries: int = 2                   # immediate retries of a send that found no buffer space
+    reconnect_min_s: float = 0.1          # backoff after the interface went down: doubles up to max
+    reconnect_max_s: float = 5.0
+    kernel_filters: bool = True           # socketcan: only the IDs the controller reads reach user space
+
+    def validate(self, where: str = "bus") -> "BusConfig":
+        if self.interface not in INTERFACES:
+            raise ConfigError(f"{where}.interface = {self.interface!r}: must be one of {', '.join(INTERFACES)}")
+        if not isinstance(self.channel, str) or not self.channel:
+            raise ConfigError(f"{where}.channel = {self.channel!r}: must be a non-empty string")
+        _range(f"{where}.tx_retries", self.tx_retries, 0, 10)
+        _range(f"{where}.reconnect_min_s", self.reconnect_min_s, 0.001, 600)
+        _range(f"{where}.reconnect_max_s", self.reconnect_max_s, self.reconnect_min_s, 600)
+        _range(f"{where}.receive_buffer_bytes", self.receive_buffer_bytes, 0, 1 << 28)
+        return self
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    rate_hz: float = 1000.0               # the method's 1 ms step (ESTIMATION.md)
+    time_scale: float = 1.0               # drive seconds per wall second: < 1 slows everything (HIL in a VM)
+    spin_us: float = 200.0                # sleep until this long before the deadline, then spin
+    stale_factor: float = 10.0            # an input group is stale after this many of its cycle times
+    sched_fifo_priority: int = 0          # 1..99 asks for SCHED_FIFO; 0 leaves the scheduler alone
+    cpu_affinity: tuple[int, ...] = ()    # CPUs to pin the loop to; empty leaves it
+    gc_freeze: bool = True                # gc.collect + gc.freeze + gc.disable at start (openpilot does)
+
+    def validate(self, where: str = "loop") -> "LoopConfig":
+        _range(f"{where}.rate_hz", self.rate_hz, 1.0, 5000.0)
+        _range(f"{where}.time_scale", self.time_scale, 0.001, 100.0)
+        _range(f"{where}.spin_us", self.spin_us, 0.0, 5000.0)
+        _range(f"{where}.stale_factor", self.stale_factor, 2.0, 1000.0)
+        _range(f"{where}.sched_fifo_priority", self.sched_fifo_priority, 0, 99)
+        for c in self.cpu_affinity:
+            _range(f"{where}.cpu_affinity[]", c, 0, 4095)
+        return self
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.rate_hz
+
+
 @dataclass(frozen=True)
 class ControllerConfig:
     vehicle: VehicleConfig = field(default_factory=VehicleConfig)
     estimator: GpcEkfConfig = field(default_factory=lambda: hfltm_config("sqrt"))
     mapping: MappingConfig = field(default_factory=MappingConfig)      # empty: Table 9.1 defaults
     stability: StabilityConfig = field(default_factory=StabilityConfig)
+    bus: BusConfig = field(default_factory=BusConfig)
+    loop: LoopConfig = field(default_factory=LoopConfig)
     source: str = "built-in defaults"
 
     def __post_init__(self) -> None:
@@ -57,6 +114,8 @@ class ControllerConfig:
             object.__setattr__(self, "mapping", MappingConfig.dissertation(self.vehicle.unsprung_mass_kg))
         self.mapping.validate()
         self.stability.validate()
+        self.bus.validate()
+        self.loop.validate()
 
 
 def _range(key: str, val: Any, lo: float, hi: float) -> None:
@@ -132,19 +191,62 @@ def load_config(path: str | Path | None = None) -> ControllerConfig:
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{p}: not valid TOML: {e}") from None
     for section in data:
-        if section not in ("vehicle", "estimator", "stability", "calibration"):
-            # [bus], [loop] and [diagnostics] belong to the CAN runtime, which is not here
-            # yet: refuse them rather than accept settings that would silently do nothing
-            raise ConfigError(f"{p}: unknown section [{section}] (known: vehicle, estimator, stability, "
-                              f"calibration)")
+        if section not in _SECTIONS:
+            # [diagnostics] belongs to the Zenoh publisher, which is not here yet: refused
+            # rather than accepted and silently ignored
+            raise ConfigError(f"{p}: unknown section [{section}] (known: {', '.join(_SECTIONS)})")
     veh = _vehicle_from(data.get("vehicle", {}), f"{p}: vehicle")
     est = _estimator_from(data.get("estimator", {}), f"{p}: estimator")
     stab = _dataclass_from(StabilityConfig, data.get("stability", {}), f"{p}: stability")
     mapping = _mapping_from(data.get("calibration"), veh, f"{p}: calibration")
+    bus = _typed_from(BusConfig, data.get("bus", {}), f"{p}: bus")
+    loop = _typed_from(LoopConfig, data.get("loop", {}), f"{p}: loop")
+    if abs(est.dt_s * loop.rate_hz - 1.0) > 1e-9:
+        # the filter's random walk and windows are in drive time: one loop tick is one step
+        est = dataclasses.replace(est, dt_s=1.0 / loop.rate_hz)
     try:
-        return ControllerConfig(vehicle=veh, estimator=est, mapping=mapping, stability=stab, source=str(p))
+        return ControllerConfig(vehicle=veh, estimator=est, mapping=mapping, stability=stab, bus=bus, loop=loop,
+                                source=str(p))
     except ValueError as e:
         raise ConfigError(f"{p}: {e}") from None
+
+
+_SECTIONS = ("vehicle", "estimator", "stability", "calibration", "bus", "loop")
+
+
+def _typed_from(cls, table: dict[str, Any], where: str):
+    """A frozen dataclass from a TOML table, each value checked against its field's type."""
+    if not isinstance(table, dict):
+        raise ConfigError(f"{where}: must be a table")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    kw: dict[str, Any] = {}
+    for k, v in table.items():
+        if k not in fields:
+            raise ConfigError(f"{where}.{k}: unknown key (known: {', '.join(fields)})")
+        default = fields[k].default if fields[k].default is not dataclasses.MISSING else fields[k].default_factory()
+        if isinstance(default, bool):
+            if not isinstance(v, bool):
+                raise ConfigError(f"{where}.{k} = {v!r}: must be true or false")
+        elif isinstance(default, str):
+            if not isinstance(v, str):
+                raise ConfigError(f"{where}.{k} = {v!r}: must be a string")
+        elif isinstance(default, tuple):
+            if not isinstance(v, list) or not all(isinstance(x, int) and not isinstance(x, bool) for x in v):
+                raise ConfigError(f"{where}.{k} = {v!r}: must be a list of integers")
+            v = tuple(v)
+        elif isinstance(default, int):
+            if not isinstance(v, int) or isinstance(v, bool):
+                raise ConfigError(f"{where}.{k} = {v!r}: must be an integer")
+        else:
+            _range(f"{where}.{k}", v, -1e12, 1e12)
+            v = float(v)
+        kw[k] = v
+    try:
+        return cls(**kw).validate(where)
+    except ConfigError:
+        raise
+    except ValueError as e:
+        raise ConfigError(f"{where}: {e}") from None
 
 
 def _dataclass_from(cls, table: dict[str, Any], where: str):

@@ -62,6 +62,7 @@ class Pipeline:
         self._latched = False
         self._resets_seen = 0
         self._L, self._B = veh.wheelbase_m, veh.track_m
+        self._P = None
         self._dt = config.estimator.dt_s
         self._std_limit = 2.0 * float(max(config.estimator.conv_std[:4]))
         self.result = PipelineResult(self.estimator.result, self.monitor.result, self.mapping.result.force_N,
@@ -100,8 +101,14 @@ class Pipeline:
         a_m = (m2 + m3) * L / ms if ms > 0 else math.nan                    # [124]
         l_m = (m1 + m3) * B / ms if ms > 0 else math.nan                    # [125]
         res.sprung_mass_kg, res.a_m, res.l_m = ms, a_m, l_m
-        if self._k % _G_STD_EVERY == 0:
-            self._refresh_spread(az_unsprung, disp)
+        # the 10 Hz refreshes run on different steps so that no single step carries both
+        # (the loop's compute p99 is set by its heaviest tick)
+        # (and off the filter's own periodic steps, k % 10 == 0 and k % 50 in {1, 2})
+        phase = self._k % _G_STD_EVERY
+        if phase == 5:
+            self._refresh_spread()
+        elif phase == 55:
+            self._refresh_band(az_unsprung, disp)
         ax, ay = self._u[4:6].tolist()
         azu = self._g if az_unsprung is None else az_unsprung
         dt = dt_s if dt_s is not None else self._dt
@@ -128,8 +135,8 @@ class Pipeline:
         self.monitor.step(dt, force, self._static, ay, roll, l_m, B - l_m, res.sigma_l_m, valid)
         return res
 
-    def _refresh_spread(self, az_unsprung=None, disp=None) -> None:
-        """Mass/CG standard deviations, static loads and the normal-force band (periodic)."""
+    def _refresh_spread(self) -> None:
+        """Mass/CG standard deviations and static loads (periodic)."""
         res = self.result
         veh = self.config.vehicle
         g = self.geometry()
@@ -137,12 +144,17 @@ class Pipeline:
             return
         np.copyto(self._static, static_loads(g["sprung_mass_kg"], g["a_m"], g["l_m"], veh.wheelbase_m,
                                              veh.track_m, veh.unsprung_mass_kg))
-        gs, P = self._geometry_samples()
+        gs, self._P = self._geometry_samples()
         res.sigma_m_kg, res.sigma_a_m, res.sigma_l_m = gs
-        if self._k > 0:
-            u = self._u
-            self.mapping.band(self._z, self._g if az_unsprung is None else az_unsprung, disp, float(u[4]),
-                              float(u[5]), P[0], P[1], P[2], self.estimator.basis.A_pinv)
+
+    def _refresh_band(self, az_unsprung=None, disp=None) -> None:
+        """The normal-force band from the gPC samples of mass and CG (periodic)."""
+        P = self._P
+        if P is None:
+            return
+        u = self._u
+        self.mapping.band(self._z, self._g if az_unsprung is None else az_unsprung, disp, float(u[4]),
+                          float(u[5]), P[0], P[1], P[2], self.estimator.basis.A_pinv)
 
     def _geometry_samples(self):
         est = self.estimator

@@ -1,0 +1,198 @@
+"""python-can buses from config, and a link that never blocks the loop.
+
+``make_bus`` builds ``socketcan`` (``can0``, ``vcan0``: kernel ID filters, enlarged
+receive buffer), python-can ``virtual`` (one process) or ``udp_multicast`` (across
+processes; only ever inside a private network namespace, see ENVIRONMENT.md).
+
+:class:`BusLink` wraps one bus for the fixed-rate loop and handles the traps that
+python-can and SocketCAN set (issue 5):
+
+- SocketCAN receive timestamps are wall-clock (``CLOCK_REALTIME``): converted once
+  here to the monotonic clock the loop runs on; a timestamp that is in the future
+  or older than a second (a wall-clock step) is replaced by the receive time and
+  counted.
+- ``BusState`` reads ``ACTIVE`` on socketcan whatever the controller state: bus-off
+  and error-passive show only as error frames (which bypass the ID filters, and
+  python-can receives them by default); they are counted here, bus-off separately.
+- ``send()`` raises ``CanOperationError`` on ENOBUFS ("No buffer space available")
+  even with a timeout (default ``txqueuelen`` is 10): sends use ``timeout=0``, are
+  retried a bounded number of times within the tick, then dropped and counted.
+- An interface that goes down (ENETDOWN, ENODEV, a closed socket) marks the link
+  down; it is reopened with exponential backoff, each attempt and success counted.
+- The ``virtual`` bus deep-copies every frame into every other receiver's unbounded
+  queue: a sender that outruns its receiver grows memory instead of dropping.  The
+  loop drains every tick, so this only matters for senders (the replay tool paces).
+"""
+from __future__ import annotations
+
+import errno
+import socket
+import time
+from dataclasses import dataclass, field
+
+import can
+
+from ..config import INTERFACES, BusConfig
+
+__all__ = ["BusConfig", "BusLink", "BusStats", "make_bus", "INTERFACES"]
+
+CAN_ERR_BUSOFF = 0x040          # linux/can/error.h: error class in the error frame's ID
+_DOWN_ERRNOS = {errno.ENETDOWN, errno.ENODEV, errno.ENXIO, errno.EBADF, errno.ENETUNREACH}
+
+
+def make_bus(cfg: BusConfig, rx_ids: list[int] | None = None) -> can.BusABC:
+    """Open the configured bus; ``rx_ids`` become kernel filters on socketcan."""
+    cfg.validate()
+    if cfg.interface == "socketcan":
+        filters = None
+        if cfg.kernel_filters and rx_ids:
+            filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in rx_ids]
+        bus = can.Bus(interface="socketcan", channel=cfg.channel, can_filters=filters,
+                      receive_own_messages=False)
+        sock = getattr(bus, "socket", None)
+        if sock is not None and cfg.receive_buffer_bytes:
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, cfg.receive_buffer_bytes)
+            except OSError:
+                pass                      # capped by net.core.rmem_max; the actual size is reported
+        return bus
+    if cfg.interface == "virtual":
+        return can.Bus(interface="virtual", channel=cfg.channel, receive_own_messages=False)
+    # udp_multicast: no kernel filters (python-can would filter in user space; the codec
+    # counts unknown IDs instead).  "rt" picks python-can's IPv4 default group, which the
+    # private-namespace recipe routes onto loopback.
+    from can.interfaces.udp_multicast import UdpMulticastBus
+    group = UdpMulticastBus.DEFAULT_GROUP_IPv4 if cfg.channel == "rt" else cfg.channel
+    return can.Bus(interface="udp_multicast", channel=group, receive_own_messages=False)
+
+
+@dataclass
+class BusStats:
+    rx_frames: int = 0
+    rx_error_frames: int = 0
+    rx_bus_off: int = 0
+    rx_ts_fixed: int = 0                  # timestamps replaced by the receive time (clock step)
+    tx_frames: int = 0
+    tx_retries: int = 0
+    tx_dropped: int = 0
+    down_events: int = 0
+    reconnect_attempts: int = 0
+    reconnects: int = 0
+    last_error: str = ""
+    rcvbuf_bytes: int = 0
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+@dataclass
+class BusLink:
+    """A bus as the loop uses it: ``recv_nowait``, ``send``, reconnect on ``service``."""
+
+    cfg: BusConfig
+    rx_ids: list[int] | None = None
+    stats: BusStats = field(default_factory=BusStats)
+    bus: can.BusABC | None = None
+
+    def __post_init__(self) -> None:
+        self._retry_at = 0.0
+        self._backoff = self.cfg.reconnect_min_s
+        # wall -> monotonic offset, measured once (see module docstring)
+        self._wall_minus_mono = time.time() - time.monotonic()
+        if self.bus is None:
+            self.bus = make_bus(self.cfg, self.rx_ids)     # start-up: errors propagate to the user
+        self._note_rcvbuf()
+
+    def _note_rcvbuf(self) -> None:
+        sock = getattr(self.bus, "socket", None)
+        try:
+            self.stats.rcvbuf_bytes = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) if sock else 0
+        except OSError:
+            self.stats.rcvbuf_bytes = 0
+
+    @property
+    def up(self) -> bool:
+        return self.bus is not None
+
+    def recv_nowait(self) -> can.Message | None:
+        """One pending data frame or None; error frames are counted and skipped."""
+        bus = self.bus
+        if bus is None:
+            return None
+        while True:
+            try:
+                msg = bus.recv(0.0)
+            except (can.CanError, OSError, ValueError) as e:
+                self._down(e)
+                return None
+            if msg is None:
+                return None
+            if msg.is_error_frame:
+                self.stats.rx_error_frames += 1
+                if msg.arbitration_id & CAN_ERR_BUSOFF:
+                    self.stats.rx_bus_off += 1
+                continue
+            self.stats.rx_frames += 1
+            ts = msg.timestamp - self._wall_minus_mono
+            now_mono = time.monotonic()
+            if not (now_mono - 1.0 <= ts <= now_mono + 0.001):
+                ts = now_mono
+                self.stats.rx_ts_fixed += 1
+            msg.timestamp = ts
+            return msg
+
+    def send(self, msg: can.Message) -> bool:
+        """Send without blocking; bounded retry on no-buffer-space; False if dropped."""
+        bus = self.bus
+        if bus is None:
+            self.stats.tx_dropped += 1
+            return False
+        for attempt in range(self.cfg.tx_retries + 1):
+            try:
+                bus.send(msg, timeout=0.0)
+                self.stats.tx_frames += 1
+                return True
+            except (can.CanError, OSError) as e:
+                code = getattr(e, "error_code", None) or getattr(e, "errno", None)
+                if code in _DOWN_ERRNOS or "Network is down" in str(e) or "Bad file descriptor" in str(e):
+                    self._down(e)
+                    break
+                self.stats.last_error = str(e)[:120]
+                if attempt < self.cfg.tx_retries:
+                    self.stats.tx_retries += 1
+        self.stats.tx_dropped += 1
+        return False
+
+    def _down(self, e: BaseException) -> None:
+        self.stats.down_events += 1
+        self.stats.last_error = str(e)[:120]
+        try:
+            if self.bus is not None:
+                self.bus.shutdown()
+        except Exception:        # shutting down a broken socket may itself fail; it is gone anyway
+            pass
+        self.bus = None
+        self._retry_at = time.monotonic() + self._backoff
+
+    def service(self, now_mono: float) -> None:
+        """Called once per tick: reopen a down interface when its backoff has passed."""
+        if self.bus is not None or now_mono < self._retry_at:
+            return
+        self.stats.reconnect_attempts += 1
+        try:
+            self.bus = make_bus(self.cfg, self.rx_ids)
+        except (can.CanError, OSError, ValueError) as e:
+            self.stats.last_error = str(e)[:120]
+            self._backoff = min(2.0 * self._backoff, self.cfg.reconnect_max_s)
+            self._retry_at = now_mono + self._backoff
+            return
+        self.stats.reconnects += 1
+        self._backoff = self.cfg.reconnect_min_s
+        self._note_rcvbuf()
+
+    def close(self) -> None:
+        if self.bus is not None:
+            try:
+                self.bus.shutdown()
+            finally:
+                self.bus = None

@@ -1,0 +1,106 @@
+"""``rt run``: the controller on a CAN bus until SIGINT/SIGTERM (or ``--duration``)."""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import signal
+import sys
+
+from .config import INTERFACES, ConfigError, load_config
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "run", help="run the controller on a CAN bus (frames in, warnings out)",
+        description="Run the fixed-rate controller: read strut and IMU frames (dbc/rt.dbc), estimate mass, "
+                    "CG and roll/pitch centres, map tyre normal forces and send STABILITY, NORMAL_FORCES, "
+                    "ESTIMATES_* and CONTROLLER_STATUS frames. Stops cleanly on Ctrl-C / SIGTERM. "
+                    "Example: rt run --config config/defender110.toml --interface socketcan --channel can0",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--config", help="controller TOML (vehicle, calibration, estimator, stability, bus, loop); "
+                                    "omitted: built-in defaults for the simulator's Defender-like vehicle")
+    p.add_argument("--interface", choices=INTERFACES, help="override [bus].interface")
+    p.add_argument("--channel", help="override [bus].channel (can0, vcan0, a virtual channel, a multicast group)")
+    p.add_argument("--rate-hz", type=float, help="override [loop].rate_hz")
+    p.add_argument("--time-scale", type=float, help="override [loop].time_scale (drive s per wall s; "
+                                                     "0.05 lets a slow VM keep up)")
+    p.add_argument("--duration", type=float, help="stop after this many wall seconds (default: until signalled)")
+    p.add_argument("--status-every", type=float, default=5.0, help="seconds between status lines on stderr; 0 = off")
+    p.add_argument("--summary-json", help="write the final counters, timing and estimates to this file")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        cfg = load_config(args.config)
+        bus = cfg.bus
+        if args.interface:
+            bus = dataclasses.replace(bus, interface=args.interface)
+        if args.channel:
+            bus = dataclasses.replace(bus, channel=args.channel)
+        loop = cfg.loop
+        if args.rate_hz is not None:
+            loop = dataclasses.replace(loop, rate_hz=args.rate_hz)
+        if args.time_scale is not None:
+            loop = dataclasses.replace(loop, time_scale=args.time_scale)
+        est = dataclasses.replace(cfg.estimator, dt_s=1.0 / loop.rate_hz)
+        cfg = dataclasses.replace(cfg, bus=bus.validate("--interface/--channel"), loop=loop.validate("--rate-hz"),
+                                  estimator=est)
+    except (ConfigError, ValueError) as e:
+        print(f"rt run: {e}", file=sys.stderr)
+        return 2
+    from .runtime import Controller, apply_realtime
+
+    try:
+        ctrl = Controller(cfg)
+    except (OSError, ValueError) as e:
+        print(f"rt run: cannot open {cfg.bus.interface} channel {cfg.bus.channel!r}: {e}", file=sys.stderr)
+        return 3
+    except Exception as e:  # python-can raises CanInitializationError and others: name them all plainly
+        print(f"rt run: cannot open {cfg.bus.interface} channel {cfg.bus.channel!r}: {type(e).__name__}: {e}",
+              file=sys.stderr)
+        return 3
+
+    def _stop(signum, frame):
+        ctrl.stop()
+
+    signal.signal(signal.SIGINT, _stop)
+    signal.signal(signal.SIGTERM, _stop)
+    rt_report = apply_realtime(cfg.loop)
+    print(f"rt run: {cfg.bus.interface}:{cfg.bus.channel} at {cfg.loop.rate_hz:g} Hz "
+          f"(time scale {cfg.loop.time_scale:g}); config {cfg.source}; "
+          + "; ".join(f"{k}: {v}" for k, v in rt_report.items()), file=sys.stderr, flush=True)
+    every = args.status_every
+    state = {"next": every}
+
+    def on_second(c) -> None:
+        if every <= 0 or c.uptime_s / cfg.loop.time_scale < state["next"]:
+            return
+        state["next"] += every
+        r = c.pipe.result
+        p = c.stats.percentiles()
+        try:
+            print(f"t {c.uptime_s:7.1f} s  m {r.sprung_mass_kg:7.1f} kg  a {r.a_m:5.3f} m  l {r.l_m:5.3f} m  "
+                  f"level {c.pipe.result.stability.level}  stale 0x{c.stale_mask:02x}  "
+                  f"late p99 {p.get('lateness_p99_us', 0):.0f} us  compute p99 {p.get('compute_p99_us', 0):.0f} us  "
+                  f"overruns {c.stats.overruns}", file=sys.stderr, flush=True)
+        except (BlockingIOError, BrokenPipeError):
+            pass                      # a stuck stderr never stalls the loop
+
+    try:
+        ctrl.run(args.duration, on_second)
+    finally:
+        summary = ctrl.summary()
+        summary["realtime"] = rt_report
+        ctrl.close()
+    if args.summary_json:
+        with open(args.summary_json, "w") as f:
+            json.dump(summary, f, indent=1, default=float)
+    e = summary["estimates"]
+    print(f"rt run: stopped after {summary['ticks']} ticks; overruns {summary['overruns']}; "
+          f"lateness p99 {summary.get('lateness_p99_us', float('nan')):.0f} us; "
+          f"compute p99 {summary.get('compute_p99_us', float('nan')):.0f} us; "
+          f"sprung mass {e['sprung_mass_kg']:.1f} kg, a {e['a_m']:.3f} m, l {e['l_m']:.3f} m",
+          file=sys.stderr)
+    return 0

@@ -1,0 +1,385 @@
+"""The fixed-rate loop: CAN frames in, estimates, normal forces and warnings out.
+
+Each tick (default 1 kHz, the method's 1 ms step), in this order:
+
+1. drain every pending frame without blocking; each known ID updates its
+   :class:`~rt.drivers.inputs.InputGroup` in place, unknown IDs are counted;
+2. judge every input group (fresh, counter, CRC, DLC: ``inputs.py``);
+3. copy the samples into the estimator's buffers and run the :class:`~rt.pipeline.Pipeline`
+   (HFLTM gPC-EKF, normal-force mapping, stability);
+4. encode and send the output frames whose cycle time has come.
+
+Degraded modes (all counted, all visible in CONTROLLER_STATUS.STALE_INPUTS):
+IMU stale -> estimator frozen (its ax, ay are HFLTM inputs) and warnings ``INVALID``;
+one strut stale -> estimator frozen, that corner's FZ_VALID cleared and warnings
+``INVALID`` (the load-transfer ratio needs all four wheels); inputs back -> the
+estimator resumes from where it was frozen.
+
+Time: ``tick(now_s)`` takes the controller clock (monotonic seconds, multiplied by
+``loop.time_scale`` so that a time-scaled HIL run sees drive time); the core reads no
+clock.  ``run()`` is the absolute-deadline scheduler: sleep until ``spin_us`` before the
+deadline, spin to it, ``next += period``; an overrun is counted and the missed ticks
+are skipped (re-anchored), never caught up in a burst.
+"""
+from __future__ import annotations
+
+import gc
+import math
+import os
+import time
+from dataclasses import dataclass, field
+
+import can
+import numpy as np
+
+from .config import ControllerConfig
+from .drivers.bus import BusLink
+from .drivers.codec import DEFAULT_DBC, Codec
+from .drivers.inputs import InputGroup
+from .pipeline import Pipeline
+from .stability.warnings import Level
+
+__all__ = ["Controller", "LoopStats", "apply_realtime", "STALE_BITS"]
+
+CORNER_MSGS = ("STRUT_FL", "STRUT_FR", "STRUT_RL", "STRUT_RR")
+#: CONTROLLER_STATUS.STALE_INPUTS bit per input message (dbc/rt.dbc says the same)
+STALE_BITS = {"STRUT_FL": 0, "STRUT_FR": 1, "STRUT_RL": 2, "STRUT_RR": 3, "IMU_MOTION": 4, "IMU_AUX": 5,
+              "VEHICLE_SPEED": 6}
+_RING = 1 << 16                 # ticks kept for the timing percentiles (65 s at 1 kHz)
+#: first-send offsets (s): no two outputs ever fall due on the same tick (cycles 20/50/100/100/100 ms)
+OUTPUT_PHASE_S = {"STABILITY": 0.0, "NORMAL_FORCES": 0.003, "ESTIMATES_MASS": 0.007, "ESTIMATES_GEOMETRY": 0.013,
+                  "CONTROLLER_STATUS": 0.017}
+
+
+@dataclass
+class LoopStats:
+    ticks: int = 0
+    overruns: int = 0            # ticks whose work ended after the next deadline
+    skipped_ticks: int = 0       # deadlines given up after an overrun (re-anchored)
+    unknown_ids: int = 0
+    remote_or_fd: int = 0
+    estimator_steps: int = 0
+    frozen_ticks: int = 0
+    invalid_ticks: int = 0
+    tx_due: int = 0
+    gc_collections: int = 0
+    lateness_ns: np.ndarray = field(default_factory=lambda: np.zeros(_RING, dtype=np.int64))
+    compute_ns: np.ndarray = field(default_factory=lambda: np.zeros(_RING, dtype=np.int64))
+    max_lateness_ns: int = 0
+    max_compute_ns: int = 0
+
+    def record(self, late_ns: int, comp_ns: int) -> None:
+        i = self.ticks & (_RING - 1)
+        self.lateness_ns[i] = late_ns
+        self.compute_ns[i] = comp_ns
+        if late_ns > self.max_lateness_ns:
+            self.max_lateness_ns = late_ns
+        if comp_ns > self.max_compute_ns:
+            self.max_compute_ns = comp_ns
+
+    def percentiles(self) -> dict[str, float]:
+        n = min(self.ticks, _RING)
+        if n == 0:
+            return {}
+        lat = self.lateness_ns[:n] / 1e3
+        comp = self.compute_ns[:n] / 1e3
+        return {"lateness_p50_us": float(np.percentile(lat, 50)), "lateness_p99_us": float(np.percentile(lat, 99)),
+                "lateness_max_us": self.max_lateness_ns / 1e3,
+                "compute_p50_us": float(np.percentile(comp, 50)), "compute_p99_us": float(np.percentile(comp, 99)),
+                "compute_max_us": self.max_compute_ns / 1e3}
+
+
+def apply_realtime(cfg, pid: int = 0) -> dict[str, str]:
+    """SCHED_FIFO, CPU affinity and gc.freeze from ``[loop]``; each reports what happened."""
+    rep: dict[str, str] = {}
+    if cfg.sched_fifo_priority:
+        try:
+            os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(cfg.sched_fifo_priority))
+            rep["sched_fifo"] = f"priority {cfg.sched_fifo_priority}"
+        except (PermissionError, OSError, AttributeError) as e:
+            rep["sched_fifo"] = f"not applied: {e}"
+    if cfg.cpu_affinity:
+        try:
+            os.sched_setaffinity(pid, set(cfg.cpu_affinity))
+            rep["cpu_affinity"] = ",".join(map(str, sorted(os.sched_getaffinity(pid))))
+        except (PermissionError, OSError, AttributeError) as e:
+            rep["cpu_affinity"] = f"not applied: {e}"
+    if cfg.gc_freeze:
+        gc.collect()
+        gc.freeze()
+        gc.disable()          # re-enabled around idle collections in run(); none inside a tick
+        rep["gc"] = f"frozen ({gc.get_freeze_count()} objects), automatic collection off"
+    return rep
+
+
+class _Output:
+    __slots__ = ("codec", "msg", "buf", "period", "next_t", "values", "phase")
+
+    def __init__(self, codec, period_s: float, phase_s: float) -> None:
+        self.codec = codec
+        self.buf = bytearray(codec.dlc)
+        self.msg = can.Message(arbitration_id=codec.frame_id, is_extended_id=False, data=self.buf, dlc=codec.dlc)
+        self.period = period_s
+        self.next_t = math.nan            # set on the first tick: now + phase
+        self.phase = phase_s
+        self.values = [0.0] * len(codec.signals)
+
+
+class Controller:
+    """The runtime: owns the bus link, the codec, the input groups and the pipeline."""
+
+    def __init__(self, config: ControllerConfig, link: BusLink | None = None, codec: Codec | None = None) -> None:
+        self.config = config
+        self.codec = codec or Codec(config.bus.dbc or DEFAULT_DBC)
+        lc = config.loop
+        self.pipe = Pipeline(config)
+        need = {"STRUT_FORCE", "AZ_BODY"}
+        self.struts = [InputGroup(self.codec[n], lc.stale_factor, tuple(need)) for n in CORNER_MSGS]
+        self.imu = InputGroup(self.codec["IMU_MOTION"], lc.stale_factor, ("AX", "AY"))
+        self.aux = InputGroup(self.codec["IMU_AUX"], lc.stale_factor)
+        self.speed = InputGroup(self.codec["VEHICLE_SPEED"], lc.stale_factor)
+        self.groups = self.struts + [self.imu, self.aux, self.speed]
+        self.by_id = {g.codec.frame_id: g for g in self.groups}
+        self.link = link if link is not None else BusLink(config.bus, sorted(self.by_id))
+        self.stats = LoopStats()
+        self.dt_s = lc.period_s
+        self.stale_mask = 0
+        self._i_force = self.codec["STRUT_FL"].index["STRUT_FORCE"]
+        self._i_disp = self.codec["STRUT_FL"].index["STRUT_DISP"]
+        self._i_azb = self.codec["STRUT_FL"].index["AZ_BODY"]
+        self._i_azu = self.codec["STRUT_FL"].index["AZ_UNSPRUNG"]
+        ix = self.imu.codec.index
+        self._i_ax, self._i_ay, self._i_yaw = ix["AX"], ix["AY"], ix["YAW_RATE"]
+        self._azu = np.zeros(4)
+        self._disp = np.zeros(4)
+        self._started = False
+        self._t0 = None
+        self.corner_valid = [False] * 4
+        self.outputs = {n: _Output(self.codec[n], self.codec[n].cycle_s, ph) for n, ph in OUTPUT_PHASE_S.items()}
+        self._fill = {"STABILITY": self._fill_stability, "NORMAL_FORCES": self._fill_forces,
+                      "ESTIMATES_MASS": self._fill_mass, "ESTIMATES_GEOMETRY": self._fill_geometry,
+                      "CONTROLLER_STATUS": self._fill_status}
+        self._out_list = [(o, self._fill[n]) for n, o in self.outputs.items()]
+        self._stop = False
+        self.uptime_s = 0.0
+
+    # ---------------------------------------------------------------------------------
+    def tick(self, now_s: float) -> None:
+        """One loop iteration at controller time ``now_s`` (seconds)."""
+        st = self.stats
+        link = self.link
+        if self._t0 is None:
+            self._t0 = now_s
+            for o in self.outputs.values():
+                o.next_t = now_s + o.phase - 1e-9
+        self.uptime_s = now_s - self._t0
+        link.service(now_s)
+        by_id = self.by_id
+        while True:
+            msg = link.recv_nowait()
+            if msg is None:
+                break
+            g = by_id.get(msg.arbitration_id)
+            if g is None or msg.is_extended_id:
+                st.unknown_ids += 1
+                continue
+            if msg.is_remote_frame or msg.is_fd:
+                st.remote_or_fd += 1
+                continue
+            # Age is judged on the tick that drained the frame (resolution one tick, and the
+            # same clock in lockstep tests, time-scaled HIL runs and on the vehicle); the
+            # frame's own timestamp, converted to monotonic in the link, is kept on msg.
+            g.on_frame(msg.data, now_s)
+        mask = 0
+        for bit, g in enumerate(self.groups):
+            if not g.update(now_s):
+                mask |= 1 << bit
+        self.stale_mask = mask
+        struts_ok = (mask & 0xF) == 0
+        imu_ok = not (mask & 0x10)
+        for c in range(4):
+            self.corner_valid[c] = not (mask >> c) & 1
+        if not self._started:
+            self._started = struts_ok and imu_ok
+        if self._started:
+            self._step(struts_ok, imu_ok)
+        else:
+            st.invalid_ticks += 1
+        self._send_due(now_s)
+        st.ticks += 1
+
+    def _step(self, struts_ok: bool, imu_ok: bool) -> None:
+        pipe, st = self.pipe, self.stats
+        est = pipe.estimator
+        u, z = est.u, est.z
+        azu, disp = self._azu, self._disp
+        iF, iD, iB, iU = self._i_force, self._i_disp, self._i_azb, self._i_azu
+        have_azu = have_disp = True
+        for c in range(4):
+            v = self.struts[c].values
+            z[c] = v[iF]
+            u[c] = v[iB]
+            a = v[iU]
+            d = v[iD]
+            if a != a:
+                have_azu = False
+            else:
+                azu[c] = a
+            if d != d:
+                have_disp = False
+            else:
+                disp[c] = d
+        iv = self.imu.values
+        u[4] = iv[self._i_ax]
+        u[5] = iv[self._i_ay]
+        yaw = iv[self._i_yaw]
+        ok = struts_ok and imu_ok
+        est.freeze(not ok)
+        if not ok:
+            st.frozen_ticks += 1
+            st.invalid_ticks += 1
+        pipe.step_in_place(azu if have_azu else None, disp if have_disp else None, self.dt_s, ok,
+                           yaw if yaw == yaw else None)
+        st.estimator_steps += 1
+
+    # --- outputs ----------------------------------------------------------------------
+    def _send_due(self, now_s: float) -> None:
+        link = self.link
+        for o, fill in self._out_list:
+            if now_s >= o.next_t:
+                # first send now; afterwards on the cycle, re-anchored if more than one behind
+                o.next_t = now_s + o.period if now_s - o.next_t >= o.period else o.next_t + o.period
+                fill(o.values)
+                try:
+                    o.codec.encode_into(o.values, o.buf)
+                except ValueError:
+                    o.codec.not_finite += 1
+                    continue
+                self.stats.tx_due += 1
+                link.send(o.msg)
+
+    def _fill_stability(self, v: list) -> None:
+        r = self.pipe.result.stability if self._started else None
+        if r is None:
+            v[:] = [math.nan, math.nan, math.nan, math.nan, math.nan, int(Level.INVALID), 0, 0, 0, 0]
+            return
+        ttl = min(r.ttl_s.tolist())
+        v[0], v[1], v[2] = r.ltr, r.ltr_front, r.ltr_rear
+        v[3] = r.margin
+        v[4] = ttl if ttl < 5.08 else math.nan            # "not available" = no lift predicted within 5 s
+        v[5] = int(r.level)
+        t0, t1, t2, t3 = r.traction.tolist()
+        v[6], v[7], v[8], v[9] = int(t0), int(t1), int(t2), int(t3)
+
+    def _fill_forces(self, v: list) -> None:
+        if not self._started:
+            v[:] = [math.nan] * 4 + [0, 0, 0, 0]
+            return
+        f = self.pipe.result.stability.force_N.tolist()
+        valid = self.pipe.result.valid
+        for c in range(4):
+            x = f[c]
+            v[c] = (0.0 if x < 0.0 else x) if x == x else math.nan   # a lifted wheel carries 0 N
+            v[4 + c] = int(valid and self.corner_valid[c])
+
+    def _fill_mass(self, v: list) -> None:
+        r = self.pipe.result
+        if not self._started:
+            v[:] = [math.nan] * 4 + [0, 0, 0, 0]
+            return
+        conv = r.estimate.converged.tolist()
+        v[0], v[1], v[2], v[3] = r.sprung_mass_kg, r.a_m, r.l_m, r.sigma_m_kg
+        v[4] = int(conv[0] and conv[1] and conv[2] and conv[3])
+        v[5] = v[4]
+        v[6] = int(r.valid)
+        v[7] = int(self.pipe.estimator._frozen)
+
+    def _fill_geometry(self, v: list) -> None:
+        if not self._started:
+            v[:] = [math.nan] * 5 + [0]
+            return
+        r = self.pipe.result.estimate
+        m = r.mean.tolist()
+        v[0], v[1], v[2], v[3], v[4] = m[4], m[5], m[6], m[7], m[8]
+        c = r.converged.tolist()
+        v[5] = int(all(c[4:9]))
+
+    def _fill_status(self, v: list) -> None:
+        st = self.stats
+        v[0] = min(int(self.uptime_s), 1048575)
+        v[1] = min(st.overruns, 65535)
+        v[2] = self.stale_mask
+        v[3] = min(self.pipe.result.estimate.resets, 255)
+
+    # --- the loop ---------------------------------------------------------------------
+    def stop(self) -> None:
+        self._stop = True
+
+    def run(self, duration_s: float | None = None, on_second=None) -> LoopStats:
+        """Absolute-deadline loop until :meth:`stop` (a signal handler) or ``duration_s`` (wall)."""
+        lc = self.config.loop
+        scale = lc.time_scale
+        period = lc.period_s / scale
+        spin = lc.spin_us * 1e-6
+        mono, sleep, perf = time.monotonic, time.sleep, time.perf_counter_ns
+        st = self.stats
+        t_start = mono()
+        t_end = t_start + duration_s if duration_s is not None else math.inf
+        nxt = t_start + period
+        next_sec = t_start + 1.0
+        gc_off = lc.gc_freeze and not gc.isenabled()
+        while not self._stop:
+            rem = nxt - mono()
+            if rem > spin:
+                sleep(rem - spin)
+            now = mono()
+            while now < nxt:
+                now = mono()
+            late_ns = int((now - nxt) * 1e9)
+            c0 = perf()
+            self.tick(t_start * scale + (now - t_start) * scale)
+            comp_ns = perf() - c0
+            st.record(late_ns, comp_ns)
+            nxt += period
+            end = mono()
+            if end > nxt:
+                st.overruns += 1
+                missed = int((end - nxt) / period) + 1
+                st.skipped_ticks += missed
+                nxt += missed * period
+            if end >= next_sec:
+                next_sec += 1.0
+                if gc_off and gc.get_count()[0] > 5000:
+                    gc.collect(0)          # young generation only, once a second at most, off the tick
+                    st.gc_collections += 1
+                if on_second is not None:
+                    on_second(self)
+                if end >= t_end:
+                    break
+        return st
+
+    # --- reporting --------------------------------------------------------------------
+    def summary(self) -> dict:
+        st = self.stats
+        r = self.pipe.result
+        est = r.estimate
+        out = {
+            "ticks": st.ticks, "overruns": st.overruns, "skipped_ticks": st.skipped_ticks,
+            "estimator_steps": st.estimator_steps, "frozen_ticks": st.frozen_ticks, "invalid_ticks": st.invalid_ticks,
+            "unknown_ids": st.unknown_ids, "rejected_frames": sum(g.n_rejected for g in self.groups), "remote_or_fd": st.remote_or_fd,
+            "tx_due": st.tx_due, "gc_collections": st.gc_collections, "stale_mask": self.stale_mask,
+            **st.percentiles(),
+            "bus": self.link.stats.as_dict(),
+            "inputs": {g.name: g.counts() for g in self.groups},
+            "estimates": {"sprung_mass_kg": r.sprung_mass_kg, "a_m": r.a_m, "l_m": r.l_m,
+                          "valid": bool(r.valid), "resets": est.resets,
+                          "mean": [float(x) for x in est.mean]},
+            "stability": {"level": Level(self.pipe.result.stability.level).name,
+                          "entries": dict(self.pipe.result.stability.entries)},
+            "encode": {n: {"saturated": o.codec.saturated, "not_available": o.codec.not_finite}
+                       for n, o in self.outputs.items()},
+        }
+        return out
+
+    def close(self) -> None:
+        self.link.close()
