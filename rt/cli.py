@@ -40,12 +40,17 @@ def build_parser() -> argparse.ArgumentParser:
     from .run import add_parser as add_run
 
     add_run(sub)
+    from tools.replay.cli import add_parser as add_replay
+
+    add_replay(sub)
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
+    from tools.replay.cli import fix_argv
+
     ap = build_parser()
-    args = ap.parse_args(argv)
+    args = ap.parse_args(fix_argv(list(sys.argv[1:] if argv is None else argv)))
     if not getattr(args, "func", None):
         ap.print_help()
         return 2

@@ -69,6 +69,11 @@ class Pipeline:
                                      self.mapping.result.std_N, self._static)
         self._refresh_spread()
 
+    @property
+    def estimates_converged(self) -> bool:
+        """The convergence latch alone (``result.valid`` also needs fresh inputs)."""
+        return self._latched
+
     def reset(self) -> None:
         self.estimator.reset()
         self.monitor.reset()

@@ -11,9 +11,10 @@ Each tick (default 1 kHz, the method's 1 ms step), in this order:
 
 Degraded modes (all counted, all visible in CONTROLLER_STATUS.STALE_INPUTS):
 IMU stale -> estimator frozen (its ax, ay are HFLTM inputs) and warnings ``INVALID``;
-one strut stale -> estimator frozen, that corner's FZ_VALID cleared and warnings
-``INVALID`` (the load-transfer ratio needs all four wheels); inputs back -> the
-estimator resumes from where it was frozen.
+one strut stale -> estimator frozen, that corner's FZ_VALID cleared (and its axle
+partner's, when the calibration weights the partner strut) and warnings ``INVALID``
+(the load-transfer ratio needs all four wheels); inputs back -> the estimator resumes
+from where it was frozen.
 
 Time: ``tick(now_s)`` takes the controller clock (monotonic seconds, multiplied by
 ``loop.time_scale`` so that a time-scaled HIL run sees drive time); the core reads no
@@ -37,6 +38,7 @@ from .drivers.bus import BusLink
 from .drivers.codec import DEFAULT_DBC, Codec
 from .drivers.inputs import InputGroup
 from .pipeline import Pipeline
+from .stability.mapping import FEATURES
 from .stability.warnings import Level
 
 __all__ = ["Controller", "LoopStats", "apply_realtime", "STALE_BITS"]
@@ -57,6 +59,7 @@ class LoopStats:
     overruns: int = 0            # ticks whose work ended after the next deadline
     skipped_ticks: int = 0       # deadlines given up after an overrun (re-anchored)
     unknown_ids: int = 0
+    own_echo: int = 0            # our own output frames seen again (udp_multicast loops them back)
     remote_or_fd: int = 0
     estimator_steps: int = 0
     frozen_ticks: int = 0
@@ -155,11 +158,20 @@ class Controller:
         self._started = False
         self._t0 = None
         self.corner_valid = [False] * 4
+        self.imu_ok = False
+        # a corner's mapped force uses its own strut, and its axle partner's when the
+        # calibration gives the partner features a weight (rt/stability/mapping.py)
+        fi = {f: i for i, f in enumerate(FEATURES)}
+        coef = self.pipe.mapping.config.coef
+        partner = (1, 0, 3, 2)
+        self._needs = tuple((c, partner[c]) if (coef[c][fi["sf_partner"]] or coef[c][fi["az_unsprung_partner"]])
+                            else (c,) for c in range(4))
         self.outputs = {n: _Output(self.codec[n], self.codec[n].cycle_s, ph) for n, ph in OUTPUT_PHASE_S.items()}
         self._fill = {"STABILITY": self._fill_stability, "NORMAL_FORCES": self._fill_forces,
                       "ESTIMATES_MASS": self._fill_mass, "ESTIMATES_GEOMETRY": self._fill_geometry,
                       "CONTROLLER_STATUS": self._fill_status}
         self._out_list = [(o, self._fill[n]) for n, o in self.outputs.items()]
+        self._own_ids = frozenset(o.codec.frame_id for o in self.outputs.values())
         self._stop = False
         self.uptime_s = 0.0
 
@@ -181,7 +193,10 @@ class Controller:
                 break
             g = by_id.get(msg.arbitration_id)
             if g is None or msg.is_extended_id:
-                st.unknown_ids += 1
+                if msg.arbitration_id in self._own_ids:
+                    st.own_echo += 1
+                else:
+                    st.unknown_ids += 1
                 continue
             if msg.is_remote_frame or msg.is_fd:
                 st.remote_or_fd += 1
@@ -199,6 +214,7 @@ class Controller:
         imu_ok = not (mask & 0x10)
         for c in range(4):
             self.corner_valid[c] = not (mask >> c) & 1
+        self.imu_ok = imu_ok
         if not self._started:
             self._started = struts_ok and imu_ok
         if self._started:
@@ -276,11 +292,13 @@ class Controller:
             v[:] = [math.nan] * 4 + [0, 0, 0, 0]
             return
         f = self.pipe.result.stability.force_N.tolist()
-        valid = self.pipe.result.valid
+        ok = self.pipe.estimates_converged and self.imu_ok
+        cv = self.corner_valid
         for c in range(4):
             x = f[c]
             v[c] = (0.0 if x < 0.0 else x) if x == x else math.nan   # a lifted wheel carries 0 N
-            v[4 + c] = int(valid and self.corner_valid[c])
+            need = self._needs[c]
+            v[4 + c] = int(ok and cv[need[0]] and cv[need[-1]])
 
     def _fill_mass(self, v: list) -> None:
         r = self.pipe.result
@@ -366,7 +384,7 @@ class Controller:
         out = {
             "ticks": st.ticks, "overruns": st.overruns, "skipped_ticks": st.skipped_ticks,
             "estimator_steps": st.estimator_steps, "frozen_ticks": st.frozen_ticks, "invalid_ticks": st.invalid_ticks,
-            "unknown_ids": st.unknown_ids, "rejected_frames": sum(g.n_rejected for g in self.groups), "remote_or_fd": st.remote_or_fd,
+            "unknown_ids": st.unknown_ids, "own_echo": st.own_echo, "rejected_frames": sum(g.n_rejected for g in self.groups), "remote_or_fd": st.remote_or_fd,
             "tx_due": st.tx_due, "gc_collections": st.gc_collections, "stale_mask": self.stale_mask,
             **st.percentiles(),
             "bus": self.link.stats.as_dict(),

@@ -1,0 +1,136 @@
+"""Send timed frames onto a bus on an absolute schedule.
+
+Frame ``i`` is due at ``t0 + t_i / speed``.  The player sleeps until ``spin_us`` before
+that, spins to it, and sends: it is never early by more than the clock read (the
+report counts sends earlier than 10 us, which should stay 0).  Stall policy: when a
+send is more than ``stall_s`` late (the process was descheduled, a VM paused), the
+schedule is re-anchored to now instead of bursting the backlog onto the bus
+(``stall_policy="reanchor"``, default); ``"burst"`` keeps the original schedule and
+sends the backlog as fast as it can, as canplayer does.
+
+``--record``: a second bus on the same channel is drained between sends (no thread:
+it would take the GIL from the sender) and written in candump ``-L`` format, so the
+log holds the replayed frames and the controller's outputs.
+"""
+from __future__ import annotations
+
+import gc
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import can
+import numpy as np
+
+__all__ = ["PlayStats", "play"]
+
+
+@dataclass
+class PlayStats:
+    frames: int = 0
+    sent: int = 0
+    dropped: int = 0          # send failed (no buffer space, interface down) after the retries
+    early: int = 0            # sent more than 10 us before due
+    stalls: int = 0           # re-anchors (or, with burst, frames more than stall_s late)
+    recorded: int = 0
+    wall_s: float = 0.0
+    lateness_us: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    errors: dict = field(default_factory=dict)
+
+    def report(self) -> dict:
+        lat = self.lateness_us[: self.sent]
+        out = {"frames": self.frames, "sent": self.sent, "dropped": self.dropped, "early_over_10us": self.early,
+               "stalls": self.stalls, "recorded": self.recorded, "wall_s": round(self.wall_s, 3),
+               "rate_fps": round(self.sent / self.wall_s, 1) if self.wall_s > 0 else 0.0}
+        if lat.size:
+            out.update(lateness_p50_us=float(np.percentile(lat, 50)), lateness_p99_us=float(np.percentile(lat, 99)),
+                       lateness_max_us=float(lat.max()))
+        if self.errors:
+            out["errors"] = dict(self.errors)
+        return out
+
+
+def play(times_s, ids, payloads, bus: can.BusABC, speed: float = 1.0, stall_policy: str = "reanchor",
+         stall_s: float = 0.01, spin_us: float = 300.0, record_bus: can.BusABC | None = None,
+         record_writer=None, progress: Callable[[int], None] | None = None, stop: Callable[[], bool] | None = None,
+         extended: list[bool] | None = None, retries: int = 3) -> PlayStats:
+    """Send ``payloads[i]`` with ``ids[i]`` at ``times_s[i] / speed`` after the start."""
+    if speed <= 0 or not math.isfinite(speed):
+        raise ValueError(f"speed = {speed}: must be a positive number")
+    if stall_policy not in ("reanchor", "burst"):
+        raise ValueError(f"stall_policy = {stall_policy!r}: must be 'reanchor' or 'burst'")
+    n = len(times_s)
+    st = PlayStats(frames=n, lateness_us=np.zeros(n))
+    t_rel = [float(t) - float(times_s[0]) for t in times_s] if n else []
+    msgs = [can.Message(arbitration_id=int(ids[i]), data=payloads[i],
+                        is_extended_id=bool(extended[i]) if extended else int(ids[i]) > 0x7FF) for i in range(n)]
+    # the message list is large: a full collection over it mid-replay stalls the schedule
+    # by tens of ms, so collect once and freeze it out of the collector (as the loop does)
+    gc.collect()
+    gc.freeze()
+    mono, sleep = time.monotonic, time.sleep
+    spin = spin_us * 1e-6
+    inv = 1.0 / speed
+    t_start = mono()
+    anchor = t_start                     # schedule origin (moves on re-anchor)
+    base = 0.0                           # drive time at the anchor
+    lat = st.lateness_us
+    for i in range(n):
+        if stop is not None and (i & 1023) == 0 and stop():
+            break
+        due = anchor + (t_rel[i] - base) * inv
+        rem = due - mono()
+        if rem > spin:
+            if record_bus is not None:
+                st.recorded += _drain(record_bus, record_writer)
+                rem = due - mono()
+            if rem > spin:
+                sleep(rem - spin)
+        now = mono()
+        while now < due:
+            now = mono()
+        late = now - due
+        if late > stall_s:
+            st.stalls += 1
+            if stall_policy == "reanchor":
+                anchor, base = now, t_rel[i]
+                late = 0.0
+        elif late < -10e-6:
+            st.early += 1
+        ok = False
+        for _ in range(retries + 1):
+            try:
+                bus.send(msgs[i], timeout=0.0)
+                ok = True
+                break
+            except (can.CanError, OSError) as e:
+                k = type(e).__name__ + ": " + str(e)[:60]
+                st.errors[k] = st.errors.get(k, 0) + 1
+        if ok:
+            lat[st.sent] = late * 1e6
+            st.sent += 1
+        else:
+            st.dropped += 1
+        if progress is not None and (i & 4095) == 4095:
+            progress(i + 1)
+    if record_bus is not None:
+        t_end = mono() + 0.05
+        while mono() < t_end:
+            st.recorded += _drain(record_bus, record_writer)
+            sleep(0.002)
+    st.wall_s = mono() - t_start
+    if progress is not None:
+        progress(n)
+    return st
+
+
+def _drain(bus: can.BusABC, writer) -> int:
+    k = 0
+    while True:
+        m = bus.recv(0.0)
+        if m is None:
+            return k
+        if writer is not None:
+            writer.on_message_received(m)
+        k += 1
