@@ -60,7 +60,6 @@ class LoopStats:
     skipped_ticks: int = 0       # deadlines given up after an overrun (re-anchored)
     unknown_ids: int = 0
     own_echo: int = 0            # our own output frames seen again (udp_multicast loops them back)
-    remote_or_fd: int = 0
     estimator_steps: int = 0
     frozen_ticks: int = 0
     invalid_ticks: int = 0
@@ -70,6 +69,7 @@ class LoopStats:
     compute_ns: np.ndarray = field(default_factory=lambda: np.zeros(_RING, dtype=np.int64))
     max_lateness_ns: int = 0
     max_compute_ns: int = 0
+    cpu_percent: float = 0.0     # process CPU time / wall time over run() (100 = one core)
 
     def record(self, late_ns: int, comp_ns: int) -> None:
         i = self.ticks & (_RING - 1)
@@ -188,23 +188,19 @@ class Controller:
         link.service(now_s)
         by_id = self.by_id
         while True:
-            msg = link.recv_nowait()
-            if msg is None:
+            fr = link.recv_nowait()
+            if fr is None:
                 break
-            g = by_id.get(msg.arbitration_id)
-            if g is None or msg.is_extended_id:
-                if msg.arbitration_id in self._own_ids:
+            g = by_id.get(fr[0])                  # extended IDs carry bit 31: never a match
+            if g is None:
+                if fr[0] in self._own_ids:
                     st.own_echo += 1
                 else:
                     st.unknown_ids += 1
                 continue
-            if msg.is_remote_frame or msg.is_fd:
-                st.remote_or_fd += 1
-                continue
             # Age is judged on the tick that drained the frame (resolution one tick, and the
-            # same clock in lockstep tests, time-scaled HIL runs and on the vehicle); the
-            # frame's own timestamp, converted to monotonic in the link, is kept on msg.
-            g.on_frame(msg.data, now_s)
+            # same clock in lockstep tests, time-scaled HIL runs and on the vehicle).
+            g.on_frame(fr[1], now_s)
         mask = 0
         for bit, g in enumerate(self.groups):
             if not g.update(now_s):
@@ -346,6 +342,7 @@ class Controller:
         nxt = t_start + period
         next_sec = t_start + 1.0
         gc_off = lc.gc_freeze and not gc.isenabled()
+        cpu0 = time.process_time()
         while not self._stop:
             rem = nxt - mono()
             if rem > spin:
@@ -374,6 +371,8 @@ class Controller:
                     on_second(self)
                 if end >= t_end:
                     break
+        wall = mono() - t_start
+        st.cpu_percent = 100.0 * (time.process_time() - cpu0) / wall if wall > 0 else 0.0
         return st
 
     # --- reporting --------------------------------------------------------------------
@@ -384,8 +383,8 @@ class Controller:
         out = {
             "ticks": st.ticks, "overruns": st.overruns, "skipped_ticks": st.skipped_ticks,
             "estimator_steps": st.estimator_steps, "frozen_ticks": st.frozen_ticks, "invalid_ticks": st.invalid_ticks,
-            "unknown_ids": st.unknown_ids, "own_echo": st.own_echo, "rejected_frames": sum(g.n_rejected for g in self.groups), "remote_or_fd": st.remote_or_fd,
-            "tx_due": st.tx_due, "gc_collections": st.gc_collections, "stale_mask": self.stale_mask,
+            "unknown_ids": st.unknown_ids, "own_echo": st.own_echo, "rejected_frames": sum(g.n_rejected for g in self.groups),
+            "tx_due": st.tx_due, "gc_collections": st.gc_collections, "cpu_percent": round(st.cpu_percent, 1), "stale_mask": self.stale_mask,
             **st.percentiles(),
             "bus": self.link.stats.as_dict(),
             "inputs": {g.name: g.counts() for g in self.groups},

@@ -253,9 +253,10 @@ def test_error_frames_are_counted_and_bus_off_told_apart():
     data = can.Message(arbitration_id=0x100, data=bytes(8), is_extended_id=False)
     link = BusLink(BusConfig(), bus=_FlakyBus(rx=[err, busoff, data]))
     m = link.recv_nowait()
-    assert m is not None and m.arbitration_id == 0x100
+    assert m is not None and m[0] == 0x100
     assert link.stats.rx_error_frames == 2 and link.stats.rx_bus_off == 1
     assert link.recv_nowait() is None
+    link.close()
 
 
 # --- config -------------------------------------------------------------------------------

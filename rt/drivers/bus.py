@@ -37,6 +37,7 @@ from ..config import INTERFACES, BusConfig
 __all__ = ["BusConfig", "BusLink", "BusStats", "make_bus", "INTERFACES"]
 
 CAN_ERR_BUSOFF = 0x040          # linux/can/error.h: error class in the error frame's ID
+_CAN_EFF_FLAG, _CAN_RTR_FLAG, _CAN_ERR_FLAG = 0x80000000, 0x40000000, 0x20000000   # linux/can.h
 _DOWN_ERRNOS = {errno.ENETDOWN, errno.ENODEV, errno.ENXIO, errno.EBADF, errno.ENETUNREACH}
 
 
@@ -71,6 +72,7 @@ class BusStats:
     rx_frames: int = 0
     rx_error_frames: int = 0
     rx_bus_off: int = 0
+    rx_remote: int = 0
     rx_ts_fixed: int = 0                  # timestamps replaced by the receive time (clock step)
     tx_frames: int = 0
     tx_retries: int = 0
@@ -99,9 +101,28 @@ class BusLink:
         self._backoff = self.cfg.reconnect_min_s
         # wall -> monotonic offset, measured once (see module docstring)
         self._wall_minus_mono = time.time() - time.monotonic()
+        self.last_rx_mono = 0.0
         if self.bus is None:
             self.bus = make_bus(self.cfg, self.rx_ids)     # start-up: errors propagate to the user
+        self._attach()
+
+    def _attach(self) -> None:
+        """Pick the receive path for the current bus (raw socket on socketcan)."""
         self._note_rcvbuf()
+        self._raw = None
+        bus = self.bus
+        if bus is None:
+            self._recv = None
+            return
+        if self.cfg.interface == "socketcan" and getattr(bus, "socket", None) is not None:
+            bus.socket.setblocking(False)
+            self._raw = bus.socket
+        # python-can's virtual bus: its _recv_internal is a bare queue get; BusABC.recv adds
+        # filter and timeout bookkeeping per call that the loop does not need (no filters set)
+        elif self.cfg.interface == "virtual" and hasattr(bus, "_recv_internal") and not getattr(bus, "_filters", None):
+            self._recv = bus._recv_internal
+        else:
+            self._recv = bus.recv
 
     def _note_rcvbuf(self) -> None:
         sock = getattr(self.bus, "socket", None)
@@ -114,17 +135,50 @@ class BusLink:
     def up(self) -> bool:
         return self.bus is not None
 
-    def recv_nowait(self) -> can.Message | None:
-        """One pending data frame or None; error frames are counted and skipped."""
+    def recv_nowait(self) -> tuple[int, bytes] | None:
+        """One pending data frame as ``(can_id, data)``, or None.  Never blocks.
+
+        ``can_id`` carries bit 31 for an extended ID (as SocketCAN's CAN_EFF_FLAG) so
+        that it never matches a standard ID.  Error frames are counted and skipped,
+        remote frames counted and skipped.  On socketcan the raw socket is read
+        directly (non-blocking ``recv`` of one 16-byte ``struct can_frame``): python-can's
+        ``recv`` costs a ``select`` and a Message object per frame, which at 5 frames per
+        tick was a third of the tick.  The loop stamps frames with its tick time; the
+        python-can path converts the message's wall-clock stamp to monotonic once,
+        here, for ``last_rx_mono``.
+        """
+        sock = self._raw
+        if sock is not None:
+            try:
+                fr = sock.recv(16)
+            except BlockingIOError:
+                return None
+            except OSError as e:
+                self._down(e)
+                return None
+            cid = int.from_bytes(fr[0:4], "little")
+            if cid & _CAN_ERR_FLAG:
+                self.stats.rx_error_frames += 1
+                if cid & CAN_ERR_BUSOFF:
+                    self.stats.rx_bus_off += 1
+                return self.recv_nowait()
+            if cid & _CAN_RTR_FLAG:
+                self.stats.rx_remote += 1
+                return self.recv_nowait()
+            self.stats.rx_frames += 1
+            n = fr[4]
+            return (cid & 0x1FFFFFFF) | (0x80000000 if cid & _CAN_EFF_FLAG else 0), fr[8:8 + n]
         bus = self.bus
         if bus is None:
             return None
         while True:
             try:
-                msg = bus.recv(0.0)
+                msg = self._recv(0.0)
             except (can.CanError, OSError, ValueError) as e:
                 self._down(e)
                 return None
+            if isinstance(msg, tuple):           # _recv_internal returns (msg, filtered)
+                msg = msg[0]
             if msg is None:
                 return None
             if msg.is_error_frame:
@@ -132,14 +186,17 @@ class BusLink:
                 if msg.arbitration_id & CAN_ERR_BUSOFF:
                     self.stats.rx_bus_off += 1
                 continue
+            if msg.is_remote_frame:
+                self.stats.rx_remote += 1
+                continue
             self.stats.rx_frames += 1
             ts = msg.timestamp - self._wall_minus_mono
             now_mono = time.monotonic()
             if not (now_mono - 1.0 <= ts <= now_mono + 0.001):
                 ts = now_mono
                 self.stats.rx_ts_fixed += 1
-            msg.timestamp = ts
-            return msg
+            self.last_rx_mono = ts
+            return (msg.arbitration_id | (0x80000000 if msg.is_extended_id else 0)), msg.data
 
     def send(self, msg: can.Message) -> bool:
         """Send without blocking; bounded retry on no-buffer-space; False if dropped."""
@@ -172,6 +229,8 @@ class BusLink:
         except Exception:        # shutting down a broken socket may itself fail; it is gone anyway
             pass
         self.bus = None
+        self._raw = None
+        self._recv = None
         self._retry_at = time.monotonic() + self._backoff
 
     def service(self, now_mono: float) -> None:
@@ -188,7 +247,7 @@ class BusLink:
             return
         self.stats.reconnects += 1
         self._backoff = self.cfg.reconnect_min_s
-        self._note_rcvbuf()
+        self._attach()
 
     def close(self) -> None:
         if self.bus is not None:
@@ -196,3 +255,4 @@ class BusLink:
                 self.bus.shutdown()
             finally:
                 self.bus = None
+                self._raw = None

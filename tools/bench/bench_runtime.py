@@ -1,0 +1,183 @@
+#!/usr/bin/env python3
+"""Benchmark: the CAN runtime's per-tick compute and loop timing.
+
+1. Compute with full sensor traffic, in lockstep on the in-process virtual bus
+   (30 s lap, 5 sensor frames per tick): decode + estimate + map + stability +
+   encode, p50/p99/max per tick; baseline in the same run: the Pipeline alone on
+   the same rows (no CAN).  Targets: compute p99 <= 150 us.
+2. The real-time loop (absolute deadlines, 1 kHz) for a few seconds: idle, and with
+   a busy Python thread in the same process (the GIL effect the issue asks to
+   measure): lateness p50/p99/max, compute, CPU %.  Target: lateness p99 <= 100 us.
+3. With --udp (root; runs inside ``unshare -n``): ``rt run`` and ``rt replay`` as two
+   processes on udp_multicast with the lap at real time: the controller's own
+   figures from its summary.
+
+These VMs pause for tens of ms now and then: max is reported, never gated.
+
+    python tools/bench/bench_runtime.py [--seconds 5] [--udp]
+"""
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import os
+import pathlib
+import platform
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+
+from rt.config import BusConfig, ControllerConfig, vehicle_from_sidecar  # noqa: E402
+from rt.drivers.codec import Codec  # noqa: E402
+from rt.logio import read_log  # noqa: E402
+from rt.pipeline import Pipeline  # noqa: E402
+from rt.runtime import Controller  # noqa: E402
+from tools.replay.encode import encode_log  # noqa: E402
+from tools.replay.lockstep import run_lockstep  # noqa: E402
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+LOG = ROOT / "tests" / "data" / "lap_30s.csv.gz"
+
+
+def _pct(a) -> str:
+    a = np.asarray(a, dtype=float)
+    return f"p50 {np.percentile(a, 50):6.1f}  p99 {np.percentile(a, 99):6.1f}  max {a.max():8.0f} us"
+
+
+def compute_lockstep() -> None:
+    log = read_log(LOG)
+    cfg = ControllerConfig(vehicle=vehicle_from_sidecar(log.sidecar), bus=BusConfig(channel="bench-lockstep"))
+    codec = Codec()
+    ft = encode_log(log, codec)
+    ctrl = Controller(cfg, codec=codec)
+    times = []
+    tick = ctrl.tick
+    perf = time.perf_counter_ns
+
+    def timed(t):
+        c = perf()
+        tick(t)
+        times.append(perf() - c)
+
+    ctrl.tick = timed
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    try:
+        run_lockstep(ctrl, ft)
+    finally:
+        gc.enable()
+    ctrl.close()
+    tick_us = np.array(times[100:]) / 1e3
+    # baseline: the pipeline alone on the same rows
+    from tools.analysis.analyze import _held
+    from rt.logio import CORNERS
+    names = ([f"strut_force_{c}_N" for c in CORNERS] + [f"az_body_{c}_mps2" for c in CORNERS] + ["ax_mps2", "ay_mps2"]
+             + [f"az_unsprung_{c}_mps2" for c in CORNERS] + [f"strut_disp_{c}_m" for c in CORNERS] + ["yaw_rate_radps"])
+    arr, first = _held(log, names)
+    pipe = Pipeline(cfg)
+    rows = [(r[4:10].copy(), r[0:4].copy(), r[10:14].copy(), r[14:18].copy(), float(r[18])) for r in arr[first:]]
+    base = []
+    gc.collect()
+    gc.disable()
+    try:
+        for u, z, azu, d, yaw in rows:
+            c = perf()
+            pipe.step(u, z, azu, d, 0.001, True, yaw)
+            base.append(perf() - c)
+    finally:
+        gc.enable()
+    base_us = np.array(base[100:]) / 1e3
+    print("1. per-tick compute, full sensor traffic (5 frames/tick), lockstep on the virtual bus:")
+    print(f"   controller tick (drain+decode+estimate+map+stability+encode+send): {_pct(tick_us)}")
+    print(f"   baseline, Pipeline.step alone on the same rows:                     {_pct(base_us)}")
+    print(f"   ratio tick/baseline: p50 {np.percentile(tick_us, 50) / np.percentile(base_us, 50):.2f}, "
+          f"p99 {np.percentile(tick_us, 99) / np.percentile(base_us, 99):.2f}   (target compute p99 <= 150 us)")
+
+
+def realtime(seconds: float, busy: bool) -> dict:
+    cfg = ControllerConfig(bus=BusConfig(channel=f"bench-rt-{int(busy)}"))
+    ctrl = Controller(cfg)
+    stop = threading.Event()
+    th = None
+    if busy:
+        def spin():
+            x = 0
+            while not stop.is_set():
+                x += 1            # pure-Python work: holds the GIL for its switch interval
+        th = threading.Thread(target=spin, daemon=True)
+        th.start()
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    try:
+        st = ctrl.run(seconds)
+    finally:
+        gc.enable()
+        stop.set()
+        if th is not None:
+            th.join()
+    ctrl.close()
+    p = st.percentiles()
+    p.update(overruns=st.overruns, ticks=st.ticks, cpu_percent=st.cpu_percent)
+    return p
+
+
+def udp(seconds: float) -> dict | None:
+    if subprocess.run(["unshare", "-n", "true"], capture_output=True).returncode != 0:
+        print("3. skipped: 'unshare -n' not permitted")
+        return None
+    with tempfile.TemporaryDirectory() as d:
+        script = f"""
+set -e
+ip link set lo up; ip link set lo multicast on; ip route add 224.0.0.0/4 dev lo
+{sys.executable} -m rt.cli run --interface udp_multicast --status-every 0 --summary-json {d}/run.json 2>/dev/null &
+P=$!
+sleep 2.5
+{sys.executable} -m rt.cli replay {LOG} --interface udp_multicast --no-progress --end {seconds} \
+    --report-json {d}/rep.json 2>/dev/null
+kill -TERM $P; wait $P
+"""
+        subprocess.run(["unshare", "-n", "sh", "-c", script], check=True, cwd=ROOT)
+        s = json.load(open(f"{d}/run.json"))
+        r = json.load(open(f"{d}/rep.json"))
+    return {"controller": s, "replay": r}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seconds", type=float, default=5.0, help="wall seconds per real-time run")
+    ap.add_argument("--udp", action="store_true", help="also run controller + replay as two processes (root)")
+    a = ap.parse_args(argv)
+    print(f"Python {platform.python_version()}, NumPy {np.__version__}, {os.cpu_count()} cores, "
+          f"{platform.processor() or platform.machine()}")
+    compute_lockstep()
+    print(f"2. real-time loop at 1 kHz for {a.seconds:g} s, no traffic (target lateness p99 <= 100 us):")
+    for busy in (False, True):
+        p = realtime(a.seconds, busy)
+        print(f"   {'with a busy Python thread' if busy else 'alone                    '}: lateness p50 "
+              f"{p['lateness_p50_us']:6.1f} p99 {p['lateness_p99_us']:7.1f} max {p['lateness_max_us']:8.0f} us; "
+              f"compute p99 {p['compute_p99_us']:6.1f} us; overruns {p['overruns']}; CPU {p['cpu_percent']:.0f} %")
+    if a.udp:
+        r = udp(min(a.seconds * 4, 30.0))
+        if r:
+            s, rep = r["controller"], r["replay"]
+            print("3. two processes on udp_multicast (netns), lap at real time:")
+            print(f"   controller: compute p50 {s['compute_p50_us']:.1f} p99 {s['compute_p99_us']:.1f} us; lateness p50 "
+                  f"{s['lateness_p50_us']:.1f} p99 {s['lateness_p99_us']:.1f} max {s['lateness_max_us']:.0f} us; "
+                  f"overruns {s['overruns']} of {s['ticks']} ticks; CPU {s['cpu_percent']:.0f} %; "
+                  f"frozen ticks {s['frozen_ticks']}")
+            print(f"   replay: {rep['sent']} frames, lateness p50 {rep.get('lateness_p50_us', 0):.1f} "
+                  f"p99 {rep.get('lateness_p99_us', 0):.1f} us, stalls {rep['stalls']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
