@@ -1,0 +1,78 @@
+"""Hardware-in-loop on real SocketCAN: vcan0 in a VM with Debian's kernel (tools/hil/run_vm.sh).
+
+Given ``rt run --interface socketcan --channel vcan0`` and ``rt replay`` as separate
+processes on the kernel's vcan driver, time-scaled to a tenth so that the emulated CPU
+keeps up, when the fishhook drive is replayed with the rear-left strut dropped for a
+second, then the bus carries warnings before the wheel lift, estimates near the truth,
+valid counters and CRCs, and the stale flag exactly while the strut was missing.
+
+Collected only with RT_HIL=1 (tests/conftest.py): the host kernel has no SocketCAN.
+"""
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import socket
+import subprocess
+import sys
+
+import pytest
+
+from rt.runtime import STALE_BITS
+from tools.hil.check import analyse_recording
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+DATA = ROOT / "tests" / "data"
+SCALE = 0.1
+
+
+@pytest.fixture(scope="module")
+def vcan_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("hil")
+    s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)    # fails loudly without SocketCAN
+    s.bind(("vcan0",))
+    s.close()
+    (out / "c.toml").write_text("[loop]\nstale_factor = 30\n")
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    ctrl = subprocess.Popen([sys.executable, "-m", "rt.cli", "run", "--config", str(out / "c.toml"), "--interface",
+                             "socketcan", "--channel", "vcan0", "--time-scale", str(SCALE), "--status-every", "20",
+                             "--summary-json", str(out / "run.json")], env=env, cwd=ROOT,
+                            stderr=open(out / "run.err", "w"))
+    try:
+        import time
+        time.sleep(15)                                     # interpreter start-up is slow under emulation
+        rep = subprocess.run([sys.executable, "-m", "rt.cli", "replay", str(DATA / "fishhook.csv.gz"), "--interface",
+                              "socketcan", "--channel", "vcan0", "--speed", str(SCALE), "--drop", "102@4-5",
+                              "--stall-ms", "100", "--record", str(out / "bus.log"), "--report-json",
+                              str(out / "replay.json"), "--no-progress"], env=env, cwd=ROOT, capture_output=True,
+                             text=True, timeout=900)
+        assert rep.returncode == 0, rep.stderr
+    finally:
+        ctrl.terminate()
+        ctrl.wait(timeout=120)
+    assert ctrl.returncode == 0, (out / "run.err").read_text()
+    for f in ("run.err", "run.json", "replay.json"):
+        print(f"--- {f}\n{(out / f).read_text()[-3000:]}")
+    return out
+
+
+def test_controller_on_vcan_receives_everything_through_kernel_filters(vcan_run):
+    s = json.loads((vcan_run / "run.json").read_text())
+    rep = json.loads((vcan_run / "replay.json").read_text())
+    assert rep["dropped"] == 0
+    assert s["bus"]["rx_frames"] == rep["sent"]            # nothing lost in the enlarged receive buffer
+    assert s["unknown_ids"] == 0 and s["own_echo"] == 0     # the kernel filters pass only the sensor IDs
+    assert s["bus"]["rcvbuf_bytes"] > 212992                 # enlarged past the kernel default
+    assert s["bus"]["tx_dropped"] == 0 and s["bus"]["tx_frames"] > 100
+
+
+def test_warnings_estimates_e2e_and_stale_handling_on_vcan(vcan_run):
+    rec = analyse_recording(vcan_run / "bus.log", DATA / "fishhook.csv.gz")
+    assert rec.n_outputs > 100 and rec.e2e_bad == {}
+    assert rec.first_warning_s is not None and rec.first_warning_s < rec.first_lift_s - 0.3
+    during = [m for t, m in rec.stale if 4.2 < t < 4.8]
+    after = [m for t, m in rec.stale if 5.5 < t < 9.0]
+    assert during and all(m & (1 << STALE_BITS["STRUT_RL"]) for m in during)
+    assert after and not any(m & (1 << STALE_BITS["STRUT_RL"]) for m in after)
+    assert abs(rec.final_mass_kg / rec.truth_mass_kg - 1) < 0.02

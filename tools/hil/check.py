@@ -1,0 +1,67 @@
+"""What a bus recording of a controller run must show (shared by the udp_multicast and HIL tests).
+
+``analyse_recording(bus_log, drive_log)`` decodes a candump ``-L`` recording of the
+replayed sensor frames and the controller's outputs and returns the facts the tests
+assert: output E2E status, first warning against the first wheel lift, the
+STALE_INPUTS timeline, the final sprung mass.  Times are drive seconds from the first
+IMU_MOTION frame, counted in frames (the k-th IMU_MOTION frame is k ms into the
+drive): unlike the recording's wall-clock stamps, that is not shifted when the replay
+re-anchors its schedule after a stall.  Tests that use this never drop IMU_MOTION.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import can
+
+from rt.drivers.codec import Codec, RxStatus
+from rt.logio import read_log
+from rt.stability.warnings import Level
+
+OUTPUTS = ("STABILITY", "NORMAL_FORCES", "ESTIMATES_MASS", "ESTIMATES_GEOMETRY", "CONTROLLER_STATUS")
+
+
+@dataclass
+class Recording:
+    n_outputs: int
+    e2e_bad: dict                 # message -> frames whose counter or CRC did not check
+    first_warning_s: float | None
+    first_lift_s: float
+    stale: list                   # (t, STALE_INPUTS)
+    final_mass_kg: float
+    truth_mass_kg: float
+    n_sensor_frames: int
+
+
+def analyse_recording(bus_log, drive_log) -> Recording:
+    codec = Codec()
+    rows = []
+    n_imu = 0
+    cyc = codec["IMU_MOTION"].cycle_s
+    for m in can.LogReader(str(bus_log)):
+        mc = codec.by_id.get(m.arbitration_id)
+        if mc is None or m.is_extended_id:
+            continue
+        if mc.name == "IMU_MOTION":
+            n_imu += 1
+        vals = [0.0] * len(mc.signals)
+        st = mc.decode_into(bytes(m.data), vals)
+        rows.append(((n_imu - 1) * cyc, mc.name, dict(zip(mc.names, vals)), st))
+    if not rows:
+        raise AssertionError(f"{bus_log}: no frames of the DBC recorded")
+    t = lambda r: r[0]          # noqa: E731
+    log = read_log(drive_log)
+    lifts = [v for v in (log.truth().get("wheel_lift_s") or {}).values() if v is not None]
+    outs = [r for r in rows if r[1] in OUTPUTS]
+    bad: dict[str, int] = {}
+    for r in outs:
+        if r[3] != RxStatus.OK:
+            bad[r[1]] = bad.get(r[1], 0) + 1
+    warn = [t(r) for r in rows if r[1] == "STABILITY" and Level.WARNING <= r[2]["ROLLOVER_LEVEL"] < Level.INVALID]
+    mass = [r[2]["SPRUNG_MASS"] for r in rows if r[1] == "ESTIMATES_MASS"]
+    return Recording(
+        n_outputs=len(outs), e2e_bad=bad, first_warning_s=warn[0] if warn else None,
+        first_lift_s=(min(lifts) - float(log.t_s[0])) if lifts else float("inf"),
+        stale=[(t(r), int(r[2]["STALE_INPUTS"])) for r in rows if r[1] == "CONTROLLER_STATUS"],
+        final_mass_kg=mass[-1] if mass else float("nan"), truth_mass_kg=float(log.truth()["sprung_mass_kg"]),
+        n_sensor_frames=sum(1 for r in rows if r[1] not in OUTPUTS))
