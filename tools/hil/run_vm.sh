@@ -6,7 +6,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 PY="${PY:-$(command -v python3)}"
-PY="$(readlink -f "$PY")"
+PY="$(cd "$(dirname "$PY")" && pwd)/$(basename "$PY")"   # absolute, not resolved: a venv python must stay the venv's
 [ -x "$PY" ] || { echo "HIL: no python at $PY" >&2; exit 1; }
 command -v vng >/dev/null || { echo "HIL: vng (virtme-ng) not installed" >&2; exit 1; }
 KERNEL="$(ls /boot/vmlinuz-*-amd64 2>/dev/null | sort -V | tail -1)"
