@@ -1,0 +1,177 @@
+"""rt replay: drive logs and CAN logs onto a bus, conversions both ways, filters, windows, faults."""
+from __future__ import annotations
+
+import itertools
+import pathlib
+import time
+
+import can
+import numpy as np
+import pytest
+
+from rt.cli import main
+from rt.drivers.codec import Codec
+from rt.logio import read_log
+from tools.replay.cli import load_source, parse_filter
+from tools.replay.player import play
+
+DATA = pathlib.Path(__file__).parent / "data"
+LOG = DATA / "fishhook.csv.gz"
+_chan = itertools.count()
+
+
+@pytest.mark.parametrize("suffix", [".log", ".asc", ".blf"])
+def test_convert_then_decode_gives_the_drive_log_back_within_resolution(tmp_path, suffix):
+    can_log = tmp_path / f"drive{suffix}"
+    assert main(["replay", "convert", str(LOG), str(can_log)]) == 0
+    back = tmp_path / "back.csv.gz"
+    assert main(["replay", "decode", str(can_log), "-o", str(back)]) == 0
+    a, b = read_log(LOG), read_log(back)
+    assert b.n_rows == a.n_rows
+    codec = Codec()
+    for msg, col, sig in (("STRUT_FL", "strut_force_fl_N", "STRUT_FORCE"), ("STRUT_RR", "az_unsprung_rr_mps2", "AZ_UNSPRUNG"),
+                          ("IMU_MOTION", "ax_mps2", "AX"), ("STRUT_RL", "strut_disp_rl_m", "STRUT_DISP")):
+        res = codec[msg].signals[codec[msg].index[sig]].scale
+        err = np.abs(a.columns[col] - b.columns[col])
+        assert np.nanmax(err) <= 0.5 * res + 1e-9, col
+    # the 20 Hz messages come back as a multi-rate log: empty cells between samples, never zeros
+    az = b.columns["az_mps2"]
+    assert np.isnan(az).mean() > 0.9 and np.isfinite(az).sum() >= 190
+
+
+def test_dry_run_prints_candump_lines_with_filters_window_and_loops(capsys):
+    assert main(["replay", str(LOG), "--dry-run", "--channel", "vcan0", "--filter", "100:7FF", "--filter", "110:7FF",
+                 "--start", "1.0", "--end", "1.0095", "--loop", "2"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 2 * 2 * 10                      # two IDs, 10 ms window, two loops
+    for ln in lines:
+        ts, ch, frame = ln.split()
+        assert ch == "vcan0" and frame.split("#")[0] in ("100", "110") and len(frame.split("#")[1]) == 16
+        float(ts.strip("()"))
+    assert main(["replay", str(LOG), "--dry-run", "--filter", "100~7F0", "--end", "0.0005"]) == 0
+    ids = {ln.split()[2].split("#")[0] for ln in capsys.readouterr().out.splitlines()}
+    assert ids and not ids & {"100", "101", "102", "103"}            # 0x10x rejected
+
+
+def test_can_log_replays_with_its_own_timing_and_channel_mapping(tmp_path, capsys):
+    p = tmp_path / "raw.log"
+    p.write_text("(1000.000000) can1 123#0102030405060708\n"
+                 "(1000.010000) can2 124#AA\n"
+                 "(1000.020000) can1 12345678#DEADBEEF\n")
+    assert main(["replay", str(p), "--dry-run", "--map", "can1=vcan0"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out == ["(1000.000000) vcan0 123#0102030405060708", "(1000.010000) can2 124#AA",
+                   "(1000.020000) vcan0 12345678#DEADBEEF"]
+
+
+def test_play_on_a_virtual_bus_sends_every_frame_in_order_never_early(tmp_path):
+    ch = f"replay-test-{next(_chan)}"
+    rx = can.Bus(interface="virtual", channel=ch)
+    try:
+        rep = tmp_path / "rep.json"
+        assert main(["replay", str(LOG), "--interface", "virtual", "--channel", ch, "--end", "0.5", "--speed", "5",
+                     "--no-progress", "--report-json", str(rep)]) == 0
+        got = []
+        while (m := rx.recv(0)) is not None:
+            got.append((m.arbitration_id, bytes(m.data)))
+    finally:
+        rx.shutdown()
+    src = load_source(LOG, end_s=0.5)
+    assert got == [(int(i), p) for i, p in zip(src.ids, src.payloads)]
+    import json
+    r = json.loads(rep.read_text())
+    assert r["sent"] == len(got) and r["early_over_10us"] == 0 and r["dropped"] == 0
+
+
+def test_record_captures_the_replayed_frames_in_candump_format(tmp_path):
+    rec = tmp_path / "rec.log"
+    ch = f"replay-test-{next(_chan)}"
+    assert main(["replay", str(LOG), "--interface", "virtual", "--channel", ch, "--end", "0.2", "--speed", "2",
+                 "--record", str(rec), "--no-progress"]) == 0
+    lines = rec.read_text().splitlines()
+    src = load_source(LOG, end_s=0.2)
+    assert len(lines) == len(src.t_s)
+    assert all(ln.startswith("(") and "#" in ln for ln in lines)
+
+
+def test_drop_window_removes_one_id_midway(capsys):
+    assert main(["replay", str(LOG), "--dry-run", "--end", "0.02", "--drop", "102@0.005-0.010"]) == 0
+    ids = [ln.split()[2].split("#")[0] for ln in capsys.readouterr().out.splitlines()]
+    assert ids.count("102") == 21 - 5 and ids.count("101") == 21
+
+
+class _StallingBus(can.BusABC):
+    def __init__(self, stall_at: int, stall_s: float):
+        super().__init__(channel="stall")
+        self.n = 0
+        self.stall_at, self.stall_s = stall_at, stall_s
+
+    def send(self, msg, timeout=None):
+        self.n += 1
+        if self.n == self.stall_at:
+            time.sleep(self.stall_s)
+
+    def _recv_internal(self, timeout):
+        return None, False
+
+
+@pytest.mark.parametrize("policy", ["reanchor", "burst"])
+def test_stall_policy_reanchors_instead_of_bursting_the_backlog(policy):
+    t = np.arange(200) * 0.001                    # 1 kHz, 0.2 s
+    bus = _StallingBus(stall_at=50, stall_s=0.08)
+    st = play(t, [0x100] * 200, [bytes(8)] * 200, bus, stall_policy=policy, stall_s=0.01)
+    bus.shutdown()
+    late = st.lateness_us[:st.sent]
+    assert st.sent == 200 and st.stalls >= 1
+    if policy == "reanchor":
+        # after the stall the schedule moved: the frames that follow are on time, and the
+        # whole replay took the stall longer
+        assert np.median(late[60:]) < 5000 and st.wall_s > 0.2 + 0.07
+    else:
+        # the backlog goes out at once: the ~80 frames due during the stall are late
+        assert (late[50:120] > 10_000).sum() >= 50
+
+
+@pytest.mark.parametrize("content, match", [
+    ("(1000.0) can0 12G#00\n", "cannot read CAN log"),
+    ("", "no data frames"),
+])
+def test_bad_can_log_is_a_clear_error(tmp_path, capsys, content, match):
+    p = tmp_path / "bad.log"
+    p.write_text(content)
+    assert main(["replay", str(p), "--dry-run"]) == 2
+    assert match in capsys.readouterr().err
+
+
+def test_bad_options_are_clear_errors(capsys):
+    assert main(["replay", str(LOG), "--filter", "xyz", "--dry-run"]) == 2
+    assert "expected hex id:mask" in capsys.readouterr().err
+    assert main(["replay", "nope.csv.gz", "--dry-run"]) == 2
+    assert "no such file" in capsys.readouterr().err
+    assert main(["replay", str(LOG), "--speed", "0", "--dry-run"]) == 2
+    assert parse_filter("7E0~7F0") == (0x7E0, 0x7F0, True)
+
+
+def test_unknown_ids_and_bad_crcs_in_a_can_log_are_counted_not_decoded(tmp_path, capsys):
+    codec = Codec()
+    good = codec["IMU_MOTION"].encode([0.5, -0.25, 0.0], counter=0).hex().upper()
+    bad = bytearray(codec["IMU_MOTION"].encode([0.5, -0.25, 0.0], counter=1))
+    bad[-1] ^= 1
+    p = tmp_path / "mixed.log"
+    p.write_text(f"(1.000) vcan0 110#{good}\n(1.001) vcan0 7AB#0011\n(1.002) vcan0 110#{bad.hex().upper()}\n")
+    out = tmp_path / "d.csv"
+    assert main(["replay", "decode", str(p), "-o", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "unknown_id 1" in err and "bad_crc 1" in err and "0x7AB x1" in err
+    d = read_log(out, required=("t_s",))
+    assert d.columns["ax_mps2"][0] == 0.5 and np.isnan(d.columns["ax_mps2"][2])
+
+
+def test_out_of_range_log_values_are_clamped_and_reported(tmp_path, capsys):
+    from rt.logio import write_log
+    src = read_log(LOG)
+    cols = {k: v[:200].copy() for k, v in src.columns.items()}
+    cols["ax_mps2"][10] = 99.0                      # beyond AX's +-32.767 m/s^2
+    p = write_log(tmp_path / "oor.csv.gz", cols, src.sidecar)
+    assert main(["replay", str(p), "--dry-run"]) == 0
+    assert "IMU_MOTION.AX: 1 value(s) outside the DBC range, clamped" in capsys.readouterr().err
