@@ -35,8 +35,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         cfg = load_config(args.config)
         bus = cfg.bus
-        if args.interface:
-            bus = dataclasses.replace(bus, interface=args.interface)
+        if args.interface and args.interface != bus.interface:
+            # another interface: the config's channel belongs to the old one unless given
+            default_ch = "can0" if args.interface == "socketcan" else "rt"
+            bus = dataclasses.replace(bus, interface=args.interface, channel=args.channel or default_ch)
         if args.channel:
             bus = dataclasses.replace(bus, channel=args.channel)
         loop = cfg.loop
