@@ -43,6 +43,9 @@ def build_parser() -> argparse.ArgumentParser:
     from tools.replay.cli import add_parser as add_replay
 
     add_replay(sub)
+    from tools.diag.cli import add_parser as add_diag
+
+    add_diag(sub)
     return ap
 
 

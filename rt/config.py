@@ -9,6 +9,7 @@ Every error names the key, the bad value and what is allowed.  Sections:
 ``[calibration.fl|fr|rl|rr]`` the normal-force mapping (``rt calibrate`` writes it).
 ``[bus]``        the CAN interface (:class:`BusConfig`).
 ``[loop]``       the fixed-rate loop and its real-time setup (:class:`LoopConfig`).
+``[diagnostics]`` the Zenoh publisher (:class:`DiagConfig`).
 
 The shipped default estimator mode is ``sqrt``: on the simulator's drives it is
 the one that meets the accuracy targets (see README); ``mode = "seed"`` gives the
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -99,6 +101,56 @@ class LoopConfig:
         return 1.0 / self.rate_hz
 
 
+_ENDPOINT = re.compile(r"(tcp|udp|tls|quic|unixsock-stream)/(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.\-]+):\d{1,5}([?#].*)?$")
+
+
+@dataclass(frozen=True)
+class DiagConfig:
+    enabled: bool = False                 # rt run --diag turns it on; config/defender110.toml has it on
+    vehicle_id: str = "sim-defender-1"    # keys are <prefix>/<vehicle_id>/...
+    prefix: str = "rt"
+    mode: str = "peer"                    # peer | client (client needs a router in connect)
+    listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)   # loopback only unless you say otherwise
+    connect: tuple[str, ...] = ()
+    estimates_hz: float = 50.0            # estimates and normal forces
+    stability_hz: float = 50.0
+    timing_hz: float = 1.0
+    health_hz: float = 1.0
+    open_timeout_ms: float = 500.0        # zenoh open/handshake bound (issue 7: close took 9.5 s without)
+    retry_s: float = 5.0                  # client mode: retry a missing router this often
+    tls_root_ca_certificate: str = ""     # passed through to zenoh transport/link/tls/*
+    tls_listen_certificate: str = ""
+    tls_listen_private_key: str = ""
+    tls_connect_certificate: str = ""
+    tls_connect_private_key: str = ""
+    tls_enable_mtls: bool = False
+    auth_user: str = ""                   # zenoh transport/auth/usrpwd
+    auth_password: str = ""
+    auth_dictionary_file: str = ""
+
+    def validate(self, where: str = "diagnostics") -> "DiagConfig":
+        if self.mode not in ("peer", "client"):
+            raise ConfigError(f"{where}.mode = {self.mode!r}: must be 'peer' or 'client'")
+        key = re.compile(r"[A-Za-z0-9_\-]+(/[A-Za-z0-9_\-]+)*$")
+        if not key.match(self.prefix):
+            raise ConfigError(f"{where}.prefix = {self.prefix!r}: must be key chunks of letters, digits, _ and -")
+        if not re.fullmatch(r"[A-Za-z0-9_\-]+", self.vehicle_id):
+            raise ConfigError(f"{where}.vehicle_id = {self.vehicle_id!r}: letters, digits, _ and - only")
+        for name in ("listen", "connect"):
+            for ep in getattr(self, name):
+                if not isinstance(ep, str) or not _ENDPOINT.match(ep):
+                    raise ConfigError(f"{where}.{name} = {ep!r}: not a zenoh endpoint (e.g. tcp/127.0.0.1:7447)")
+        if self.mode == "client" and not self.connect:
+            raise ConfigError(f"{where}.connect = []: client mode needs a router endpoint")
+        for name in ("estimates_hz", "stability_hz", "timing_hz", "health_hz"):
+            _range(f"{where}.{name}", getattr(self, name), 0.01, 1000.0)
+        _range(f"{where}.open_timeout_ms", self.open_timeout_ms, 10.0, 60000.0)
+        _range(f"{where}.retry_s", self.retry_s, 0.1, 3600.0)
+        if bool(self.auth_user) != bool(self.auth_password):
+            raise ConfigError(f"{where}.auth_user/auth_password: give both or neither")
+        return self
+
+
 @dataclass(frozen=True)
 class ControllerConfig:
     vehicle: VehicleConfig = field(default_factory=VehicleConfig)
@@ -107,6 +159,7 @@ class ControllerConfig:
     stability: StabilityConfig = field(default_factory=StabilityConfig)
     bus: BusConfig = field(default_factory=BusConfig)
     loop: LoopConfig = field(default_factory=LoopConfig)
+    diagnostics: DiagConfig = field(default_factory=DiagConfig)
     source: str = "built-in defaults"
 
     def __post_init__(self) -> None:
@@ -116,6 +169,7 @@ class ControllerConfig:
         self.stability.validate()
         self.bus.validate()
         self.loop.validate()
+        self.diagnostics.validate()
 
 
 def _range(key: str, val: Any, lo: float, hi: float) -> None:
@@ -192,8 +246,6 @@ def load_config(path: str | Path | None = None) -> ControllerConfig:
         raise ConfigError(f"{p}: not valid TOML: {e}") from None
     for section in data:
         if section not in _SECTIONS:
-            # [diagnostics] belongs to the Zenoh publisher, which is not here yet: refused
-            # rather than accepted and silently ignored
             raise ConfigError(f"{p}: unknown section [{section}] (known: {', '.join(_SECTIONS)})")
     veh = _vehicle_from(data.get("vehicle", {}), f"{p}: vehicle")
     est = _estimator_from(data.get("estimator", {}), f"{p}: estimator")
@@ -201,17 +253,21 @@ def load_config(path: str | Path | None = None) -> ControllerConfig:
     mapping = _mapping_from(data.get("calibration"), veh, f"{p}: calibration")
     bus = _typed_from(BusConfig, data.get("bus", {}), f"{p}: bus")
     loop = _typed_from(LoopConfig, data.get("loop", {}), f"{p}: loop")
+    diag = _typed_from(DiagConfig, data.get("diagnostics", {}), f"{p}: diagnostics")
     if abs(est.dt_s * loop.rate_hz - 1.0) > 1e-9:
         # the filter's random walk and windows are in drive time: one loop tick is one step
         est = dataclasses.replace(est, dt_s=1.0 / loop.rate_hz)
     try:
         return ControllerConfig(vehicle=veh, estimator=est, mapping=mapping, stability=stab, bus=bus, loop=loop,
-                                source=str(p))
+                                diagnostics=diag, source=str(p))
     except ValueError as e:
         raise ConfigError(f"{p}: {e}") from None
 
 
-_SECTIONS = ("vehicle", "estimator", "stability", "calibration", "bus", "loop")
+_SECTIONS = ("vehicle", "estimator", "stability", "calibration", "bus", "loop", "diagnostics")
+
+
+_STRING_LISTS = ("listen", "connect")
 
 
 def _typed_from(cls, table: dict[str, Any], where: str):
@@ -230,6 +286,10 @@ def _typed_from(cls, table: dict[str, Any], where: str):
         elif isinstance(default, str):
             if not isinstance(v, str):
                 raise ConfigError(f"{where}.{k} = {v!r}: must be a string")
+        elif isinstance(default, tuple) and k in _STRING_LISTS:
+            if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
+                raise ConfigError(f"{where}.{k} = {v!r}: must be a list of strings")
+            v = tuple(v)
         elif isinstance(default, tuple):
             if not isinstance(v, list) or not all(isinstance(x, int) and not isinstance(x, bool) for x in v):
                 raise ConfigError(f"{where}.{k} = {v!r}: must be a list of integers")

@@ -28,6 +28,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=float, help="stop after this many wall seconds (default: until signalled)")
     p.add_argument("--status-every", type=float, default=5.0, help="seconds between status lines on stderr; 0 = off")
     p.add_argument("--summary-json", help="write the final counters, timing and estimates to this file")
+    d = p.add_mutually_exclusive_group()
+    d.add_argument("--diag", dest="diag", action="store_true", default=None,
+                   help="publish Zenoh diagnostics (overrides [diagnostics].enabled)")
+    d.add_argument("--no-diag", dest="diag", action="store_false", help="no Zenoh diagnostics")
+    p.add_argument("--vehicle-id", help="override [diagnostics].vehicle_id (Zenoh keys rt/<vehicle_id>/...)")
+    p.add_argument("--diag-listen", action="append", metavar="ENDPOINT",
+                   help="override [diagnostics].listen, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    p.add_argument("--diag-connect", action="append", metavar="ENDPOINT",
+                   help="override [diagnostics].connect (repeatable)")
     p.set_defaults(func=run)
 
 
@@ -47,8 +56,17 @@ def run(args: argparse.Namespace) -> int:
         if args.time_scale is not None:
             loop = dataclasses.replace(loop, time_scale=args.time_scale)
         est = dataclasses.replace(cfg.estimator, dt_s=1.0 / loop.rate_hz)
+        dg = cfg.diagnostics
+        if args.diag is not None:
+            dg = dataclasses.replace(dg, enabled=args.diag)
+        if args.vehicle_id:
+            dg = dataclasses.replace(dg, vehicle_id=args.vehicle_id)
+        if args.diag_listen is not None:
+            dg = dataclasses.replace(dg, listen=tuple(args.diag_listen))
+        if args.diag_connect is not None:
+            dg = dataclasses.replace(dg, connect=tuple(args.diag_connect))
         cfg = dataclasses.replace(cfg, bus=bus.validate("--interface/--channel"), loop=loop.validate("--rate-hz"),
-                                  estimator=est)
+                                  estimator=est, diagnostics=dg.validate("--vehicle-id/--diag-*"))
     except (ConfigError, ValueError) as e:
         print(f"rt run: {e}", file=sys.stderr)
         return 2
@@ -63,6 +81,19 @@ def run(args: argparse.Namespace) -> int:
         print(f"rt run: cannot open {cfg.bus.interface} channel {cfg.bus.channel!r}: {type(e).__name__}: {e}",
               file=sys.stderr)
         return 3
+
+    diag = None
+    if cfg.diagnostics.enabled:
+        from .diagnostics import Diagnostics, DiagError
+
+        diag = Diagnostics(cfg.diagnostics, ctrl)
+        try:
+            print(f"rt run: {diag.start()}", file=sys.stderr, flush=True)
+        except (DiagError, ImportError) as e:
+            print(f"rt run: {e}", file=sys.stderr)
+            ctrl.close()
+            return 2
+        ctrl.diag = diag
 
     def _stop(signum, frame):
         ctrl.stop()
@@ -95,6 +126,10 @@ def run(args: argparse.Namespace) -> int:
     finally:
         summary = ctrl.summary()
         summary["realtime"] = rt_report
+        if diag is not None:
+            summary["diagnostics"] = {"puts": diag.puts, "put_errors": diag.put_errors, "slow_puts": diag.slow_puts,
+                                      "queries": diag.queries, "unavailable": diag.unavailable_reason}
+            print(f"rt run: {diag.close()}", file=sys.stderr)
         ctrl.close()
     if args.summary_json:
         with open(args.summary_json, "w") as f:

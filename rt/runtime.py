@@ -174,6 +174,7 @@ class Controller:
         self._own_ids = frozenset(o.codec.frame_id for o in self.outputs.values())
         self._stop = False
         self.uptime_s = 0.0
+        self.diag = None                  # rt.diagnostics.Diagnostics, attached by rt run
 
     # ---------------------------------------------------------------------------------
     def tick(self, now_s: float) -> None:
@@ -219,6 +220,8 @@ class Controller:
             st.invalid_ticks += 1
         self._send_due(now_s)
         st.ticks += 1
+        if self.diag is not None:
+            self.diag.on_tick(st.ticks)
 
     def _step(self, struts_ok: bool, imu_ok: bool) -> None:
         pipe, st = self.pipe, self.stats

@@ -1,0 +1,308 @@
+"""Zenoh diagnostics with real sessions on loopback (explicit endpoints, multicast scouting off).
+
+Given a controller fed a simulated drive with diagnostics on, when ``rt diag record`` /
+``watch`` / ``status`` run as separate processes, then they receive what the README
+lists, at the stated rates; and a slow subscriber, a missing router or a peer that
+accepts TCP but never answers leave the loop running with its puts short.
+"""
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import os
+import pathlib
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from rt.config import BusConfig, ConfigError, ControllerConfig, DiagConfig, load_config, vehicle_from_sidecar
+from rt.diag_schema import KINDS, SCHEMA_VERSION, decode, encode
+from rt.diagnostics import Diagnostics, DiagError, config_digest
+from rt.drivers.codec import Codec
+from rt.logio import read_log
+from rt.runtime import Controller
+from tools.replay.encode import encode_log
+from tools.replay.lockstep import run_lockstep
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+DATA = ROOT / "tests" / "data"
+_chan = itertools.count()
+ENV = dict(os.environ, PYTHONPATH=str(ROOT))
+
+
+def _free_port() -> int:
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    p = s.getsockname()[1]
+    s.close()
+    return p
+
+
+def _controller(diag: DiagConfig, log=None):
+    veh = vehicle_from_sidecar(log.sidecar) if log is not None else None
+    cfg = ControllerConfig(**({"vehicle": veh} if veh else {}),
+                           bus=BusConfig(interface="virtual", channel=f"diag-test-{next(_chan)}"), diagnostics=diag)
+    return Controller(cfg, codec=Codec())
+
+
+def _wait_line(proc, text, timeout=20.0):
+    t_end = time.monotonic() + timeout
+    buf = ""
+    while time.monotonic() < t_end:
+        line = proc.stderr.readline()
+        buf += line
+        if text in line:
+            return buf
+        if proc.poll() is not None:
+            break
+    raise AssertionError(f"{text!r} not seen: {buf}")
+
+
+# --- payloads -------------------------------------------------------------------------------
+def test_every_payload_kind_round_trips_and_foreign_payloads_are_refused():
+    rng = np.random.default_rng(1)
+    for kind, (name, fields, fmt) in KINDS.items():
+        import struct
+        vals = []
+        for code in struct.Struct(fmt).format.lstrip("<").replace("18f", "f" * 18):
+            vals.append(float(np.float32(rng.normal())) if code == "f" else int(rng.integers(0, 200)))
+        body_codes = "".join(c * int(n or 1) for n, c in __import__("re").findall(r"(\d*)([a-zA-Z])", fmt[1:]))
+        vals = [float(np.float32(rng.normal())) if c == "f" else int(rng.integers(0, 200)) for c in body_codes]
+        d = decode(encode(kind, 7, 123_456_789, vals))
+        assert d["kind"] == name and d["seq"] == 7 and d["t_s"] == pytest.approx(0.123456789)
+        assert [d[f] for f in fields] == pytest.approx(vals)
+    good = encode(3, 0, 0, [0.0] * 12 + [0, 0])
+    with pytest.raises(ValueError, match="magic"):
+        decode(b"XX" + good[2:])
+    with pytest.raises(ValueError, match=f"schema version 9, this rt reads {SCHEMA_VERSION}"):
+        decode(good[:2] + bytes([9]) + good[3:])
+    with pytest.raises(ValueError, match="expected"):
+        decode(good + b"\0")
+
+
+def test_bad_diagnostics_config_is_refused_naming_the_key(tmp_path):
+    p = tmp_path / "c.toml"
+    for text, match in (("[diagnostics]\nlisten = ['tcp/127.0.0.1']\n", r"diagnostics.listen = 'tcp/127.0.0.1': not a zenoh endpoint"),
+                        ("[diagnostics]\nmode = 'router'\n", "must be 'peer' or 'client'"),
+                        ("[diagnostics]\nmode = 'client'\n", "client mode needs a router endpoint"),
+                        ("[diagnostics]\nvehicle_id = 'a/b'\n", "letters, digits"),
+                        ("[diagnostics]\nauth_user = 'u'\n", "give both or neither")):
+        p.write_text(text)
+        with pytest.raises(ConfigError, match=match):
+            load_config(p)
+
+
+def test_the_controller_has_no_write_path_from_zenoh():
+    src = (ROOT / "rt" / "diagnostics.py").read_text()
+    assert "declare_subscriber" not in src and "declare_querier" not in src
+    assert "CongestionControl.DROP" in src and "Locality.REMOTE" in src
+
+
+# --- a controller with a subscriber in another process --------------------------------------
+@pytest.fixture(scope="module")
+def published(tmp_path_factory):
+    out = tmp_path_factory.mktemp("diag")
+    port = _free_port()
+    log = read_log(DATA / "lap_30s.csv.gz")
+    dcfg = DiagConfig(enabled=True, vehicle_id="test-veh", listen=(f"tcp/127.0.0.1:{port}",))
+    ctrl = _controller(dcfg, log)
+    diag = Diagnostics(dcfg, ctrl)
+    diag.start()
+    ctrl.diag = diag
+    rec = subprocess.Popen([sys.executable, "-m", "rt.cli", "diag", "record", str(out / "rec.jsonl"), "--connect",
+                            f"tcp/127.0.0.1:{port}", "--vehicle", "test-veh", "--duration", "60"], env=ENV,
+                           stderr=subprocess.PIPE, text=True)
+    _wait_line(rec, "listening")
+    time.sleep(1.0)                                   # the peer link and the subscription propagate
+    status = subprocess.Popen([sys.executable, "-m", "rt.cli", "diag", "status", "--connect", f"tcp/127.0.0.1:{port}",
+                               "--vehicle", "test-veh", "--timeout", "30"], env=ENV, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True)
+    watch = subprocess.Popen([sys.executable, "-m", "rt.cli", "diag", "watch", "--json", "--count", "20", "--connect",
+                              f"tcp/127.0.0.1:{port}", "--duration", "60"], env=ENV, stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
+    _wait_line(watch, "listening")
+    time.sleep(1.0)
+    ft = encode_log(log, ctrl.codec)
+    run_lockstep(ctrl, ft)
+    # answer the status query from "the loop" for a little longer, as a live controller would
+    t_end = time.monotonic() + 3.0
+    k = ctrl.stats.ticks
+    while time.monotonic() < t_end and status.poll() is None:
+        diag._serve_status()
+        time.sleep(0.05)
+    st_out, _ = status.communicate(timeout=30)
+    w_out, _ = watch.communicate(timeout=60)
+    time.sleep(0.5)
+    rec.terminate()
+    rec.wait(timeout=30)
+    report = diag.close()
+    ctrl.close()
+    lines = [json.loads(x) for x in (out / "rec.jsonl").read_text().splitlines()]
+    return {"ctrl": ctrl, "diag": diag, "records": lines, "status": st_out, "status_rc": status.returncode,
+            "watch": w_out, "report": report, "log": log, "ticks": k}
+
+
+def test_record_receives_every_stream_at_its_rate_in_drive_time(published):
+    recs = published["records"]
+    dur = published["log"].duration_s
+    counts = {}
+    for r in recs:
+        counts[r["kind"]] = counts.get(r["kind"], 0) + 1
+        assert r["key"] == f"rt/test-veh/{r['kind']}"
+    # 50 Hz and 1 Hz of drive time (the lockstep run goes faster than real time); a few
+    # samples at the start may precede the subscription
+    for kind, hz in (("estimates", 50), ("normal_forces", 50), ("stability", 50), ("timing", 1), ("health", 1)):
+        assert dur * hz * 0.95 - 2 <= counts.get(kind, 0) <= dur * hz + 1, (kind, counts)
+    seqs = [r["seq"] for r in recs if r["kind"] == "estimates"]
+    assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+    last = [r for r in recs if r["kind"] == "estimates"][-1]
+    ctrl = published["ctrl"]
+    assert last["sprung_mass_kg"] == pytest.approx(ctrl.pipe.result.sprung_mass_kg, rel=1e-3)
+    assert last["valid"] == 1 and 0 <= last["converged_mask"] < 512
+    h = [r for r in recs if r["kind"] == "health"][-1]
+    assert h["strut_fl_ok"] > 25_000 and h["diag_put_errors"] == 0 and h["stale_mask"] == 0
+    assert published["diag"].put_errors == 0
+
+
+def test_watch_json_and_status_query(published):
+    lines = [json.loads(x) for x in published["watch"].splitlines()]
+    assert len(lines) == 20 and {ln["kind"] for ln in lines} <= set(v[0] for v in KINDS.values())
+    assert published["status_rc"] == 0, published["status"]
+    st = json.loads(published["status"])
+    ctrl = published["ctrl"]
+    assert st["schema"] == "rt.diag.status/1" and st["vehicle_id"] == "test-veh"
+    assert st["config_digest"] == config_digest(ctrl.config)
+    assert 0 < st["counters"]["ticks"] <= published["ticks"] and "rt/test-veh/estimates" in st["keys"]
+
+
+# --- the loop is never held up ---------------------------------------------------------------
+SLOW_SUB = r"""
+import sys, time, zenoh, json
+c = zenoh.Config()
+c.insert_json5("mode", '"peer"'); c.insert_json5("scouting/multicast/enabled", "false")
+c.insert_json5("connect/endpoints", json.dumps([sys.argv[1]])); c.insert_json5("listen/endpoints", "[]")
+s = zenoh.open(c)
+n = [0]
+def slow(sample):
+    n[0] += 1
+    time.sleep(0.010)          # 10 ms per sample: far slower than the 150 samples/s published
+sub = s.declare_subscriber("rt/**", slow)
+print("ready", flush=True)
+time.sleep(float(sys.argv[2]))
+print(n[0], flush=True)
+import os
+os._exit(0)                    # closing a session with a callback backlog waits for the backlog
+"""
+
+
+def _run_realtime(ctrl, seconds):
+    ctrl.run(seconds)
+    return ctrl.stats
+
+
+def test_slow_subscriber_in_another_process_does_not_hold_the_loop():
+    port = _free_port()
+    dcfg = DiagConfig(enabled=True, vehicle_id="slow", listen=(f"tcp/127.0.0.1:{port}",))
+    ctrl = _controller(dcfg)
+    diag = Diagnostics(dcfg, ctrl)
+    diag.start()
+    ctrl.diag = diag
+    sub = subprocess.Popen([sys.executable, "-c", SLOW_SUB, f"tcp/127.0.0.1:{port}", "6"], stdout=subprocess.PIPE,
+                           text=True, env=ENV)
+    assert sub.stdout.readline().strip() == "ready"
+    time.sleep(0.5)
+    st = _run_realtime(ctrl, 4.0)
+    got = int(sub.stdout.readline())
+    sub.wait(timeout=30)
+    put_ms = diag.put_ns[:min(diag._np, diag.put_ns.size)] / 1e6
+    diag.close()
+    ctrl.close()
+    assert diag.puts > 400 and got > 50                   # it was publishing, and the subscriber was slow
+    # with BLOCK a slow remote subscriber froze put for 5 s at a time (issue 7); with DROP
+    # the worst put stays far below that.  The bound is loose: this VM pauses for tens of
+    # ms now and then (timing figures are in tools/bench/bench_diag.py, not here)
+    assert put_ms.max() < 250.0 and put_ms.sum() < 0.05 * 4000.0
+    assert st.ticks > 2000
+
+
+def test_missing_router_in_client_mode_is_bounded_and_the_loop_runs():
+    port = _free_port()                                    # nothing listens there
+    dcfg = DiagConfig(enabled=True, mode="client", listen=(), connect=(f"tcp/127.0.0.1:{port}",), retry_s=0.5)
+    ctrl = _controller(dcfg)
+    diag = Diagnostics(dcfg, ctrl)
+    t0 = time.monotonic()
+    msg = diag.start()
+    assert time.monotonic() - t0 < 5.0 and "no router" in msg and "retrying" in msg
+    ctrl.diag = diag
+    st = _run_realtime(ctrl, 1.5)
+    assert st.ticks > 700 and diag.puts == 0 and diag.unavailable_reason
+    t0 = time.monotonic()
+    diag.close()
+    assert time.monotonic() - t0 < 5.0
+    ctrl.close()
+
+
+def test_peer_that_accepts_tcp_but_never_answers_is_bounded():
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(8)
+    port = srv.getsockname()[1]
+    held = []
+    stop = threading.Event()
+
+    def accept():
+        srv.settimeout(0.2)
+        while not stop.is_set():
+            try:
+                held.append(srv.accept()[0])        # accept, then say nothing
+            except OSError:
+                pass
+
+    th = threading.Thread(target=accept, daemon=True)
+    th.start()
+    try:
+        dcfg = DiagConfig(enabled=True, listen=(f"tcp/127.0.0.1:{_free_port()}",), connect=(f"tcp/127.0.0.1:{port}",))
+        ctrl = _controller(dcfg)
+        diag = Diagnostics(dcfg, ctrl)
+        t0 = time.monotonic()
+        diag.start()
+        assert time.monotonic() - t0 < 5.0
+        ctrl.diag = diag
+        st = _run_realtime(ctrl, 1.5)
+        t0 = time.monotonic()
+        diag.close()
+        assert time.monotonic() - t0 < 5.0                  # issue 7: 9.5 s without the open timeout
+        assert st.ticks > 700 and diag.puts > 100 and diag.put_errors == 0
+        ctrl.close()
+        assert held                                        # the handshake was really attempted
+    finally:
+        stop.set()
+        th.join()
+        srv.close()
+
+
+def test_listen_endpoint_in_use_is_a_clear_start_up_error():
+    blocker = socket.socket()
+    blocker.bind(("127.0.0.1", 0))
+    blocker.listen(1)
+    port = blocker.getsockname()[1]
+    try:
+        dcfg = DiagConfig(enabled=True, listen=(f"tcp/127.0.0.1:{port}",))
+        ctrl = _controller(dcfg)
+        with pytest.raises(DiagError, match=f"127.0.0.1:{port}"):
+            Diagnostics(dcfg, ctrl).start()
+        ctrl.close()
+    finally:
+        blocker.close()
+
+
+def test_rt_run_refuses_a_bad_diag_endpoint(capsys):
+    from rt.cli import main
+    assert main(["run", "--diag", "--diag-listen", "tcp/localhost", "--duration", "0.1"]) == 2
+    assert "not a zenoh endpoint" in capsys.readouterr().err
