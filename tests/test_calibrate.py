@@ -51,8 +51,9 @@ def test_cli_errors(tmp_path, capsys):
 
 def test_unsupported_config_sections_are_refused(tmp_path):
     p = tmp_path / "c.toml"
-    p.write_text("[diagnostics]\nmode = 'peer'\n")
-    with pytest.raises(ValueError, match=r"unknown section \[diagnostics\]"):
+    p.write_text("[zenoh]\nmode = 'peer'\n")
+    with pytest.raises(ValueError, match=r"unknown section \[zenoh\] \(known: vehicle, estimator, stability, "
+                                         r"calibration, bus, loop, diagnostics\)"):
         load_config(p)
     p.write_text("[stability]\nwarning_ltr = 0.7\n")
     assert load_config(p).stability.warning_ltr == 0.7
