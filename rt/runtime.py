@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
+from .clock import wait_until
 from .config import ControllerConfig
 from .drivers.bus import BusLink
 from .drivers.codec import DEFAULT_DBC, Codec
@@ -347,12 +348,7 @@ class Controller:
         gc_off = lc.gc_freeze and not gc.isenabled()
         cpu0 = time.process_time()
         while not self._stop:
-            rem = nxt - mono()
-            if rem > spin:
-                sleep(rem - spin)
-            now = mono()
-            while now < nxt:
-                now = mono()
+            now = wait_until(nxt, spin, mono, sleep)
             late_ns = int((now - nxt) * 1e9)
             c0 = perf()
             self.tick(t_start * scale + (now - t_start) * scale)

@@ -19,8 +19,7 @@ import sys
 
 import pytest
 
-from rt.runtime import STALE_BITS
-from tools.hil.check import analyse_recording
+from tools.hil.check import analyse_recording, fishhook_drop_problems
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 DATA = ROOT / "tests" / "data"
@@ -69,10 +68,4 @@ def test_controller_on_vcan_receives_everything_through_kernel_filters(vcan_run)
 
 def test_warnings_estimates_e2e_and_stale_handling_on_vcan(vcan_run):
     rec = analyse_recording(vcan_run / "bus.log", DATA / "fishhook.csv.gz")
-    assert rec.n_outputs > 100 and rec.e2e_bad == {}
-    assert rec.first_warning_s is not None and rec.first_warning_s < rec.first_lift_s - 0.3
-    during = [m for t, m in rec.stale if 4.2 < t < 4.8]
-    after = [m for t, m in rec.stale if 5.5 < t < 9.0]
-    assert during and all(m & (1 << STALE_BITS["STRUT_RL"]) for m in during)
-    assert after and not any(m & (1 << STALE_BITS["STRUT_RL"]) for m in after)
-    assert abs(rec.final_mass_kg / rec.truth_mass_kg - 1) < 0.02
+    assert fishhook_drop_problems(rec, (4.0, 5.0)) == []

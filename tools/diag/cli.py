@@ -201,7 +201,10 @@ def _status(a) -> int:
         while not got and time.monotonic() < deadline:
             for rep in session.get(key, timeout=max(0.2, deadline - time.monotonic())):
                 if rep.ok is not None:
-                    print(json.dumps(json.loads(rep.ok.payload.to_string()), indent=1))
+                    try:
+                        print(json.dumps(json.loads(rep.ok.payload.to_string()), indent=1), flush=True)
+                    except BrokenPipeError:      # piped into head
+                        pass
                     got += 1
             if not got:
                 time.sleep(0.1)       # a controller answers from its loop, once a second

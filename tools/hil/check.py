@@ -65,3 +65,28 @@ def analyse_recording(bus_log, drive_log) -> Recording:
         stale=[(t(r), int(r[2]["STALE_INPUTS"])) for r in rows if r[1] == "CONTROLLER_STATUS"],
         final_mass_kg=mass[-1] if mass else float("nan"), truth_mass_kg=float(log.truth()["sprung_mass_kg"]),
         n_sensor_frames=sum(1 for r in rows if r[1] not in OUTPUTS))
+
+
+def fishhook_drop_problems(rec: Recording, drop_s: tuple[float, float] = (4.0, 5.0)) -> list[str]:
+    """What is wrong with a fishhook run whose STRUT_RL was dropped over ``drop_s`` (empty: nothing)."""
+    from rt.runtime import STALE_BITS
+
+    bit = 1 << STALE_BITS["STRUT_RL"]
+    out = []
+    if rec.n_outputs <= 100:
+        out.append(f"only {rec.n_outputs} output frames recorded")
+    if rec.e2e_bad:
+        out.append(f"output frames with a bad counter or CRC: {rec.e2e_bad}")
+    if rec.first_warning_s is None or rec.first_warning_s >= rec.first_lift_s - 0.3:
+        out.append(f"first warning {rec.first_warning_s} s, not 0.3 s before the first lift at {rec.first_lift_s} s")
+    # margins: the flag needs 30 ms to rise (stale factor) and 3 good frames to clear,
+    # and the 10 Hz status frames sample it
+    during = [m for t, m in rec.stale if drop_s[0] + 0.2 < t < drop_s[1] - 0.2]
+    after = [m for t, m in rec.stale if drop_s[1] + 0.5 < t < rec.first_lift_s - 0.3]
+    if not during or not all(m & bit for m in during):
+        out.append(f"STRUT_RL stale flag not set throughout the drop: {during}")
+    if not after or any(m & bit for m in after):
+        out.append(f"STRUT_RL stale flag not cleared after the drop: {after[:20]}")
+    if not abs(rec.final_mass_kg / rec.truth_mass_kg - 1) < 0.02:
+        out.append(f"final sprung mass {rec.final_mass_kg} kg, truth {rec.truth_mass_kg} kg (more than 2 % off)")
+    return out

@@ -23,6 +23,8 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
+from rt.clock import wait_until
+
 __all__ = ["PlayStats", "play"]
 
 
@@ -80,16 +82,9 @@ def play(times_s, ids, payloads, bus: can.BusABC, speed: float = 1.0, stall_poli
         if stop is not None and (i & 1023) == 0 and stop():
             break
         due = anchor + (t_rel[i] - base) * inv
-        rem = due - mono()
-        if rem > spin:
-            if record_bus is not None:
-                st.recorded += _drain(record_bus, record_writer)
-                rem = due - mono()
-            if rem > spin:
-                sleep(rem - spin)
-        now = mono()
-        while now < due:
-            now = mono()
+        if record_bus is not None and due - mono() > spin:
+            st.recorded += _drain(record_bus, record_writer)
+        now = wait_until(due, spin, mono, sleep)
         late = now - due
         if late > stall_s:
             st.stalls += 1
