@@ -15,9 +15,12 @@ mkdir -p out/hil
 rm -f out/hil/result
 echo "HIL: booting $KERNEL (software emulation, about 30 s), then tests/hil on vcan0" >&2
 set +e
+set -o pipefail
+# through a pipe: the VM's console otherwise re-opens our stdout, and a redirected
+# stdout (a CI log file) was truncated to the VM's output
 timeout 1800 vng --run "$KERNEL" --disable-kvm --user root -m 2G --cpus 2 --rwdir "$PWD/out" --exec \
   "cd '$PWD' && modprobe vcan && ip link add dev vcan0 type vcan && ip link set vcan0 up && \
-   RT_HIL=1 OPENBLAS_NUM_THREADS=1 '$PY' -m pytest -q -s -p no:cacheprovider tests/hil $*; echo \$? > out/hil/result"
+   RT_HIL=1 OPENBLAS_NUM_THREADS=1 '$PY' -m pytest -q -s -p no:cacheprovider tests/hil $*; echo \$? > out/hil/result" 2>&1 | cat
 vrc=$?
 set -e
 if [ ! -s out/hil/result ]; then
