@@ -20,10 +20,14 @@ LOG = DATA / "fishhook.csv.gz"
 _chan = itertools.count()
 
 
-@pytest.mark.parametrize("suffix", [".log", ".asc", ".blf"])
-def test_convert_then_decode_gives_the_drive_log_back_within_resolution(tmp_path, suffix):
+@pytest.mark.parametrize("suffix", [".log", ".asc", ".blf", ".trc", ".csv"])
+def test_convert_then_decode_gives_the_drive_log_back_within_resolution(tmp_path, suffix, capsys):
     can_log = tmp_path / f"drive{suffix}"
     assert main(["replay", "convert", str(LOG), str(can_log)]) == 0
+    # the CAN log replays with its own timing (a python-can CSV is told from a drive log by its header)
+    capsys.readouterr()
+    assert main(["replay", str(can_log), "--dry-run", "--end", "0.0095"]) == 0
+    assert len(capsys.readouterr().out.splitlines()) == len(load_source(LOG, end_s=0.0095).t_s)
     back = tmp_path / "back.csv.gz"
     assert main(["replay", "decode", str(can_log), "-o", str(back)]) == 0
     a, b = read_log(LOG), read_log(back)
