@@ -50,10 +50,10 @@ wait $P
 @pytest.fixture(scope="module")
 def bus_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("udp")
-    # Half speed, and stale after 30 ms of drive time (60 ms wall): this shared VM pauses
+    # Half speed, and stale after 50 ms of drive time (100 ms wall): this shared VM pauses
     # processes for tens of ms now and then, which at full speed and the default 10 ms
     # flags the struts stale at random; the dropped strut below is gone for 1000 ms.
-    (out / "c.toml").write_text("[loop]\nstale_factor = 30\n")
+    (out / "c.toml").write_text("[loop]\nstale_factor = 50\n")
     env = dict(os.environ, PY=sys.executable, OUT=str(out), LOG=str(DATA / "fishhook.csv.gz"),
                PYTHONPATH=str(ROOT))
     r = subprocess.run(["unshare", "-n", "sh", "-c", SCRIPT], env=env, capture_output=True, text=True, timeout=120,

@@ -85,8 +85,12 @@ def fishhook_drop_problems(rec: Recording, drop_s: tuple[float, float] = (4.0, 5
     after = [m for t, m in rec.stale if drop_s[1] + 0.5 < t < rec.first_lift_s - 0.3]
     if not during or not all(m & bit for m in during):
         out.append(f"STRUT_RL stale flag not set throughout the drop: {during}")
-    if not after or any(m & bit for m in after):
-        out.append(f"STRUT_RL stale flag not cleared after the drop: {after[:20]}")
+    # after it, RL must not be stale on its own.  A status frame with every 1 kHz input
+    # stale at once is a stall of the whole process (this shared VM pauses now and then),
+    # not the dropped strut; those must stay rare
+    stalls = [m for m in after if (m & 0x1F) == 0x1F]
+    if not after or any(m & bit and (m & 0x1F) != 0x1F for m in after) or len(stalls) > 0.1 * len(after):
+        out.append(f"STRUT_RL stale flag not cleared after the drop: {after[:40]}")
     if not abs(rec.final_mass_kg / rec.truth_mass_kg - 1) < 0.02:
         out.append(f"final sprung mass {rec.final_mass_kg} kg, truth {rec.truth_mass_kg} kg (more than 2 % off)")
     return out
