@@ -75,7 +75,13 @@ def run(args: argparse.Namespace) -> int:
     try:
         ctrl = Controller(cfg)
     except (OSError, ValueError) as e:
-        print(f"rt run: cannot open {cfg.bus.interface} channel {cfg.bus.channel!r}: {e}", file=sys.stderr)
+        hint = ""
+        if getattr(e, "errno", None) == 97:       # EAFNOSUPPORT: no AF_CAN in this kernel
+            hint = (" (this kernel has no SocketCAN: try --interface virtual or udp_multicast, or the VM of "
+                    "tools/hil/run_vm.sh)")
+        elif getattr(e, "errno", None) == 19:     # ENODEV
+            hint = f" (no interface {cfg.bus.channel}: 'ip link add dev vcan0 type vcan' for a virtual one)"
+        print(f"rt run: cannot open {cfg.bus.interface} channel {cfg.bus.channel!r}: {e}{hint}", file=sys.stderr)
         return 3
     except Exception as e:  # python-can raises CanInitializationError and others: name them all plainly
         print(f"rt run: cannot open {cfg.bus.interface} channel {cfg.bus.channel!r}: {type(e).__name__}: {e}",

@@ -157,7 +157,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     pl.add_argument("log", help="drive log (.csv/.csv.gz) or CAN log (.log candump -L, .asc, .blf, .trc, .csv)")
     pl.add_argument("--interface", default="virtual", choices=("socketcan", "virtual", "udp_multicast"))
-    pl.add_argument("--channel", default="rt", help="target channel (vcan0, can0, a virtual channel, multicast group)")
+    pl.add_argument("--channel", help="target channel: vcan0 / can0 (socketcan, default vcan0), a virtual channel or a "
+                                      "multicast group (default 'rt': python-can's default group)")
     pl.add_argument("--map", action="append", default=[], metavar="SRC=DST",
                     help="CAN logs: send frames recorded on SRC to channel DST (repeatable), as canplayer's vcan0=can0")
     pl.add_argument("--filter", action="append", default=[], metavar="ID:MASK",
@@ -213,6 +214,8 @@ def _play(a: argparse.Namespace) -> int:
 
     from .player import play
 
+    if a.channel is None:
+        a.channel = "vcan0" if a.interface == "socketcan" or a.dry_run else "rt"
     try:
         filters = [parse_filter(f) for f in a.filter]
         drops = [_parse_drop(d) for d in a.drop]
