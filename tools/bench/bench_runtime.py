@@ -76,6 +76,50 @@ def compute_lockstep() -> None:
         gc.enable()
     ctrl.close()
     tick_us = np.array(times[100:]) / 1e3
+    # the same ticks with the frames handed over as (id, data) tuples, which is what the
+    # raw SocketCAN path returns (minus its recv syscall): the virtual bus's share
+    from rt.drivers.bus import BusStats
+
+    class _ListLink:
+        def __init__(self):
+            self.q, self.i, self.stats = [], 0, BusStats()
+
+        def recv_nowait(self):
+            if self.i < len(self.q):
+                self.i += 1
+                return self.q[self.i - 1]
+            return None
+
+        def send(self, msg):
+            self.stats.tx_frames += 1
+            return True
+
+        def service(self, now):
+            pass
+
+        def close(self):
+            pass
+
+    link = _ListLink()
+    ctrl2 = Controller(cfg, link=link, codec=Codec())
+    ids, ts = ft.ids.tolist(), ft.t_s.tolist()
+    pl = [ft.payload(i) for i in range(len(ft))]
+    j, n = 0, len(ft)
+    times2 = []
+    gc.collect()
+    gc.disable()
+    try:
+        for k in range(int(ts[-1] * 1000) + 1):
+            t = k * 0.001
+            while j < n and ts[j] <= t + 1e-9:
+                link.q.append((ids[j], pl[j]))
+                j += 1
+            c = perf()
+            ctrl2.tick(t)
+            times2.append(perf() - c)
+    finally:
+        gc.enable()
+    list_us = np.array(times2[100:]) / 1e3
     # baseline: the pipeline alone on the same rows
     from tools.analysis.analyze import _held
     from rt.logio import CORNERS
@@ -97,6 +141,7 @@ def compute_lockstep() -> None:
     base_us = np.array(base[100:]) / 1e3
     print("1. per-tick compute, full sensor traffic (5 frames/tick), lockstep on the virtual bus:")
     print(f"   controller tick (drain+decode+estimate+map+stability+encode+send): {_pct(tick_us)}")
+    print(f"   the same, frames handed over as tuples (raw-socket path, no syscall): {_pct(list_us)}")
     print(f"   baseline, Pipeline.step alone on the same rows:                     {_pct(base_us)}")
     print(f"   ratio tick/baseline: p50 {np.percentile(tick_us, 50) / np.percentile(base_us, 50):.2f}, "
           f"p99 {np.percentile(tick_us, 99) / np.percentile(base_us, 99):.2f}   (target compute p99 <= 150 us)")
