@@ -15,10 +15,11 @@ The status queryable answers JSON instead: it is asked rarely, by people.
 """
 from __future__ import annotations
 
+import re
 import struct
 from typing import Any
 
-__all__ = ["SCHEMA_VERSION", "KINDS", "encode", "decode", "KEYS", "HEADER"]
+__all__ = ["SCHEMA_VERSION", "KINDS", "encode", "decode", "KEYS", "HEADER", "field_codes"]
 
 SCHEMA_VERSION = 1
 HEADER = struct.Struct("<2sBBIq")
@@ -57,6 +58,11 @@ _BODY = {k: struct.Struct(v[2]) for k, v in KINDS.items()}
 KEYS = {v[0]: k for k, v in KINDS.items()}
 for _k, (_name, _fields, _fmt) in KINDS.items():
     assert len(_fields) == len(_BODY[_k].unpack(bytes(_BODY[_k].size))), _name
+
+
+def field_codes(kind: int) -> str:
+    """The body's struct codes, one per field ("18f6fH..." -> "ffff...H...")."""
+    return "".join(c * int(n or 1) for n, c in re.findall(r"(\d*)([a-zA-Z])", KINDS[kind][2][1:]))
 
 
 def encode(kind: int, seq: int, t_ns: int, values) -> bytes:

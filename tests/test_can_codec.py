@@ -232,19 +232,48 @@ def test_interface_down_reconnects_with_backoff(monkeypatch):
         return _FlakyBus()
 
     monkeypatch.setattr("rt.drivers.bus.make_bus", fake_make_bus)
+    clock = [1000.0]
+    link._clock = lambda: clock[0]            # the link's monotonic clock, stepped by hand
     msg = can.Message(arbitration_id=0x80, data=bytes(8), is_extended_id=False)
     assert not link.send(msg) and not link.up and link.stats.down_events == 1
-    import time
-    now = time.monotonic()
-    link.service(now)                        # still inside the first backoff: no attempt
+    # the controller's time (scaled or synthetic) plays no part: the backoff is wall time
+    link.service(0.0)                        # still inside the first backoff: no attempt
     assert attempts == []
-    link.service(now + 0.11)                 # attempt 1 fails -> backoff 0.2
-    link.service(now + 0.2)                  # too early
-    link.service(now + 0.32)                 # attempt 2 fails -> backoff 0.4
-    link.service(now + 0.73)                 # attempt 3 succeeds
-    assert len(attempts) == 3 and link.up
+    for t, n in ((0.11, 1), (0.2, 1), (0.32, 2), (0.5, 2), (0.73, 3)):
+        clock[0] = 1000.0 + t                # attempt 1 fails -> 0.2 s, attempt 2 fails -> 0.4 s
+        link.service(123456.0)
+        assert len(attempts) == n, t
+    assert link.up
     assert link.stats.reconnect_attempts == 3 and link.stats.reconnects == 1
     assert link.send(msg)
+
+
+class _RawSock:
+    """Stands in for a non-blocking SocketCAN raw socket: 16-byte struct can_frame per recv."""
+
+    def __init__(self, frames):
+        self.frames = list(frames)
+
+    def recv(self, n):
+        if not self.frames:
+            raise BlockingIOError
+        return self.frames.pop(0)
+
+
+def _can_frame(can_id: int, data: bytes) -> bytes:
+    return can_id.to_bytes(4, "little") + bytes([len(data), 0, 0, 0]) + data.ljust(8, b"\0")
+
+
+def test_raw_socketcan_path_skips_a_burst_of_error_frames_and_flags_extended_ids():
+    err, eff = 0x20000000, 0x80000000
+    burst = [_can_frame(err | 0x004, bytes(8))] * 5000 + [_can_frame(err | 0x040, bytes(8))]
+    link = BusLink(BusConfig(), bus=_FlakyBus())
+    link._raw = _RawSock(burst + [_can_frame(0x100, b"\x01\x02"), _can_frame(eff | 0x100, b"\x03")])
+    assert link.recv_nowait() == (0x100, b"\x01\x02")         # no recursion through 5001 error frames
+    assert link.stats.rx_error_frames == 5001 and link.stats.rx_bus_off == 1
+    assert link.recv_nowait() == (0x80000100, b"\x03")         # extended: never matches a standard ID
+    assert link.recv_nowait() is None
+    link.close()
 
 
 def test_error_frames_are_counted_and_bus_off_told_apart():

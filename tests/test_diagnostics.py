@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from rt.config import BusConfig, ConfigError, ControllerConfig, DiagConfig, load_config, vehicle_from_sidecar
-from rt.diag_schema import KINDS, SCHEMA_VERSION, decode, encode
+from rt.diag_schema import KINDS, SCHEMA_VERSION, decode, encode, field_codes
 from rt.diagnostics import Diagnostics, DiagError, config_digest
 from rt.drivers.codec import Codec
 from rt.logio import read_log
@@ -68,12 +68,9 @@ def _wait_line(proc, text, timeout=20.0):
 def test_every_payload_kind_round_trips_and_foreign_payloads_are_refused():
     rng = np.random.default_rng(1)
     for kind, (name, fields, fmt) in KINDS.items():
-        import struct
-        vals = []
-        for code in struct.Struct(fmt).format.lstrip("<").replace("18f", "f" * 18):
-            vals.append(float(np.float32(rng.normal())) if code == "f" else int(rng.integers(0, 200)))
-        body_codes = "".join(c * int(n or 1) for n, c in __import__("re").findall(r"(\d*)([a-zA-Z])", fmt[1:]))
-        vals = [float(np.float32(rng.normal())) if c == "f" else int(rng.integers(0, 200)) for c in body_codes]
+        codes = field_codes(kind)
+        assert len(codes) == len(fields)
+        vals = [float(np.float32(rng.normal())) if c == "f" else int(rng.integers(0, 200)) for c in codes]
         d = decode(encode(kind, 7, 123_456_789, vals))
         assert d["kind"] == name and d["seq"] == 7 and d["t_s"] == pytest.approx(0.123456789)
         assert [d[f] for f in fields] == pytest.approx(vals)

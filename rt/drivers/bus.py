@@ -98,6 +98,7 @@ class BusLink:
 
     def __post_init__(self) -> None:
         self._retry_at = 0.0
+        self._clock = time.monotonic            # replaceable in tests
         self._backoff = self.cfg.reconnect_min_s
         # wall -> monotonic offset, measured once (see module docstring)
         self._wall_minus_mono = time.time() - time.monotonic()
@@ -149,25 +150,26 @@ class BusLink:
         """
         sock = self._raw
         if sock is not None:
-            try:
-                fr = sock.recv(16)
-            except BlockingIOError:
-                return None
-            except OSError as e:
-                self._down(e)
-                return None
-            cid = int.from_bytes(fr[0:4], "little")
-            if cid & _CAN_ERR_FLAG:
-                self.stats.rx_error_frames += 1
-                if cid & CAN_ERR_BUSOFF:
-                    self.stats.rx_bus_off += 1
-                return self.recv_nowait()
-            if cid & _CAN_RTR_FLAG:
-                self.stats.rx_remote += 1
-                return self.recv_nowait()
-            self.stats.rx_frames += 1
-            n = fr[4]
-            return (cid & 0x1FFFFFFF) | (0x80000000 if cid & _CAN_EFF_FLAG else 0), fr[8:8 + n]
+            while True:
+                try:
+                    fr = sock.recv(16)
+                except BlockingIOError:
+                    return None
+                except OSError as e:
+                    self._down(e)
+                    return None
+                cid = int.from_bytes(fr[0:4], "little")
+                if cid & _CAN_ERR_FLAG:
+                    self.stats.rx_error_frames += 1
+                    if cid & CAN_ERR_BUSOFF:
+                        self.stats.rx_bus_off += 1
+                    continue
+                if cid & _CAN_RTR_FLAG:
+                    self.stats.rx_remote += 1
+                    continue
+                self.stats.rx_frames += 1
+                n = fr[4]
+                return (cid & 0x1FFFFFFF) | (0x80000000 if cid & _CAN_EFF_FLAG else 0), fr[8:8 + n]
         bus = self.bus
         if bus is None:
             return None
@@ -231,11 +233,20 @@ class BusLink:
         self.bus = None
         self._raw = None
         self._recv = None
-        self._retry_at = time.monotonic() + self._backoff
+        self._retry_at = self._clock() + self._backoff
 
-    def service(self, now_mono: float) -> None:
-        """Called once per tick: reopen a down interface when its backoff has passed."""
-        if self.bus is not None or now_mono < self._retry_at:
+    def service(self, now_s: float | None = None) -> None:
+        """Called once per tick: reopen a down interface when its backoff has passed.
+
+        The backoff runs on the link's own monotonic clock, not on the controller time
+        the loop passes (``now_s``, unused): that one is time-scaled in HIL runs and
+        synthetic in lockstep tests, and would stretch or freeze the backoff.
+        """
+        if self.bus is None:
+            self._service(self._clock())
+
+    def _service(self, now_mono: float) -> None:
+        if now_mono < self._retry_at:
             return
         self.stats.reconnect_attempts += 1
         try:

@@ -25,7 +25,7 @@ import msgpack
 import numpy as np
 
 from rt.config import BusConfig, ControllerConfig, DiagConfig
-from rt.diag_schema import KINDS, encode
+from rt.diag_schema import KINDS, encode, field_codes
 from rt.diagnostics import Diagnostics
 from rt.runtime import Controller
 
@@ -51,8 +51,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=5.0)
     a = ap.parse_args(argv)
     name, fields, fmt = KINDS[1]
-    import re
-    codes = "".join(c * int(k or 1) for k, c in re.findall(r"(\d*)([a-zA-Z])", fmt[1:]))
+    codes = field_codes(1)
     vals = [float(i) * 1.5 if c == "f" else i for i, c in enumerate(codes)]
     d = dict(zip(fields, vals))
     n = 20000
