@@ -11,12 +11,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import kernel as _kn
 from .config import ControllerConfig
 from .estimation import EstimateResult, Hfltm, RegressionGpcEkf, derived_geometry
 from .stability.mapping import NormalForceMapping, static_loads
 from .stability.warnings import StabilityMonitor, StabilityResult
 
 __all__ = ["Pipeline", "PipelineResult"]
+
+
+def _f64_or_none(x):
+    return None if x is None else np.ascontiguousarray(x, dtype=float)
 
 _G_STD_EVERY = 100         # steps between refreshes of the mass/CG spread and the force band (10 Hz)
 
@@ -45,7 +50,7 @@ class Pipeline:
     available, the sample period ``dt_s``, and whether the inputs are fresh.
     """
 
-    def __init__(self, config: ControllerConfig) -> None:
+    def __init__(self, config: ControllerConfig, backend: str | None = None) -> None:
         self.config = config
         veh = config.vehicle
         self.model = Hfltm(wheelbase_m=veh.wheelbase_m, track_m=veh.track_m)
@@ -68,6 +73,12 @@ class Pipeline:
         self.result = PipelineResult(self.estimator.result, self.monitor.result, self.mapping.result.force_N,
                                      self.mapping.result.std_N, self._static)
         self._refresh_spread()
+        # the compiled kernel (rt/kernel.py) works in place on the buffers above
+        self.backend, self.backend_reason = _kn.resolve(backend, self.model)
+        self._kern = None
+        if self.backend == "compiled":
+            self._kern = _kn.make_kernel(self)
+            _kn.sync(self, 1)
 
     @property
     def estimates_converged(self) -> bool:
@@ -75,6 +86,10 @@ class Pipeline:
         return self._latched
 
     def reset(self) -> None:
+        if self._kern is not None:
+            self._kern.reset()
+            _kn.sync(self, 1)
+            return
         self.estimator.reset()
         self.monitor.reset()
         self._k = 0
@@ -95,6 +110,17 @@ class Pipeline:
         return self._step(az_unsprung, disp, dt_s, inputs_valid, yaw_rate)
 
     def _step(self, az_unsprung, disp, dt_s, inputs_valid, yaw_rate) -> PipelineResult:
+        if self._kern is not None:
+            dt = self._dt if dt_s is None else dt_s
+            yaw = math.nan if yaw_rate is None else yaw_rate
+            frozen = self.estimator._frozen
+            try:
+                changed = self._kern.step(az_unsprung, disp, dt, inputs_valid, yaw, frozen)
+            except TypeError:             # lists or other dtypes: as numpy's copyto would take them
+                changed = self._kern.step(_f64_or_none(az_unsprung), _f64_or_none(disp), float(dt),
+                                          bool(inputs_valid), float(yaw), frozen)
+            _kn.sync(self, changed)
+            return self.result
         # Scalars are taken out as Python floats once: numpy scalar arithmetic is several
         # times slower, and this stage runs at 1 kHz.
         res = self.result
@@ -139,6 +165,44 @@ class Pipeline:
         res.valid = valid
         self.monitor.step(dt, force, self._static, ay, roll, l_m, B - l_m, res.sigma_l_m, valid)
         return res
+
+    # ---------------------------------------------------------------------------------
+    def run_rows(self, U, Z, AZU, D, YR, DT, k0: int, k1: int, first: int, every: int, rec: np.ndarray,
+                 pred: np.ndarray, nforce: np.ndarray, level: np.ndarray, traction: np.ndarray) -> None:
+        """Step log rows ``k0..k1-1`` (``rt analyze``): inputs always valid, never frozen.
+
+        ``U`` (T x 6), ``Z`` (T x 4), ``AZU``/``D`` (T x 4 or None), ``YR`` (T, NaN = no gyro, or
+        None) and ``DT`` (T) are the rows; per row, ``pred``, ``nforce`` (T x 4), ``level`` (T, int8)
+        and ``traction`` (T x 4, bool) are written, and every ``every``-th row from ``first`` a
+        row of ``rec`` (columns :data:`rt.kernel.REC_FIELDS`).  Both backends fill the same arrays.
+        """
+        if self._kern is not None:
+            changed = self._kern.run_rows(U, Z, AZU, D, YR, DT, k0, k1, first, every, rec, pred, nforce,
+                                          level, traction.view(np.uint8))
+            _kn.sync(self, changed)
+            return
+        step = self._step
+        u, z = self._u, self._z
+        r, st, nf = self.estimator.result, self.monitor.result, self.mapping.result.force_N
+        yr = YR.tolist() if YR is not None else None
+        dts = DT.tolist()
+        for k in range(k0, k1):
+            u[:] = U[k]
+            z[:] = Z[k]
+            y = yr[k] if yr is not None else None
+            res = step(AZU[k] if AZU is not None else None, D[k] if D is not None else None, dts[k], True,
+                       None if y is None or y != y else y)
+            pred[k] = r.predicted
+            nforce[k] = nf
+            traction[k] = st.traction
+            level[k] = st.level
+            if k >= first and (k - first) % every == 0 and (k - first) // every < rec.shape[0]:
+                o = rec[(k - first) // every]
+                o[0:9], o[9:18], o[18] = r.mean, r.std, r.nis
+                o[19:28], o[28:37] = r.excited, r.converged
+                o[37:43] = (res.sprung_mass_kg, res.a_m, res.l_m, res.sigma_m_kg, res.sigma_a_m, res.sigma_l_m)
+                o[43:47] = res.normal_force_std_N
+                o[47:53] = (st.ltr, st.ltr_front, st.ltr_rear, st.margin, st.threshold_low_g, float(st.ttl_s.min()))
 
     def _refresh_spread(self) -> None:
         """Mass/CG standard deviations and static loads (periodic)."""

@@ -1,0 +1,1236 @@
+/*
+ * rt._kernel: the Pipeline's per-sample step (HFLTM gPC-EKF -> normal-force mapping ->
+ * stability monitor) compiled, for the real-time loop and `rt analyze` alike.
+ *
+ * This is a transcription of rt/estimation/gpc_ekf.py (RegressionGpcEkf._step and its
+ * periodic refreshes, with the HFLTM evaluator of rt/estimation/models.py),
+ * rt/stability/mapping.py (NormalForceMapping.map/band) and rt/stability/warnings.py
+ * (StabilityMonitor.step), wired as rt/pipeline.py wires them.  Those Python modules
+ * stay the reference: tests/test_kernel.py runs both on the same drives and compares
+ * step by step.  Every phase, guard, reset and counter of the Python code is here, in
+ * the same order; only the arithmetic is plain loops instead of BLAS/LAPACK calls on
+ * these tiny matrices (n = 9 parameters, m = 4 outputs, 20 collocation points), so the
+ * two agree to rounding, not bit for bit.
+ *
+ * State lives in numpy arrays that the Python objects own and read (the estimator's
+ * coefficients, means, spreads, flags; the mapped and filtered forces); scalars are
+ * reported through one float64 array (`sc`, layout in rt/kernel.py).  The kernel never
+ * raises during a step and allocates nothing after construction.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <string.h>
+#include <stdlib.h>
+
+#define G_MPS2 9.80665
+#define FRICTION_VEL_MPS 0.02
+#define NF 12
+#define MAXBUF 48
+
+/* EstimatorFlag bits (rt/estimation/gpc_ekf.py) */
+#define F_SKIPPED 1
+#define F_RESET_NONFINITE 2
+#define F_RESET_NOT_PD 4
+#define F_GATED 8
+#define F_BOUND_HIT 16
+#define F_FROZEN 32
+#define F_OUTLIER 64
+
+/* Level (rt/stability/warnings.py) */
+#define LV_NONE 0
+#define LV_CAUTION 1
+#define LV_WARNING 2
+#define LV_CRITICAL 3
+#define LV_INVALID 7
+
+/* scalar report layout, mirrored by rt/kernel.py SC_FIELDS */
+enum {
+    SC_NIS, SC_FLAGS, SC_STEPS, SC_SKIPPED, SC_RESETS, SC_OUTLIERS,
+    SC_MS, SC_A, SC_L, SC_SIG_M, SC_SIG_A, SC_SIG_L, SC_VALID,
+    SC_LEVEL, SC_LTR, SC_LTR_F, SC_LTR_R, SC_SSF, SC_THR, SC_THR_LOW, SC_MARGIN, SC_MIN_FRAC,
+    SC_LATCHED, SC_RACC, SC_N
+};
+
+/* record row layout for run_rows, mirrored by rt/kernel.py REC_FIELDS */
+#define REC_W 53
+
+/* HFLTM structure: per corner (axle pair, roll height, roll sign, side pair, pitch height, pitch sign) */
+static const int ROW_AXLE[4][2] = {{0, 1}, {0, 1}, {2, 3}, {2, 3}};
+static const int ROW_HR[4] = {4, 5, 6, 6};
+static const double ROW_SR[4] = {-1.0, 1.0, -1.0, 1.0};
+static const int ROW_SIDE[4][2] = {{0, 2}, {1, 3}, {0, 2}, {1, 3}};
+static const int ROW_HP[4] = {7, 7, 8, 8};
+static const double ROW_SP[4] = {-1.0, -1.0, 1.0, 1.0};
+static const int PARTNER[4] = {1, 0, 3, 2};
+
+typedef struct {
+    PyObject_HEAD
+    Py_buffer bufs[MAXBUF];
+    int nbufs;
+    /* dimensions and switches */
+    int n, m, S, N, sqrt_mode, add_on, vif_on, decim, every;
+    /* estimator constants */
+    double nis_gate, lam_x, lam_c;
+    const double *prior, *A, *Ap, *add, *add_coef, *scale, *R, *sqrtR, *rwq, *lower, *upper;
+    const double *rms_min2, *ivif_min, *conv_drift, *conv_std;
+    /* estimator state shared with Python */
+    double *coef, *u, *z, *std, *pred, *nu, *J, *ema;
+    unsigned char *converged, *excited;
+    /* estimator state of the kernel */
+    long long k_est;
+    double jw;
+    int gates_open, bound_flag;
+    double *gate;                       /* n */
+    long long steps, skipped, resets, outliers;
+    double nis;
+    int flags;
+    /* scratch */
+    double *P, *Y, *Yc, *Ptail, *Ytail, *Cpy, *K, *Sf, *w, *dhi, *Pc, *Lc, *jac, *tmp, *Jn, *Linv;
+    /* pipeline */
+    double L, B, std_limit, dt_nom;
+    long long k_pipe;
+    int latched;
+    long long resets_seen;
+    double ms, a_m, l_m, sig_m, sig_a, sig_l;
+    int valid;
+    double *static_N;                   /* shared (4) */
+    int have_P;
+    double *Pm, *Pa, *Pl, *F3;         /* N, N, N, N*4 */
+    /* mapping */
+    double mc[4][NF];
+    double h_s, m_u, unsprung[4];
+    double *force, *band_std;           /* shared (4) */
+    int have_prev;
+    double prev_d[4], vel[4];
+    double prev_r, racc;                /* prev_r NaN: no yaw rate seen yet */
+    /* monitor */
+    double caution_ltr, warning_ltr, critical_ltr, caution_ttl, warning_ttl, critical_load_frac,
+        critical_ttl, ltr_context, traction_load_frac, ttl_load_frac, ltr_hyst, hold_s, enter_s,
+        force_hz, rate_hz, cg_h;
+    double *ttl, *sforce;               /* shared (4) */
+    unsigned char *traction;            /* shared (4) */
+    int m_init;
+    double fl[4], prevl[4], dfl[4];
+    int level, pending;
+    double since, pending_t, traction_t[4], dt_cached, a_f, a_d;
+    double ltr, ltr_f, ltr_r, ssf, thr, thr_low, margin, min_frac;
+    long long *entries;                 /* shared (8) */
+    double *sc;                         /* shared (SC_N) */
+} Kernel;
+
+/* ------------------------------------------------------------------ spec parsing */
+static int spec_buf(Kernel *k, PyObject *spec, const char *name, Py_ssize_t n_items, int itemsize,
+                    int writable, void **out)
+{
+    PyObject *o = PyDict_GetItemString(spec, name);
+    if (o == NULL) {
+        PyErr_Format(PyExc_KeyError, "kernel spec: missing %s", name);
+        return -1;
+    }
+    if (k->nbufs >= MAXBUF) {
+        PyErr_SetString(PyExc_RuntimeError, "kernel spec: too many buffers");
+        return -1;
+    }
+    Py_buffer *v = &k->bufs[k->nbufs];
+    int fl = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(o, v, fl) < 0)
+        return -1;
+    k->nbufs++;
+    if (v->itemsize != itemsize || v->len != n_items * itemsize) {
+        PyErr_Format(PyExc_ValueError, "kernel spec: %s has %zd bytes of itemsize %zd, expected %zd items of %d",
+                     name, v->len, v->itemsize, n_items, itemsize);
+        return -1;
+    }
+    if (itemsize == 8 && !(v->format && (strcmp(v->format, "d") == 0 || strcmp(v->format, "<d") == 0 ||
+                                         strcmp(v->format, "q") == 0 || strcmp(v->format, "l") == 0 ||
+                                         strcmp(v->format, "<q") == 0 || strcmp(v->format, "<l") == 0))) {
+        PyErr_Format(PyExc_ValueError, "kernel spec: %s has format %s", name, v->format ? v->format : "?");
+        return -1;
+    }
+    *out = v->buf;
+    return 0;
+}
+
+static int spec_f(PyObject *spec, const char *name, double *out)
+{
+    PyObject *o = PyDict_GetItemString(spec, name);
+    if (o == NULL) {
+        PyErr_Format(PyExc_KeyError, "kernel spec: missing %s", name);
+        return -1;
+    }
+    *out = PyFloat_AsDouble(o);
+    return (*out == -1.0 && PyErr_Occurred()) ? -1 : 0;
+}
+
+static int spec_i(PyObject *spec, const char *name, int *out)
+{
+    PyObject *o = PyDict_GetItemString(spec, name);
+    if (o == NULL) {
+        PyErr_Format(PyExc_KeyError, "kernel spec: missing %s", name);
+        return -1;
+    }
+    long v = PyLong_AsLong(o);
+    if (v == -1 && PyErr_Occurred())
+        return -1;
+    *out = (int)v;
+    return 0;
+}
+
+/* ------------------------------------------------------------------ small linear algebra */
+/* Lower Cholesky of the symmetric n x n a (row-major, only the lower triangle read) into l.
+ * Returns 0, or the 1-based column whose pivot is not positive (LAPACK dpotrf's info). */
+static int chol(const double *a, double *l, int n)
+{
+    for (int j = 0; j < n; j++) {
+        double s = a[j * n + j];
+        for (int p = 0; p < j; p++)
+            s -= l[j * n + p] * l[j * n + p];
+        if (!(s > 0.0))
+            return j + 1;
+        double d = sqrt(s);
+        l[j * n + j] = d;
+        for (int i = j + 1; i < n; i++) {
+            double t = a[i * n + j];
+            for (int p = 0; p < j; p++)
+                t -= l[i * n + p] * l[j * n + p];
+            l[i * n + j] = t / d;
+        }
+        for (int i = 0; i < j; i++)
+            l[i * n + j] = 0.0;
+    }
+    return 0;
+}
+
+/* ------------------------------------------------------------------ HFLTM, one sample row */
+static inline void hfltm_row(const double *p, const double *c_own, const double *croll,
+                             const double *cpitch, double *y)
+{
+    for (int c = 0; c < 4; c++) {
+        double axle = p[ROW_AXLE[c][0]] + p[ROW_AXLE[c][1]];
+        double side = p[ROW_SIDE[c][0]] + p[ROW_SIDE[c][1]];
+        y[c] = c_own[c] * p[c] + croll[c] * (axle * p[ROW_HR[c]]) + cpitch[c] * (side * p[ROW_HP[c]]);
+    }
+}
+
+static void hfltm_coefs(const Kernel *k, double *c_own, double *croll, double *cpitch)
+{
+    const double *u = k->u;
+    double zdd = 0.25 * u[0] + 0.25 * u[1] + 0.25 * u[2] + 0.25 * u[3];     /* [117] */
+    for (int c = 0; c < 4; c++) {
+        c_own[c] = u[c];
+        croll[c] = ROW_SR[c] / (k->B * G_MPS2) * u[5] * zdd;                 /* sign zdd Ay / B */
+        cpitch[c] = ROW_SP[c] / (k->L * G_MPS2) * u[4] * zdd;                /* sign zdd Ax / L */
+    }
+}
+
+/* ------------------------------------------------------------------ estimator */
+static void est_reset(Kernel *k)
+{
+    int n = k->n, S = k->S;
+    memcpy(k->coef, k->prior, sizeof(double) * S * n);
+    for (int i = 0; i < n * n; i++)
+        k->J[i] = 0.0;
+    k->jw = 0.0;
+    for (int d = 0; d < n; d++) {
+        k->ema[d] = k->coef[d];
+        k->gate[d] = 0.0;
+        k->excited[d] = 0;
+        k->converged[d] = 0;
+        double v = 0.0;
+        for (int r = 1; r < S; r++)
+            v += k->coef[r * n + d] * k->coef[r * n + d];
+        k->std[d] = sqrt(v);
+    }
+    k->gates_open = 0;
+}
+
+static void est_reset_for(Kernel *k, int flag)
+{
+    est_reset(k);
+    k->resets++;
+    k->flags = flag;
+}
+
+static void est_refresh_excitation(Kernel *k)
+{
+    int n = k->n;
+    const double *J = k->J;
+    double *t = k->tmp;
+    for (int d = 0; d < n; d++)
+        k->excited[d] = J[d * n + d] >= k->rms_min2[d] * k->jw;
+    if (k->vif_on) {
+        /* confounding: 1/VIF_d = 1 / (Jn^-1)_dd, Jn = D^-1/2 J D^-1/2 (+ ridge) */
+        for (int d = 0; d < n; d++)
+            t[d] = 1.0 / (sqrt(J[d * n + d]) + 1e-300);
+        for (int a = 0; a < n; a++)
+            for (int b = 0; b < n; b++)
+                k->Jn[a * n + b] = t[a] * J[a * n + b] * t[b] + (a == b ? 1e-6 : 0.0);
+        if (chol(k->Jn, k->Lc, n) == 0) {
+            /* Linv = L^-1 (lower), then diag(Jn^-1)_i = sum_k Linv[k][i]^2 */
+            double *Li = k->Linv, *Lc = k->Lc;
+            for (int j = 0; j < n; j++) {
+                for (int i = 0; i < n; i++) {
+                    if (i < j) {
+                        Li[i * n + j] = 0.0;
+                        continue;
+                    }
+                    double s = (i == j) ? 1.0 : 0.0;
+                    for (int p = j; p < i; p++)
+                        s -= Lc[i * n + p] * Li[p * n + j];
+                    Li[i * n + j] = s / Lc[i * n + i];
+                }
+            }
+            for (int i = 0; i < n; i++) {
+                double s = 0.0;
+                for (int q = i; q < n; q++)
+                    s += Li[q * n + i] * Li[q * n + i];
+                double ivif = 1.0 / s;
+                k->excited[i] = k->excited[i] && (ivif >= k->ivif_min[i]);
+            }
+        } else {
+            for (int d = 0; d < n; d++)
+                k->excited[d] = 0;
+        }
+    }
+    int all = 1;
+    for (int d = 0; d < n; d++) {
+        k->gate[d] = k->excited[d] ? 1.0 : 0.0;
+        all = all && k->excited[d];
+    }
+    k->gates_open = all;
+}
+
+static void est_refresh_convergence(Kernel *k)
+{
+    int n = k->n, hit = 0;
+    for (int d = 0; d < n; d++) {
+        double mean = k->coef[d];
+        k->converged[d] = (fabs(mean - k->ema[d]) <= k->conv_drift[d]) && (k->std[d] <= k->conv_std[d]);
+        if (mean <= k->lower[d] || mean >= k->upper[d])
+            hit = 1;
+    }
+    k->bound_flag = hit ? F_BOUND_HIT : 0;
+}
+
+/* rare path of a failed gain solve: bad state -> reset, bad input -> skip */
+static void est_bad_step(Kernel *k, int info)
+{
+    int n = k->n, m = k->m, S = k->S;
+    double s = 0.0;
+    for (int i = 0; i < S * n; i++)
+        s += k->coef[i];
+    if (!isfinite(s)) {
+        est_reset_for(k, F_RESET_NONFINITE);
+        return;
+    }
+    double nn = 0.0, ys = 0.0;
+    for (int j = 0; j < m; j++)
+        nn += k->nu[j] * k->nu[j];
+    for (int i = 0; i < S * m; i++)
+        ys += k->Yc[i];
+    if (!isfinite(nn) || !isfinite(ys)) {
+        k->skipped++;
+        k->flags = F_SKIPPED;
+    } else {
+        est_reset_for(k, info != 0 ? F_RESET_NOT_PD : F_RESET_NONFINITE);
+    }
+}
+
+static void est_step(Kernel *k, int frozen)
+{
+    const int n = k->n, m = k->m, S = k->S, N = k->N, H = S - 1;
+    double *coef = k->coef, *mean = k->coef, *hi = k->coef + n;
+    k->k_est++;
+    int sample = (k->k_est % k->decim) == 0;
+    double c_own[4], croll[4], cpitch[4];
+    hfltm_coefs(k, c_own, croll, cpitch);
+    /* 1.-2. samples P = A coef (+ improvement 2) and outputs Y = G(u; P) */
+    for (int i = 0; i < N; i++) {
+        double *p = k->P + i * n;
+        const double *a = k->A + i * S;
+        for (int d = 0; d < n; d++) {
+            double s = 0.0;
+            for (int r = 0; r < S; r++)
+                s += a[r] * coef[r * n + d];
+            p[d] = k->add_on ? s + k->add[i * n + d] : s;
+        }
+        hfltm_row(p, c_own, croll, cpitch, k->Y + i * m);
+    }
+    if (sample) {
+        /* the mean row and mean + delta_d e_d rows, for the sensitivities */
+        for (int r = 0; r <= n; r++) {
+            double *p = k->Ptail + r * n;
+            for (int d = 0; d < n; d++)
+                p[d] = mean[d];
+            if (r > 0)
+                p[r - 1] += k->scale[r - 1];
+            hfltm_row(p, c_own, croll, cpitch, k->Ytail + r * m);
+        }
+    }
+    /* 3. projections Ycoef = A# Y, innovation; coef += A# add */
+    for (int r = 0; r < S; r++)
+        for (int j = 0; j < m; j++) {
+            double s = 0.0;
+            for (int i = 0; i < N; i++)
+                s += k->Ap[r * N + i] * k->Y[i * m + j];
+            k->Yc[r * m + j] = s;
+        }
+    for (int j = 0; j < m; j++) {
+        k->pred[j] = k->Yc[j];
+        k->nu[j] = k->z[j] - k->Yc[j];
+    }
+    if (k->add_on)
+        for (int i = 0; i < S * n; i++)
+            coef[i] += k->add_coef[i];
+    const double *Yh = k->Yc + m;
+    /* 4. K = C_py (C_yy + R)^-1 [38], w = (C_yy + R)^-1 nu */
+    for (int a = 0; a < m; a++)
+        for (int b = 0; b < m; b++) {
+            double s = 0.0;
+            for (int r = 0; r < H; r++)
+                s += Yh[r * m + a] * Yh[r * m + b];
+            k->Sf[a * m + b] = s + (a == b ? k->R[a] : 0.0);
+        }
+    for (int d = 0; d < n; d++)
+        for (int j = 0; j < m; j++) {
+            double s = 0.0;
+            for (int r = 0; r < H; r++)
+                s += hi[r * n + d] * Yh[r * m + j];
+            k->Cpy[d * m + j] = s;
+        }
+    double Lm[64];
+    int info = chol(k->Sf, Lm, m);
+    double nis = NAN;
+    if (info == 0) {
+        /* solve S x = b for each of the n+1 right-hand sides (rows of C_py, and nu) */
+        double y[8];
+        for (int col = 0; col <= n; col++) {
+            const double *b = col < n ? k->Cpy + col * m : k->nu;
+            for (int i = 0; i < m; i++) {
+                double s = b[i];
+                for (int p = 0; p < i; p++)
+                    s -= Lm[i * m + p] * y[p];
+                y[i] = s / Lm[i * m + i];
+            }
+            for (int i = m - 1; i >= 0; i--) {
+                double s = y[i];
+                for (int p = i + 1; p < m; p++)
+                    s -= Lm[p * m + i] * y[p];
+                y[i] = s / Lm[i * m + i];
+            }
+            double *x = col < n ? k->K + col * m : k->w;
+            for (int i = 0; i < m; i++)
+                x[i] = y[i];
+        }
+        nis = 0.0;
+        for (int j = 0; j < m; j++)
+            nis += k->nu[j] * k->w[j];
+    }
+    if (info != 0 || !isfinite(nis)) {
+        est_bad_step(k, info);
+        return;
+    }
+    k->nis = nis;
+    int flags = k->bound_flag;
+    if (sample) {
+        /* J = lam J + Jac^T Jac; EMA of the mean */
+        for (int d = 0; d < n; d++) {
+            double inv = 1.0 / k->scale[d];
+            for (int j = 0; j < m; j++)
+                k->jac[d * m + j] = (k->Ytail[(d + 1) * m + j] - k->Ytail[j]) * inv;
+        }
+        for (int a = 0; a < n; a++)
+            for (int b = 0; b < n; b++) {
+                double s = 0.0;
+                for (int j = 0; j < m; j++)
+                    s += k->jac[a * m + j] * k->jac[b * m + j];
+                k->J[a * n + b] = k->J[a * n + b] * k->lam_x + s;
+            }
+        k->jw = k->jw * k->lam_x + 1.0;
+        for (int d = 0; d < n; d++)
+            k->ema[d] = k->ema[d] * k->lam_c + mean[d] * (1.0 - k->lam_c);
+    }
+    double *K = k->K;                   /* n x m */
+    if (nis > k->nis_gate) {
+        double f = k->nis_gate / nis;
+        for (int i = 0; i < n * m; i++)
+            K[i] *= f;
+        flags |= F_OUTLIER;
+        k->outliers++;
+    }
+    /* 5. gating [8.2] and excitation */
+    if (frozen) {
+        flags |= F_FROZEN;
+        for (int i = 0; i < n * m; i++)
+            K[i] = 0.0;
+    } else if (!k->gates_open) {
+        for (int d = 0; d < n; d++)
+            for (int j = 0; j < m; j++)
+                K[d * m + j] *= k->gate[d];
+        flags |= F_GATED;
+    }
+    /* 6. update */
+    for (int d = 0; d < n; d++) {
+        double s = 0.0;
+        for (int j = 0; j < m; j++)
+            s += K[d * m + j] * k->nu[j];
+        mean[d] += s;
+    }
+    for (int r = 0; r < H; r++)
+        for (int d = 0; d < n; d++) {
+            double s = 0.0;
+            for (int j = 0; j < m; j++)
+                s += Yh[r * m + j] * K[d * m + j];
+            k->dhi[r * n + d] = s;
+        }
+    if (k->sqrt_mode) {
+        /* Z = [(I-KH) factor; sqrt(R) K^T; sqrt(Q dt)], P' = Z^T Z, coef[1:] = chol(P')^T */
+        for (int i = 0; i < H * n; i++)
+            k->dhi[i] = hi[i] - k->dhi[i];          /* Ztop */
+        for (int a = 0; a < n; a++)
+            for (int b = 0; b <= a; b++) {
+                double s = 0.0;
+                for (int r = 0; r < H; r++)
+                    s += k->dhi[r * n + a] * k->dhi[r * n + b];
+                for (int j = 0; j < m; j++)
+                    s += (k->sqrtR[j] * K[a * m + j]) * (k->sqrtR[j] * K[b * m + j]);
+                if (a == b)
+                    s += k->rwq[a] * k->rwq[a];
+                k->Pc[a * n + b] = s;
+                k->Pc[b * n + a] = s;
+            }
+        for (int d = 0; d < n; d++)
+            k->std[d] = sqrt(k->Pc[d * n + d]);
+        if (chol(k->Pc, k->Lc, n) != 0) {
+            est_reset_for(k, F_RESET_NOT_PD);
+            return;
+        }
+        for (int r = 0; r < n; r++)
+            for (int d = 0; d < n; d++)
+                hi[r * n + d] = d >= r ? k->Lc[d * n + r] : 0.0;
+    } else {
+        for (int i = 0; i < H * n; i++)
+            hi[i] -= k->dhi[i];
+        for (int d = 0; d < n; d++) {
+            double v = 0.0;
+            for (int r = 0; r < H; r++)
+                v += hi[r * n + d] * hi[r * n + d];
+            k->std[d] = sqrt(v);
+        }
+    }
+    double chk = 0.0;
+    for (int d = 0; d < n; d++) {
+        if (mean[d] < k->lower[d])
+            mean[d] = k->lower[d];
+        if (mean[d] > k->upper[d])
+            mean[d] = k->upper[d];
+        chk += k->std[d] * mean[d];
+    }
+    if (!isfinite(chk)) {
+        est_reset_for(k, F_RESET_NONFINITE);
+        return;
+    }
+    long long phase = k->k_est % k->every;
+    if (phase == 1)
+        est_refresh_excitation(k);
+    else if (phase == 2)
+        est_refresh_convergence(k);
+    k->flags = flags;
+    k->steps++;
+}
+
+/* ------------------------------------------------------------------ pipeline refreshes */
+static void refresh_spread(Kernel *k)
+{
+    const int n = k->n, S = k->S, N = k->N;
+    const double *c = k->coef;
+    double ms = c[0] + c[1] + c[2] + c[3];
+    if (!(ms > 0))
+        return;
+    double a = (c[2] + c[3]) * k->L / ms, l = (c[1] + c[3]) * k->B / ms;
+    if (!isfinite(a))
+        return;
+    double L = k->L, B = k->B, b = L - a, r = B - l, LB = L * B;
+    double share[4] = {b * r / LB, b * l / LB, a * r / LB, a * l / LB};
+    for (int i = 0; i < 4; i++)
+        k->static_N[i] = G_MPS2 * (ms * share[i] + k->unsprung[i]);
+    /* the gPC samples of (m, a, l) and their spread */
+    for (int i = 0; i < N; i++) {
+        double p[4];
+        for (int d = 0; d < 4; d++) {
+            double s = 0.0;
+            for (int q = 0; q < S; q++)
+                s += k->A[i * S + q] * c[q * n + d];
+            p[d] = s;
+        }
+        double m = p[0] + p[1] + p[2] + p[3];
+        k->Pm[i] = m;
+        k->Pa[i] = (p[2] + p[3]) * L / m;
+        k->Pl[i] = (p[1] + p[3]) * B / m;
+    }
+    double var[3] = {0.0, 0.0, 0.0};
+    for (int q = 1; q < S; q++) {
+        double s0 = 0.0, s1 = 0.0, s2 = 0.0;
+        for (int i = 0; i < N; i++) {
+            double w = k->Ap[q * N + i];
+            s0 += w * k->Pm[i];
+            s1 += w * k->Pa[i];
+            s2 += w * k->Pl[i];
+        }
+        var[0] += s0 * s0;
+        var[1] += s1 * s1;
+        var[2] += s2 * s2;
+    }
+    k->sig_m = sqrt(var[0]);
+    k->sig_a = sqrt(var[1]);
+    k->sig_l = sqrt(var[2]);
+    k->have_P = 1;
+}
+
+static void refresh_band(Kernel *k, const double *disp)
+{
+    if (!k->have_P)
+        return;
+    const int S = k->S, N = k->N;
+    double L = k->L, B = k->B, ax = k->u[4], ay = k->u[5];
+    double sgn = ay > 0 ? 1.0 : (ay < 0 ? -1.0 : 0.0);
+    double eh = 0.0, er = 0.0, phi_g = 0.0;
+    if (disp) {
+        eh = sgn * (disp[0] + disp[1] + disp[2] + disp[3]) / k->h_s;
+        er = sgn * (disp[2] - disp[3]) / B;
+        phi_g = G_MPS2 * (disp[1] + disp[3] - disp[0] - disp[2]) / (2.0 * B);
+    }
+    for (int s = 0; s < N; s++) {
+        double m = k->Pm[s] + k->m_u, kk = m / (L * B);
+        double a = k->Pa[s], l = k->Pl[s], b = L - a, r = B - l;
+        double share[4] = {-b * kk, b * kk, -a * kk, a * kk};
+        double pitch[4] = {-r * (kk * ax), -l * (kk * ax), r * (kk * ax), l * (kk * ax)};
+        for (int i = 0; i < 4; i++) {
+            const double *cc = k->mc[i];
+            k->F3[s * 4 + i] = share[i] * ay * (cc[4] + cc[6] * eh + cc[7] * er) + pitch[i] * cc[5]
+                               + share[i] * (phi_g * cc[10]);
+        }
+    }
+    for (int i = 0; i < 4; i++) {
+        double v = 0.0;
+        for (int q = 1; q < S; q++) {
+            double s = 0.0;
+            for (int j = 0; j < N; j++)
+                s += k->Ap[q * N + j] * k->F3[j * 4 + i];
+            v += s * s;
+        }
+        k->band_std[i] = sqrt(v);
+    }
+}
+
+/* ------------------------------------------------------------------ mapping [146]-[150] */
+static void mapping_map(Kernel *k, const double *azu, const double *disp, double dt, double yaw,
+                        int have_azu)
+{
+    static const double g4[4] = {G_MPS2, G_MPS2, G_MPS2, G_MPS2};
+    const double *az = have_azu ? azu : g4;
+    const double *sf = k->z;
+    /* strut velocity for the friction feature */
+    if (disp && dt > 0) {
+        if (!k->have_prev) {
+            memcpy(k->prev_d, disp, sizeof(double) * 4);
+            k->have_prev = 1;
+        }
+        double dv[4];
+        for (int i = 0; i < 4; i++)
+            dv[i] = (disp[i] - k->prev_d[i]) * (1.0 / dt);
+        if (have_azu) {
+            double kk = dt / 0.05;
+            for (int i = 0; i < 4; i++) {
+                k->vel[i] = k->vel[i] + (dv[i] - k->vel[i]) * kk;
+                k->vel[i] = k->vel[i] + (azu[i] - k->u[i]) * dt;
+            }
+        } else {
+            double alpha = 1.0 - exp(-dt / 0.005);
+            for (int i = 0; i < 4; i++)
+                k->vel[i] = k->vel[i] * (1.0 - alpha) + dv[i] * alpha;
+        }
+        memcpy(k->prev_d, disp, sizeof(double) * 4);
+    }
+    /* yaw acceleration */
+    double racc = 0.0;
+    if (yaw == yaw && dt > 0) {
+        if (k->prev_r != k->prev_r)
+            k->prev_r = yaw;
+        double alpha = 1.0 - exp(-dt / 0.02);
+        k->racc += alpha * ((yaw - k->prev_r) / dt - k->racc);
+        k->prev_r = yaw;
+        racc = k->racc;
+    }
+    double L = k->L, B = k->B, ax = k->u[4], ay = k->u[5];
+    double m = k->ms + k->m_u, a = k->a_m, l = k->l_m;
+    double b = L - a, r = B - l, kk = m / (L * B);
+    double share[4] = {-b * kk, b * kk, -a * kk, a * kk};
+    double pitch[4] = {-r * kk * ax, -l * kk * ax, r * kk * ax, l * kk * ax};
+    double sgn = ay > 0 ? 1.0 : (ay < 0 ? -1.0 : 0.0);
+    double eh = 0.0, er = 0.0, phi_g = 0.0, fr[4] = {0.0, 0.0, 0.0, 0.0};
+    if (disp) {
+        eh = sgn * (disp[0] + disp[1] + disp[2] + disp[3]) / k->h_s;
+        er = sgn * (disp[2] - disp[3]) / B;
+        for (int i = 0; i < 4; i++)
+            fr[i] = tanh(k->vel[i] / FRICTION_VEL_MPS);
+        phi_g = G_MPS2 * (disp[1] + disp[3] - disp[0] - disp[2]) / (2.0 * B);
+    }
+    for (int i = 0; i < 4; i++) {
+        const double *c = k->mc[i];
+        int j = PARTNER[i];
+        double ro = share[i] * ay;
+        k->force[i] = c[0] * sf[i] + c[1] * sf[j] + c[2] * az[i] + c[3] * az[j] + c[4] * ro + c[5] * pitch[i]
+                      + c[6] * ro * eh + c[7] * ro * er + c[8] * fr[i] + c[9] * racc + c[10] * share[i] * phi_g
+                      + c[11];
+    }
+}
+
+/* ------------------------------------------------------------------ stability monitor */
+static void monitor_reset(Kernel *k)
+{
+    k->m_init = 0;
+    k->level = LV_INVALID;
+    k->since = 0.0;
+    k->pending = 0;
+    k->pending_t = 0.0;
+    for (int i = 0; i < 4; i++)
+        k->traction_t[i] = 0.0;
+    k->dt_cached = -1.0;
+}
+
+static double ltr_floor(const Kernel *k, int level)
+{
+    switch (level) {
+    case LV_CRITICAL: return k->critical_ltr;
+    case LV_WARNING: return k->warning_ltr;
+    case LV_CAUTION: return k->caution_ltr;
+    default: return 0.0;
+    }
+}
+
+static int level_slot(int level) { return level == LV_INVALID ? 4 : level; }
+
+/* returns 1 when the level changed */
+static int monitor_step(Kernel *k, double dt, double ay, double roll, double l_m, double r_m,
+                        double sigma_l, int valid)
+{
+    const double *fin = k->force;
+    if (!k->m_init) {
+        for (int i = 0; i < 4; i++) {
+            k->fl[i] = fin[i];
+            k->prevl[i] = fin[i];
+            k->dfl[i] = 0.0;
+        }
+        k->m_init = 1;
+    }
+    if (dt != k->dt_cached) {
+        k->dt_cached = dt;
+        k->a_f = 1.0 - exp(-2.0 * M_PI * k->force_hz * dt);
+        k->a_d = 1.0 - exp(-2.0 * M_PI * k->rate_hz * dt);
+    }
+    double a_f = k->a_f, a_d = k->a_d, inv_dt = dt > 0 ? 1.0 / dt : 0.0;
+    double *f = k->fl, *df = k->dfl, *prev = k->prevl;
+    for (int i = 0; i < 4; i++) {
+        double fi = f[i] + a_f * (fin[i] - f[i]);
+        df[i] += a_d * ((fi - prev[i]) * inv_dt - df[i]);
+        prev[i] = fi;
+        f[i] = fi;
+        k->sforce[i] = fi;
+    }
+    double w = f[0] + f[1] + f[2] + f[3];
+    k->ltr = w > 0 ? (f[1] + f[3] - f[0] - f[2]) / w : 0.0;
+    double wf = f[0] + f[1], wr = f[2] + f[3];
+    k->ltr_f = wf > 0 ? (f[1] - f[0]) / wf : 0.0;
+    k->ltr_r = wr > 0 ? (f[3] - f[2]) / wr : 0.0;
+    double h = k->cg_h;
+    k->ssf = k->B / (2.0 * h);
+    double Ay = ay / G_MPS2;
+    if (Ay >= 0) {
+        k->thr = r_m / h - roll;
+        k->thr_low = (r_m - 2.0 * sigma_l) / h - roll;
+    } else {
+        k->thr = l_m / h + roll;
+        k->thr_low = (l_m - 2.0 * sigma_l) / h + roll;
+    }
+    k->margin = k->thr_low > 0 ? fabs(Ay) / k->thr_low : INFINITY;
+    double min_frac = 1.0, ttl_min = INFINITY;
+    for (int i = 0; i < 4; i++) {
+        double s = k->static_N[i];
+        double frac = s > 0 ? f[i] / s : 1.0;
+        if (frac < min_frac)
+            min_frac = frac;
+        double ttl = INFINITY;
+        if (frac < k->ttl_load_frac && df[i] < 0.0)
+            ttl = (f[i] > 0 ? f[i] : 0.0) / -df[i];
+        k->ttl[i] = ttl;
+        if (ttl < ttl_min)
+            ttl_min = ttl;
+        int low = frac < k->traction_load_frac || ttl < k->caution_ttl;
+        k->traction_t[i] = low ? k->traction_t[i] + dt : 0.0;
+        k->traction[i] = valid && k->traction_t[i] >= k->enter_s;
+    }
+    k->min_frac = min_frac;
+    double a = fabs(k->ltr), min_frac_r, ttl_r;
+    if (a < k->ltr_context) {
+        min_frac_r = 1.0;
+        ttl_r = INFINITY;
+    } else {
+        min_frac_r = min_frac;
+        ttl_r = ttl_min;
+    }
+    int target;
+    if (!valid)
+        target = LV_INVALID;
+    else if (a >= k->critical_ltr || min_frac_r < k->critical_load_frac || ttl_r <= k->critical_ttl)
+        target = LV_CRITICAL;
+    else if (a >= k->warning_ltr || ttl_r <= k->warning_ttl)
+        target = LV_WARNING;
+    else if (a >= k->caution_ltr || ttl_r <= k->caution_ttl)
+        target = LV_CAUTION;
+    else
+        target = LV_NONE;
+    k->since += dt;
+    int cur = k->level, nw;
+    if (target == LV_INVALID || cur == LV_INVALID) {
+        nw = target;
+    } else if (target > cur) {
+        if (k->pending != target) {
+            k->pending = target;
+            k->pending_t = 0.0;
+        }
+        k->pending_t += dt;
+        nw = k->pending_t >= k->enter_s ? target : cur;
+    } else {
+        k->pending = 0;
+        k->pending_t = 0.0;
+        int hyst_ok = a < ltr_floor(k, cur) - k->ltr_hyst;
+        nw = (k->since >= k->hold_s && hyst_ok) ? target : cur;
+    }
+    if (nw != cur) {
+        k->level = nw;
+        k->since = 0.0;
+        k->pending = 0;
+        k->pending_t = 0.0;
+        k->entries[level_slot(nw)]++;
+        return 1;
+    }
+    return 0;
+}
+
+/* ------------------------------------------------------------------ one pipeline step */
+static int pipeline_step(Kernel *k, const double *azu, const double *disp, double dt, int inputs_valid,
+                         double yaw, int frozen)
+{
+    est_step(k, frozen);
+    k->k_pipe++;
+    const double *c = k->coef;
+    double ms = c[0] + c[1] + c[2] + c[3];
+    k->ms = ms;
+    k->a_m = ms > 0 ? (c[2] + c[3]) * k->L / ms : NAN;                    /* [124] */
+    k->l_m = ms > 0 ? (c[1] + c[3]) * k->B / ms : NAN;                    /* [125] */
+    long long phase = k->k_pipe % 100;
+    if (phase == 5)
+        refresh_spread(k);
+    else if (phase == 55)
+        refresh_band(k, disp);
+    mapping_map(k, azu, disp, dt, yaw, azu != NULL);
+    double roll = 0.0;
+    if (disp)
+        roll = ((disp[1] + disp[3]) - (disp[0] + disp[2])) / (2.0 * k->B);
+    if (k->resets != k->resets_seen) {
+        k->resets_seen = k->resets;
+        k->latched = 0;
+    }
+    if (k->converged[0] && k->converged[1] && k->converged[2] && k->converged[3]) {
+        k->latched = 1;
+    } else if (k->latched) {
+        double mx = k->std[0];
+        for (int i = 1; i < 4; i++)
+            if (k->std[i] > mx)
+                mx = k->std[i];
+        if (mx > k->std_limit)
+            k->latched = 0;
+    }
+    k->valid = inputs_valid && k->latched;
+    return monitor_step(k, dt, k->u[5], roll, k->l_m, k->B - k->l_m, k->sig_l, k->valid);
+}
+
+static void report(Kernel *k)
+{
+    double *s = k->sc;
+    s[SC_NIS] = k->nis;
+    s[SC_FLAGS] = k->flags;
+    s[SC_STEPS] = (double)k->steps;
+    s[SC_SKIPPED] = (double)k->skipped;
+    s[SC_RESETS] = (double)k->resets;
+    s[SC_OUTLIERS] = (double)k->outliers;
+    s[SC_MS] = k->ms;
+    s[SC_A] = k->a_m;
+    s[SC_L] = k->l_m;
+    s[SC_SIG_M] = k->sig_m;
+    s[SC_SIG_A] = k->sig_a;
+    s[SC_SIG_L] = k->sig_l;
+    s[SC_VALID] = k->valid;
+    s[SC_LEVEL] = k->level;
+    s[SC_LTR] = k->ltr;
+    s[SC_LTR_F] = k->ltr_f;
+    s[SC_LTR_R] = k->ltr_r;
+    s[SC_SSF] = k->ssf;
+    s[SC_THR] = k->thr;
+    s[SC_THR_LOW] = k->thr_low;
+    s[SC_MARGIN] = k->margin;
+    s[SC_MIN_FRAC] = k->min_frac;
+    s[SC_LATCHED] = k->latched;
+    s[SC_RACC] = k->racc;
+}
+
+/* ------------------------------------------------------------------ Python surface */
+static void Kernel_dealloc(Kernel *k)
+{
+    for (int i = 0; i < k->nbufs; i++)
+        PyBuffer_Release(&k->bufs[i]);
+    free(k->P);
+    Py_TYPE(k)->tp_free((PyObject *)k);
+}
+
+static int Kernel_init(Kernel *k, PyObject *args, PyObject *kw)
+{
+    PyObject *spec;
+    if (!PyArg_ParseTuple(args, "O!", &PyDict_Type, &spec))
+        return -1;
+    if (k->nbufs) {
+        PyErr_SetString(PyExc_RuntimeError, "Kernel is initialised once");
+        return -1;
+    }
+    if (spec_i(spec, "n", &k->n) || spec_i(spec, "m", &k->m) || spec_i(spec, "S", &k->S) ||
+        spec_i(spec, "N", &k->N) || spec_i(spec, "sqrt_mode", &k->sqrt_mode) ||
+        spec_i(spec, "add_on", &k->add_on) || spec_i(spec, "vif_on", &k->vif_on) ||
+        spec_i(spec, "decim", &k->decim) || spec_i(spec, "every", &k->every))
+        return -1;
+    int n = k->n, m = k->m, S = k->S, N = k->N;
+    if (n != 9 || m != 4 || S < 1 || N < S || k->decim < 1 || k->every < 1 || (k->sqrt_mode && S - 1 != n)) {
+        PyErr_Format(PyExc_ValueError, "kernel: unsupported dimensions n=%d m=%d S=%d N=%d", n, m, S, N);
+        return -1;
+    }
+    void *p;
+#define BUF(name, cnt, isz, wr, field) \
+    if (spec_buf(k, spec, name, cnt, isz, wr, &p)) return -1; \
+    k->field = p;
+    BUF("prior", S * n, 8, 0, prior)
+    BUF("A", N * S, 8, 0, A)
+    BUF("A_pinv", S * N, 8, 0, Ap)
+    BUF("add", N * n, 8, 0, add)
+    BUF("add_coef", S * n, 8, 0, add_coef)
+    BUF("scale", n, 8, 0, scale)
+    BUF("R", m, 8, 0, R)
+    BUF("sqrtR", m, 8, 0, sqrtR)
+    BUF("rwq", n, 8, 0, rwq)
+    BUF("lower", n, 8, 0, lower)
+    BUF("upper", n, 8, 0, upper)
+    BUF("rms_min2", n, 8, 0, rms_min2)
+    BUF("ivif_min", n, 8, 0, ivif_min)
+    BUF("conv_drift", n, 8, 0, conv_drift)
+    BUF("conv_std", n, 8, 0, conv_std)
+    BUF("coef", S * n, 8, 1, coef)
+    BUF("u", 6, 8, 1, u)
+    BUF("z", m, 8, 1, z)
+    BUF("std", n, 8, 1, std)
+    BUF("predicted", m, 8, 1, pred)
+    BUF("innovation", m, 8, 1, nu)
+    BUF("converged", n, 1, 1, converged)
+    BUF("excited", n, 1, 1, excited)
+    BUF("J", n * n, 8, 1, J)
+    BUF("ema", n, 8, 1, ema)
+    BUF("static", 4, 8, 1, static_N)
+    BUF("force", 4, 8, 1, force)
+    BUF("band_std", 4, 8, 1, band_std)
+    BUF("ttl", 4, 8, 1, ttl)
+    BUF("sforce", 4, 8, 1, sforce)
+    BUF("traction", 4, 1, 1, traction)
+    BUF("entries", 8, 8, 1, entries)
+    BUF("sc", SC_N, 8, 1, sc)
+#undef BUF
+    const double *mc, *unspr;
+    if (spec_buf(k, spec, "map_coef", 4 * NF, 8, 0, &p)) return -1;
+    mc = p;
+    if (spec_buf(k, spec, "unsprung", 4, 8, 0, &p)) return -1;
+    unspr = p;
+    for (int i = 0; i < 4; i++) {
+        for (int f = 0; f < NF; f++)
+            k->mc[i][f] = mc[i * NF + f];
+        k->unsprung[i] = unspr[i];
+    }
+    if (spec_f(spec, "nis_gate", &k->nis_gate) || spec_f(spec, "lam_x", &k->lam_x) ||
+        spec_f(spec, "lam_c", &k->lam_c) || spec_f(spec, "L", &k->L) || spec_f(spec, "B", &k->B) ||
+        spec_f(spec, "std_limit", &k->std_limit) || spec_f(spec, "dt_nom", &k->dt_nom) ||
+        spec_f(spec, "h_s", &k->h_s) || spec_f(spec, "m_u", &k->m_u) ||
+        spec_f(spec, "caution_ltr", &k->caution_ltr) || spec_f(spec, "warning_ltr", &k->warning_ltr) ||
+        spec_f(spec, "critical_ltr", &k->critical_ltr) || spec_f(spec, "caution_ttl_s", &k->caution_ttl) ||
+        spec_f(spec, "warning_ttl_s", &k->warning_ttl) ||
+        spec_f(spec, "critical_load_frac", &k->critical_load_frac) ||
+        spec_f(spec, "critical_ttl_s", &k->critical_ttl) || spec_f(spec, "ltr_context", &k->ltr_context) ||
+        spec_f(spec, "traction_load_frac", &k->traction_load_frac) ||
+        spec_f(spec, "ttl_load_frac", &k->ttl_load_frac) || spec_f(spec, "ltr_hysteresis", &k->ltr_hyst) ||
+        spec_f(spec, "hold_s", &k->hold_s) || spec_f(spec, "enter_s", &k->enter_s) ||
+        spec_f(spec, "force_filter_hz", &k->force_hz) || spec_f(spec, "rate_filter_hz", &k->rate_hz) ||
+        spec_f(spec, "cg_height_m", &k->cg_h))
+        return -1;
+    /* one block of scratch */
+    size_t need = (size_t)N * n + (size_t)N * m + (size_t)S * m + (size_t)(n + 1) * n + (size_t)(n + 1) * m
+                  + (size_t)n * m * 2 + (size_t)m * m + m + (size_t)(S - 1) * n + (size_t)n * n * 4
+                  + (size_t)n * m + n + (size_t)N * 3 + (size_t)N * 4 + 64;
+    double *blk = calloc(need, sizeof(double));
+    if (!blk) {
+        PyErr_NoMemory();
+        return -1;
+    }
+    double *q = blk;
+#define TAKE(field, cnt) k->field = q; q += (cnt);
+    TAKE(P, N * n) TAKE(Y, N * m) TAKE(Yc, S * m) TAKE(Ptail, (n + 1) * n) TAKE(Ytail, (n + 1) * m)
+    TAKE(Cpy, n * m) TAKE(K, n * m) TAKE(Sf, m * m) TAKE(w, m) TAKE(dhi, (S - 1) * n) TAKE(Pc, n * n)
+    TAKE(Lc, n * n) TAKE(Jn, n * n) TAKE(Linv, n * n) TAKE(jac, n * m) TAKE(tmp, n) TAKE(Pm, N) TAKE(Pa, N)
+    TAKE(Pl, N) TAKE(F3, N * 4) TAKE(gate, n)
+#undef TAKE
+    /* the state the Python objects start from (RegressionGpcEkf.reset, StabilityMonitor.reset) */
+    k->k_est = 0;
+    k->jw = 0.0;
+    k->gates_open = 0;
+    k->bound_flag = 0;
+    k->steps = k->skipped = k->resets = k->outliers = 0;
+    k->nis = NAN;
+    k->flags = 0;
+    k->k_pipe = 0;
+    k->latched = 0;
+    k->resets_seen = 0;
+    k->ms = k->a_m = k->l_m = k->sig_m = k->sig_a = k->sig_l = NAN;
+    k->valid = 0;
+    k->have_P = 0;
+    k->have_prev = 0;
+    k->prev_r = NAN;
+    k->racc = 0.0;
+    k->ltr = k->ltr_f = k->ltr_r = k->ssf = 0.0;
+    k->thr = k->thr_low = NAN;
+    k->margin = 0.0;
+    k->min_frac = 1.0;
+    monitor_reset(k);
+    est_reset(k);
+    refresh_spread(k);
+    report(k);
+    return 0;
+}
+
+static int get_row4(PyObject *o, Py_buffer *v, int *held, const char *name)
+{
+    *held = 0;
+    if (o == Py_None)
+        return 0;
+    if (PyObject_GetBuffer(o, v, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0)
+        return -1;
+    *held = 1;
+    if (v->itemsize != 8 || v->len < 32 || !v->format || strchr(v->format, 'd') == NULL) {
+        PyErr_Format(PyExc_TypeError, "%s: expected 4 contiguous float64 values", name);
+        return -1;
+    }
+    return 0;
+}
+
+/* step(azu | None, disp | None, dt, inputs_valid, yaw (NaN: none), frozen) -> level changed (0/1) */
+static PyObject *Kernel_step(Kernel *k, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 6) {
+        PyErr_SetString(PyExc_TypeError, "step(azu, disp, dt, inputs_valid, yaw, frozen)");
+        return NULL;
+    }
+    double dt = PyFloat_AsDouble(args[2]);
+    double yaw = PyFloat_AsDouble(args[4]);
+    if (PyErr_Occurred())
+        return NULL;
+    int valid = PyObject_IsTrue(args[3]), frozen = PyObject_IsTrue(args[5]);
+    if (valid < 0 || frozen < 0)
+        return NULL;
+    Py_buffer va, vd;
+    int ha = 0, hd = 0;
+    PyObject *ret = NULL;
+    if (get_row4(args[0], &va, &ha, "az_unsprung") || get_row4(args[1], &vd, &hd, "disp"))
+        goto done;
+    int changed = pipeline_step(k, ha ? va.buf : NULL, hd ? vd.buf : NULL, dt, valid, yaw, frozen);
+    report(k);
+    ret = PyLong_FromLong(changed);
+done:
+    if (ha) PyBuffer_Release(&va);
+    if (hd) PyBuffer_Release(&vd);
+    return ret;
+}
+
+typedef struct { Py_buffer v; int held; } Arg;
+
+static int get_arr(PyObject *o, Arg *a, Py_ssize_t rows, Py_ssize_t cols, int itemsize, int writable,
+                   int optional, const char *name)
+{
+    a->held = 0;
+    if (o == Py_None && optional)
+        return 0;
+    if (PyObject_GetBuffer(o, &a->v, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0)) < 0)
+        return -1;
+    a->held = 1;
+    if (a->v.itemsize != itemsize || a->v.len != rows * cols * itemsize) {
+        PyErr_Format(PyExc_ValueError, "run_rows: %s must be %zd x %zd of itemsize %d", name, rows, cols,
+                     itemsize);
+        return -1;
+    }
+    return 0;
+}
+
+/* run_rows(U, Z, AZU|None, D|None, YR|None, DT, k0, k1, first, every, rec, pred, nforce, level, traction)
+ * Steps rows k0..k1-1 (inputs always valid, as rt analyze runs them) and writes per-row outputs;
+ * every `every`-th row from `first` goes into rec (REC_W columns). Returns the entries changes. */
+static PyObject *Kernel_run_rows(Kernel *k, PyObject *args)
+{
+    PyObject *oU, *oZ, *oA, *oD, *oY, *oT, *oRec, *oPred, *oNf, *oLv, *oTr;
+    Py_ssize_t k0, k1, first, every;
+    if (!PyArg_ParseTuple(args, "OOOOOOnnnnOOOOO", &oU, &oZ, &oA, &oD, &oY, &oT, &k0, &k1, &first, &every,
+                          &oRec, &oPred, &oNf, &oLv, &oTr))
+        return NULL;
+    Arg aU = {0}, aZ = {0}, aA = {0}, aD = {0}, aY = {0}, aT = {0}, aRec = {0}, aPred = {0}, aNf = {0},
+        aLv = {0}, aTr = {0};
+    PyObject *ret = NULL;
+    Py_buffer probe;
+    if (PyObject_GetBuffer(oT, &probe, PyBUF_C_CONTIGUOUS) < 0)
+        return NULL;
+    Py_ssize_t T = probe.len / 8;
+    PyBuffer_Release(&probe);
+    if (PyObject_GetBuffer(oRec, &probe, PyBUF_C_CONTIGUOUS) < 0)
+        return NULL;
+    Py_ssize_t nrec = probe.len / (8 * REC_W);
+    PyBuffer_Release(&probe);
+    if (every < 1 || k0 < 0 || k1 > T || k0 > k1 || first < 0) {
+        PyErr_SetString(PyExc_ValueError, "run_rows: bad row range");
+        return NULL;
+    }
+    if (get_arr(oU, &aU, T, 6, 8, 0, 0, "U") || get_arr(oZ, &aZ, T, 4, 8, 0, 0, "Z") ||
+        get_arr(oA, &aA, T, 4, 8, 0, 1, "AZU") || get_arr(oD, &aD, T, 4, 8, 0, 1, "D") ||
+        get_arr(oY, &aY, T, 1, 8, 0, 1, "YR") || get_arr(oT, &aT, T, 1, 8, 0, 0, "DT") ||
+        get_arr(oRec, &aRec, nrec, REC_W, 8, 1, 0, "rec") || get_arr(oPred, &aPred, T, 4, 8, 1, 0, "pred") ||
+        get_arr(oNf, &aNf, T, 4, 8, 1, 0, "nforce") || get_arr(oLv, &aLv, T, 1, 1, 1, 0, "level") ||
+        get_arr(oTr, &aTr, T, 4, 1, 1, 0, "traction"))
+        goto done;
+    const double *U = aU.v.buf, *Z = aZ.v.buf, *AZ = aA.held ? aA.v.buf : NULL, *D = aD.held ? aD.v.buf : NULL,
+                 *YR = aY.held ? aY.v.buf : NULL, *DT = aT.v.buf;
+    double *rec = aRec.v.buf, *pred = aPred.v.buf, *nf = aNf.v.buf;
+    signed char *lv = aLv.v.buf;
+    unsigned char *tr = aTr.v.buf;
+    int n = k->n;
+    long changes = 0;
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t r = k0; r < k1; r++) {
+        memcpy(k->u, U + r * 6, sizeof(double) * 6);
+        memcpy(k->z, Z + r * 4, sizeof(double) * 4);
+        changes += pipeline_step(k, AZ ? AZ + r * 4 : NULL, D ? D + r * 4 : NULL, DT[r], 1,
+                                 YR ? YR[r] : NAN, 0);
+        for (int i = 0; i < 4; i++) {
+            pred[r * 4 + i] = k->pred[i];
+            nf[r * 4 + i] = k->force[i];
+            tr[r * 4 + i] = k->traction[i];
+        }
+        lv[r] = (signed char)k->level;
+        if (r >= first && (r - first) % every == 0) {
+            Py_ssize_t j = (r - first) / every;
+            if (j < nrec) {
+                double *o = rec + j * REC_W;
+                for (int d = 0; d < n; d++) {
+                    o[d] = k->coef[d];
+                    o[9 + d] = k->std[d];
+                    o[19 + d] = k->excited[d];
+                    o[28 + d] = k->converged[d];
+                }
+                o[18] = k->nis;
+                o[37] = k->ms; o[38] = k->a_m; o[39] = k->l_m;
+                o[40] = k->sig_m; o[41] = k->sig_a; o[42] = k->sig_l;
+                for (int i = 0; i < 4; i++)
+                    o[43 + i] = k->band_std[i];
+                double mt = k->ttl[0];
+                for (int i = 1; i < 4; i++)
+                    if (k->ttl[i] < mt)
+                        mt = k->ttl[i];
+                o[47] = k->ltr; o[48] = k->ltr_f; o[49] = k->ltr_r; o[50] = k->margin; o[51] = k->thr_low;
+                o[52] = mt;
+            }
+        }
+    }
+    Py_END_ALLOW_THREADS
+    report(k);
+    ret = PyLong_FromLong(changes);
+done:
+    {
+        Arg *all[] = {&aU, &aZ, &aA, &aD, &aY, &aT, &aRec, &aPred, &aNf, &aLv, &aTr};
+        for (size_t i = 0; i < sizeof(all) / sizeof(all[0]); i++)
+            if (all[i]->held)
+                PyBuffer_Release(&all[i]->v);
+    }
+    return ret;
+}
+
+/* reset(): Pipeline.reset - estimator to the prior (counters kept), monitor reset, spread refreshed */
+static PyObject *Kernel_reset(Kernel *k, PyObject *unused)
+{
+    est_reset(k);
+    monitor_reset(k);
+    k->k_pipe = 0;
+    k->latched = 0;
+    refresh_spread(k);
+    report(k);
+    Py_RETURN_NONE;
+}
+
+/* state() -> the kernel's internal scalars and small vectors, for tests and tools */
+static PyObject *Kernel_state(Kernel *k, PyObject *unused)
+{
+    return Py_BuildValue("{s:L,s:L,s:d,s:i,s:i,s:(dddd),s:d,s:i,s:d,s:d,s:d,s:d}", "k_est", k->k_est, "k_pipe",
+                         k->k_pipe, "jw", k->jw, "gates_open", k->gates_open, "bound_flag", k->bound_flag,
+                         "strut_vel", k->vel[0], k->vel[1], k->vel[2], k->vel[3], "yaw_acc", k->racc,
+                         "level", k->level, "since", k->since, "sigma_m", k->sig_m, "sigma_a", k->sig_a,
+                         "sigma_l", k->sig_l);
+}
+
+static PyMethodDef Kernel_methods[] = {
+    {"step", (PyCFunction)(void (*)(void))Kernel_step, METH_FASTCALL,
+     "step(azu|None, disp|None, dt, inputs_valid, yaw, frozen) -> 1 if the warning level changed"},
+    {"run_rows", (PyCFunction)Kernel_run_rows, METH_VARARGS, "step many log rows (rt analyze)"},
+    {"reset", (PyCFunction)Kernel_reset, METH_NOARGS, "Pipeline.reset()"},
+    {"state", (PyCFunction)Kernel_state, METH_NOARGS, "internal scalars (tests)"},
+    {NULL, NULL, 0, NULL}};
+
+static PyTypeObject KernelType = {
+    PyVarObject_HEAD_INIT(NULL, 0).tp_name = "rt._kernel.Kernel",
+    .tp_basicsize = sizeof(Kernel),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_doc = "Compiled Pipeline step (see rt/kernel.py)",
+    .tp_new = PyType_GenericNew,
+    .tp_init = (initproc)Kernel_init,
+    .tp_dealloc = (destructor)Kernel_dealloc,
+    .tp_methods = Kernel_methods,
+};
+
+static struct PyModuleDef kernel_module = {PyModuleDef_HEAD_INIT, "rt._kernel",
+                                           "Compiled per-sample Pipeline step", -1, NULL};
+
+PyMODINIT_FUNC PyInit__kernel(void)
+{
+    if (PyType_Ready(&KernelType) < 0)
+        return NULL;
+    PyObject *mod = PyModule_Create(&kernel_module);
+    if (!mod)
+        return NULL;
+    Py_INCREF(&KernelType);
+    if (PyModule_AddObject(mod, "Kernel", (PyObject *)&KernelType) < 0) {
+        Py_DECREF(&KernelType);
+        Py_DECREF(mod);
+        return NULL;
+    }
+    PyModule_AddIntConstant(mod, "SC_N", SC_N);
+    PyModule_AddIntConstant(mod, "REC_W", REC_W);
+    PyModule_AddIntConstant(mod, "ABI", 1);
+    return mod;
+}

@@ -1,0 +1,146 @@
+"""The compiled Pipeline step (``rt/_kernel.c``) and how a Pipeline hands it its buffers.
+
+The Python modules (:mod:`rt.estimation.gpc_ekf`, :mod:`rt.stability.mapping`,
+:mod:`rt.stability.warnings`, wired by :mod:`rt.pipeline`) are the reference
+implementation; the kernel is their transcription into C for the one production
+configuration (HFLTM, either filter mode), so that one step costs a few microseconds
+instead of some forty.  ``tests/test_kernel.py`` runs both on the same drives.
+
+Backends, chosen per Pipeline (``Pipeline(config, backend=...)``, ``--backend`` on
+``rt run`` and ``rt analyze``, or ``RT_BACKEND`` in the environment):
+
+* ``auto`` (default): compiled when the extension is built and the model is HFLTM,
+  the Python path otherwise;
+* ``compiled``: the kernel, or a clear error saying why it cannot be used;
+* ``numpy``: the Python reference path.
+
+The kernel is built by ``pip install`` (a C compiler and the Python headers are
+needed; the build is optional, and without it ``auto`` falls back to numpy and says so).
+"""
+from __future__ import annotations
+
+import math
+import os
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:                               # pragma: no cover
+    from .pipeline import Pipeline
+
+try:
+    from . import _kernel
+    UNAVAILABLE = ""
+except ImportError as exc:                      # not built (no compiler at install time)
+    _kernel = None
+    UNAVAILABLE = f"the compiled kernel rt._kernel is not built ({exc}); reinstall with a C compiler " \
+                  "(pip install -e .) to get it"
+
+BACKENDS = ("auto", "compiled", "numpy")
+
+# the kernel's scalar report (rt/_kernel.c, enum SC_*)
+SC_FIELDS = ("nis", "flags", "steps", "skipped", "resets", "outliers",
+             "sprung_mass_kg", "a_m", "l_m", "sigma_m_kg", "sigma_a_m", "sigma_l_m", "valid",
+             "level", "ltr", "ltr_front", "ltr_rear", "ssf", "threshold_g", "threshold_low_g", "margin",
+             "min_load_frac", "latched", "yaw_acc")
+# run_rows record columns (rt/_kernel.c, REC_W)
+REC_FIELDS = (tuple(f"mean{d}" for d in range(9)) + tuple(f"std{d}" for d in range(9)) + ("nis",)
+              + tuple(f"excited{d}" for d in range(9)) + tuple(f"converged{d}" for d in range(9))
+              + ("sprung_mass_kg", "a_m", "l_m", "sigma_m_kg", "sigma_a_m", "sigma_l_m")
+              + tuple(f"nf_std{i}" for i in range(4))
+              + ("ltr", "ltr_front", "ltr_rear", "margin", "threshold_low_g", "min_ttl_s"))
+REC_W = len(REC_FIELDS)
+ENTRY_NAMES = ("none", "caution", "warning", "critical", "invalid")
+
+if _kernel is not None:                         # a stale build of an older layout is not used
+    if _kernel.SC_N != len(SC_FIELDS) or _kernel.REC_W != REC_W:
+        UNAVAILABLE = "the built rt._kernel does not match rt/kernel.py; rebuild it (pip install -e .)"
+        _kernel = None
+
+
+def resolve(backend: str | None, model: Any) -> tuple[str, str]:
+    """(``compiled`` | ``numpy``, reason) for a requested backend; raises ValueError if impossible."""
+    from .estimation import Hfltm
+
+    req = backend or os.environ.get("RT_BACKEND", "") or "auto"
+    if req not in BACKENDS:
+        raise ValueError(f"backend {req!r}: must be one of {', '.join(BACKENDS)}")
+    why = UNAVAILABLE or ("" if isinstance(model, Hfltm) else
+                          f"the compiled kernel implements HFLTM only, not {type(model).__name__}")
+    if req == "numpy":
+        return "numpy", "requested"
+    if why:
+        if req == "compiled":
+            raise ValueError(f"backend 'compiled' is not available: {why}")
+        return "numpy", why
+    return "compiled", "built" if req == "auto" else "requested"
+
+
+def make_kernel(pipe: "Pipeline"):
+    """A kernel working in place on the pipeline's estimator, mapping and monitor buffers."""
+    est, mp, mon = pipe.estimator, pipe.mapping, pipe.monitor
+    cfg, scfg, veh = est.config, mon.config, pipe.config.vehicle
+    n = est.n
+    std = np.asarray(cfg.prior_std, dtype=float)
+    scale = np.where(std > 0, std, 1.0)
+    f64 = lambda x: np.ascontiguousarray(x, dtype=float)            # noqa: E731
+    pipe._sc = np.zeros(len(SC_FIELDS))
+    pipe._entries = np.zeros(8, dtype=np.int64)
+    spec = {
+        "n": n, "m": est.m, "S": est.S, "N": est.N, "sqrt_mode": int(est._sqrt), "add_on": int(est._add_on),
+        "vif_on": int(est._vif_on), "decim": est._decim, "every": est._every,
+        "nis_gate": float(cfg.nis_gate), "lam_x": est._lam_x, "lam_c": est._lam_c,
+        "prior": f64(est._prior), "A": f64(est._A), "A_pinv": f64(est._A_pinv), "add": f64(est._add),
+        "add_coef": f64(est._add_coef), "scale": f64(scale), "R": f64(cfg.meas_var),
+        "sqrtR": f64(np.sqrt(cfg.meas_var)),
+        "rwq": f64(np.sqrt(np.asarray(cfg.rw_rate) * cfg.dt_s)), "lower": f64(cfg.lower),
+        "upper": f64(cfg.upper), "rms_min2": f64(est._rms_min2), "ivif_min": f64(est._ivif_min),
+        "conv_drift": f64(cfg.conv_drift), "conv_std": f64(cfg.conv_std),
+        # state the Python objects own and show
+        "coef": est.coef, "u": est.u, "z": est.z, "std": est.result.std, "predicted": est.result.predicted,
+        "innovation": est.result.innovation, "converged": est.result.converged.view(np.uint8),
+        "excited": est.result.excited.view(np.uint8), "J": est._J, "ema": est._ema,
+        "static": pipe._static, "force": mp.result.force_N, "band_std": mp.result.std_N,
+        "ttl": mon.result.ttl_s, "sforce": mon.result.force_N, "traction": mon.result.traction.view(np.uint8),
+        "entries": pipe._entries, "sc": pipe._sc,
+        # pipeline, mapping and monitor constants
+        "L": float(veh.wheelbase_m), "B": float(veh.track_m), "std_limit": pipe._std_limit,
+        "dt_nom": float(cfg.dt_s), "map_coef": f64(mp.coef), "unsprung": f64(veh.unsprung_mass_kg),
+        "h_s": float(mp.config.h_s_m), "m_u": mp.m_u,
+    }
+    for key in ("caution_ltr", "warning_ltr", "critical_ltr", "caution_ttl_s", "warning_ttl_s",
+                "critical_load_frac", "critical_ttl_s", "ltr_context", "traction_load_frac", "ttl_load_frac",
+                "ltr_hysteresis", "hold_s", "enter_s", "force_filter_hz", "rate_filter_hz", "cg_height_m"):
+        spec[key] = float(getattr(scfg, key))
+    for key in ("coef", "u", "z", "J", "ema"):
+        arr = spec[key]
+        if not (arr.flags.c_contiguous and arr.dtype == np.float64):
+            raise ValueError(f"kernel: estimator buffer {key} is not a contiguous float64 array")
+    return _kernel.Kernel(spec)
+
+
+def sync(pipe: "Pipeline", level_changed: int) -> None:
+    """Copy the kernel's scalar report into the pipeline's result objects."""
+    (nis, flags, steps, skipped, resets, outliers, ms, a, l_, sm, sa, sl, valid, level, ltr, ltr_f, ltr_r,
+     ssf, thr, thr_low, margin, min_frac, latched, _racc) = pipe._sc.tolist()
+    res = pipe.result
+    e = res.estimate
+    e.nis, e.flags, e.steps, e.skipped, e.resets, e.outliers = (nis, int(flags), int(steps), int(skipped),
+                                                               int(resets), int(outliers))
+    res.sprung_mass_kg, res.a_m, res.l_m = ms, a, l_
+    res.sigma_m_kg, res.sigma_a_m, res.sigma_l_m = sm, sa, sl
+    res.valid = valid != 0.0
+    s = res.stability
+    s.level = int(level)
+    s.ltr, s.ltr_front, s.ltr_rear, s.ssf = ltr, ltr_f, ltr_r, ssf
+    s.threshold_g, s.threshold_low_g, s.margin, s.min_load_frac = thr, thr_low, margin, min_frac
+    pipe._latched = latched != 0.0
+    if level_changed:
+        counts = pipe._entries.tolist()
+        ent = s.entries
+        for i, name in enumerate(ENTRY_NAMES):
+            ent[name] = counts[i]
+
+
+def nan_or(x: float | None) -> float:
+    return math.nan if x is None else x
