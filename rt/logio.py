@@ -72,30 +72,27 @@ def read_log(path: str | Path, required: Iterable[str] = REQUIRED) -> DriveLog:
     p = Path(path)
     if not p.exists():
         raise LogError(f"{p}: no such file")
-    try:
-        df = pd.read_csv(p, dtype=str, keep_default_na=False, na_values=[""], compression="infer")
-    except (OSError, EOFError, UnicodeDecodeError) as e:
-        raise LogError(f"{p}: cannot read as CSV: {e}") from None
-    except pd.errors.ParserError as e:
-        raise LogError(f"{p}: malformed CSV: {e}") from None
-    except pd.errors.EmptyDataError:
-        raise LogError(f"{p}: empty file (a header row is required)") from None
-    missing = [c for c in required if c not in df.columns]
+    cols = _read_numeric(p, pd)
+    if cols is None:
+        # The fast parse failed on some cell: read as text to say which column and line.
+        df = _read_csv(p, pd, dtype=str)
+        cols = {}
+        for name in df.columns:
+            raw = df[name]
+            num = pd.to_numeric(raw, errors="coerce")
+            bad = num.isna() & raw.notna()
+            if bad.any():
+                i = int(np.argmax(bad.to_numpy()))
+                raise LogError(f"{p}: column {name!r}, line {i + 2}: {raw.iloc[i]!r} is not a number")
+            cols[str(name)] = num.to_numpy(dtype=float)
+    missing = [c for c in required if c not in cols]
     if missing:
+        names = list(cols)
         raise LogError(f"{p}: missing required column(s) {', '.join(missing)} "
-                       f"(LOG_FORMAT.md; present: {', '.join(map(str, df.columns[:12]))}"
-                       f"{' ...' if len(df.columns) > 12 else ''})")
-    if len(df) == 0:
+                       f"(LOG_FORMAT.md; present: {', '.join(names[:12])}"
+                       f"{' ...' if len(names) > 12 else ''})")
+    if not cols or len(next(iter(cols.values()))) == 0:
         raise LogError(f"{p}: no data rows")
-    cols: dict[str, np.ndarray] = {}
-    for name in df.columns:
-        raw = df[name]
-        num = pd.to_numeric(raw, errors="coerce")
-        bad = num.isna() & raw.notna()
-        if bad.any():
-            i = int(np.argmax(bad.to_numpy()))
-            raise LogError(f"{p}: column {name!r}, line {i + 2}: {raw.iloc[i]!r} is not a number")
-        cols[str(name)] = num.to_numpy(dtype=float)
     t = cols["t_s"]
     if np.isnan(t).any():
         i = int(np.argmax(np.isnan(t)))
@@ -117,9 +114,33 @@ def read_log(path: str | Path, required: Iterable[str] = REQUIRED) -> DriveLog:
     return DriveLog(p, cols, side)
 
 
+def _read_csv(p: Path, pd, dtype):
+    try:
+        return pd.read_csv(p, dtype=dtype, keep_default_na=False, na_values=[""], compression="infer")
+    except (OSError, EOFError, UnicodeDecodeError) as e:
+        raise LogError(f"{p}: cannot read as CSV: {e}") from None
+    except pd.errors.ParserError as e:
+        raise LogError(f"{p}: malformed CSV: {e}") from None
+    except pd.errors.EmptyDataError:
+        raise LogError(f"{p}: empty file (a header row is required)") from None
+
+
+def _read_numeric(p: Path, pd) -> dict[str, np.ndarray] | None:
+    """Every column parsed straight to float64 by pandas' C parser (about 4x faster than
+    text then ``to_numeric``); None when a cell is not a number (the caller then names it)."""
+    try:
+        df = _read_csv(p, pd, dtype=np.float64)
+    except ValueError:
+        return None
+    return {str(name): df[name].to_numpy(dtype=float) for name in df.columns}
+
+
 def write_log(path: str | Path, columns: dict[str, np.ndarray], sidecar: dict[str, Any] | None = None,
-              decimals: dict[str, int] | None = None) -> Path:
-    """Write a drive log (CSV, gzip when the name ends in .gz) and its JSON sidecar."""
+              decimals: dict[str, int] | None = None, compresslevel: int = 6) -> Path:
+    """Write a drive log (CSV, gzip when the name ends in .gz) and its JSON sidecar.
+
+    ``compresslevel`` 1 writes about three times faster for some 30 % more bytes
+    (``rt analyze`` uses it for its estimates)."""
     import pandas as pd
 
     p = Path(path)
@@ -140,7 +161,8 @@ def write_log(path: str | Path, columns: dict[str, np.ndarray], sidecar: dict[st
         else:
             rounding[name] = 4
     df = df.round(rounding)
-    df.to_csv(p, index=False, na_rep="", compression="infer")
+    comp = {"method": "gzip", "compresslevel": compresslevel} if p.name.endswith(".gz") else "infer"
+    df.to_csv(p, index=False, na_rep="", compression=comp)
     if sidecar is not None:
         sidecar_path(p).write_text(json.dumps(_jsonable(sidecar), indent=2) + "\n")
     return p

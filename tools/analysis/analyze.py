@@ -31,6 +31,7 @@ from rt.config import ConfigError, ControllerConfig, load_config, vehicle_from_s
 from rt.estimation import Hfltm
 from rt.estimation.rls import HfltmRls
 from rt.logio import CORNERS, DriveLog, LogError, read_log, sidecar_path, write_log
+from rt.kernel import BACKENDS, REC_W
 from rt.pipeline import Pipeline
 
 PARAMS = Hfltm.params
@@ -57,6 +58,8 @@ class EstimatorRun:
     traction: np.ndarray | None = None              # (T, 4)
     stability: dict | None = None                   # decimated indices
     entries: dict | None = None
+    backend: str = "numpy"                          # Pipeline implementation that ran (rt/kernel.py)
+    backend_reason: str = ""
 
 
 @dataclass
@@ -80,7 +83,8 @@ def _held(log: DriveLog, names: list[str]) -> tuple[np.ndarray, int]:
     return arr, int(np.argmax(ok))
 
 
-def run_pipeline(log: DriveLog, config: ControllerConfig, every: int = 10, progress: bool = False) -> tuple[EstimatorRun, int]:
+def run_pipeline(log: DriveLog, config: ControllerConfig, every: int = 10, progress: bool = False,
+                 backend: str | None = None) -> tuple[EstimatorRun, int]:
     names = ([f"strut_force_{c}_N" for c in CORNERS] + [f"az_body_{c}_mps2" for c in CORNERS]
              + ["ax_mps2", "ay_mps2"])
     has_unspr = all(log.has(f"az_unsprung_{c}_mps2") for c in CORNERS)
@@ -93,64 +97,37 @@ def run_pipeline(log: DriveLog, config: ControllerConfig, every: int = 10, progr
     U = np.ascontiguousarray(arr[:, 4:10])       # az_fl..az_rr, ax, ay: the pipeline's input order
     AZU = np.ascontiguousarray(arr[:, 10:14]) if has_unspr else None
     D = np.ascontiguousarray(arr[:, 10 + 4 * has_unspr:14 + 4 * has_unspr]) if has_disp else None
-    YR = arr[:, -1].tolist() if has_yaw else [None] * arr.shape[0]
+    YR = np.ascontiguousarray(arr[:, -1]) if has_yaw else None
     T = arr.shape[0]
-    pipe = Pipeline(config)
+    pipe = Pipeline(config, backend=backend)
     est = pipe.estimator
     idx = np.arange(first, T, every)
-    mean = np.full((idx.size, 9), np.nan)
-    std = np.full((idx.size, 9), np.nan)
-    nis = np.full(idx.size, np.nan)
-    exc = np.zeros((idx.size, 9), dtype=bool)
-    conv = np.zeros((idx.size, 9), dtype=bool)
-    geo = {k: np.full(idx.size, np.nan) for k in ("sprung_mass_kg", "a_m", "l_m")}
-    geo_std = {k: np.full(idx.size, np.nan) for k in ("sprung_mass_kg", "a_m", "l_m")}
-    nf_std = np.full((idx.size, 4), np.nan)
-    stab = {k: np.full(idx.size, np.nan) for k in ("ltr", "ltr_front", "ltr_rear", "margin", "threshold_low_g",
-                                                   "min_ttl_s")}
+    rec = np.full((idx.size, REC_W), np.nan)
     pred = np.full((T, 4), np.nan)
     nforce = np.full((T, 4), np.nan)
     level = np.full(T, -1, dtype=np.int8)
     traction = np.zeros((T, 4), dtype=bool)
-    rows_Z, rows_U, rows_pred, rows_nf, rows_tr = list(Z), list(U), list(pred), list(nforce), list(traction)
-    rows_azu = list(AZU) if AZU is not None else [None] * T
-    rows_d = list(D) if D is not None else [None] * T
     tt = log.t_s
-    dts = np.diff(tt, prepend=tt[0] - (tt[1] - tt[0] if T > 1 else config.estimator.dt_s)).tolist()
+    dts = np.diff(tt, prepend=tt[0] - (tt[1] - tt[0] if T > 1 else config.estimator.dt_s))
     bar = _bar(progress, log.duration_s, "estimate")
-    step, copyto = pipe.step, np.copyto
-    j = 0
-    next_rec = idx[0] if idx.size else T
+    chunk = max(every, 20000 // every * every)          # progress every 20 s of a 1 kHz drive
     t_wall = time.perf_counter()
-    for k in range(first, T):
-        res = step(rows_U[k], rows_Z[k], rows_azu[k], rows_d[k], dts[k], True, YR[k])
-        r = res.estimate
-        st = res.stability
-        copyto(rows_pred[k], r.predicted)
-        copyto(rows_nf[k], res.normal_force_N)
-        copyto(rows_tr[k], st.traction)
-        level[k] = st.level
-        if k == next_rec:
-            mean[j] = r.mean
-            std[j] = r.std
-            nis[j] = r.nis
-            exc[j] = r.excited
-            conv[j] = r.converged
-            geo["sprung_mass_kg"][j], geo["a_m"][j], geo["l_m"][j] = res.sprung_mass_kg, res.a_m, res.l_m
-            geo_std["sprung_mass_kg"][j], geo_std["a_m"][j], geo_std["l_m"][j] = \
-                res.sigma_m_kg, res.sigma_a_m, res.sigma_l_m
-            nf_std[j] = res.normal_force_std_N
-            stab["ltr"][j], stab["ltr_front"][j], stab["ltr_rear"][j] = st.ltr, st.ltr_front, st.ltr_rear
-            stab["margin"][j], stab["threshold_low_g"][j] = st.margin, st.threshold_low_g
-            stab["min_ttl_s"][j] = float(st.ttl_s.min())
-            j += 1
-            next_rec = idx[j] if j < idx.size else T
-            if bar is not None and j % 1000 == 0:
-                bar.update(log.t_s[k] - log.t_s[first] - bar.n)
+    for k0 in range(first, T, chunk):
+        k1 = min(T, k0 + chunk)
+        pipe.run_rows(U, Z, AZU, D, YR, dts, k0, k1, first, every, rec, pred, nforce, level, traction)
+        if bar is not None:
+            bar.update(tt[k1 - 1] - tt[first] - bar.n)
     wall = time.perf_counter() - t_wall
     if bar is not None:
         bar.update(log.duration_s - bar.n)
         bar.close()
+    mean, std, nis = rec[:, 0:9], rec[:, 9:18], rec[:, 18]
+    exc, conv = rec[:, 19:28] > 0.5, rec[:, 28:37] > 0.5
+    geo = {"sprung_mass_kg": rec[:, 37], "a_m": rec[:, 38], "l_m": rec[:, 39]}
+    geo_std = {"sprung_mass_kg": rec[:, 40], "a_m": rec[:, 41], "l_m": rec[:, 42]}
+    nf_std = rec[:, 43:47]
+    stab = {k: rec[:, 47 + i] for i, k in enumerate(("ltr", "ltr_front", "ltr_rear", "margin",
+                                                      "threshold_low_g", "min_ttl_s"))}
     res_e = est.result
     run = EstimatorRun("gpc-ekf " + config.estimator.mode, log.t_s[idx], mean, std, geo, geo_std, pred, nis,
                        exc, conv, wall, res_e.resets, res_e.skipped)
@@ -160,6 +137,8 @@ def run_pipeline(log: DriveLog, config: ControllerConfig, every: int = 10, progr
     run.traction = traction
     run.stability = stab
     run.entries = dict(pipe.monitor.result.entries)
+    run.backend = pipe.backend
+    run.backend_reason = pipe.backend_reason
     return run, first
 
 
@@ -325,9 +304,9 @@ def score_stability(log: DriveLog, run: EstimatorRun, first: int, use: np.ndarra
 
 
 def analyze(log: DriveLog, config: ControllerConfig, every: int = 10, compare: tuple[str, ...] = (),
-            progress: bool = False) -> Analysis:
+            progress: bool = False, backend: str | None = None) -> Analysis:
     config = config_for_log(log, config)
-    main, first = run_pipeline(log, config, every, progress)
+    main, first = run_pipeline(log, config, every, progress, backend)
     runs = {main.name: main}
     for name in compare:
         if name == "rls":
@@ -368,7 +347,31 @@ def write_estimates(a: Analysis, path: Path) -> Path:
         cols[f"excited_{p}"] = run.excited[:, i].astype(float)
     for i, p in enumerate(PARAMS):
         cols[f"converged_{p}"] = run.converged[:, i].astype(float)
-    return write_log(path, cols, None)
+    return write_log(path, cols, None, compresslevel=1)
+
+
+def envelope(t: np.ndarray, y: np.ndarray, buckets: int = 2000) -> tuple[np.ndarray, np.ndarray]:
+    """A long series reduced for drawing: per bucket of rows, its minimum and maximum in time order.
+
+    A 1000-pixel-wide figure shows at most a column of ink per pixel, so this draws the same
+    picture (peaks kept, which plain decimation would drop) from 4000 points instead of
+    600 000: a 10-minute log's figures take 1 s instead of 7.
+    """
+    n = t.size
+    if n <= 4 * buckets:
+        return t, y
+    w = n // buckets
+    m = w * buckets
+    tb = t[:m].reshape(buckets, w)
+    yb = y[:m].reshape(buckets, w)
+    fin = np.isfinite(yb)
+    i_lo = np.argmin(np.where(fin, yb, np.inf), axis=1)
+    i_hi = np.argmax(np.where(fin, yb, -np.inf), axis=1)
+    rows = np.arange(buckets)
+    first, second = np.minimum(i_lo, i_hi), np.maximum(i_lo, i_hi)
+    tt = np.column_stack([tb[rows, first], tb[rows, second]]).ravel()
+    yy = np.column_stack([yb[rows, first], yb[rows, second]]).ravel()      # NaN stays NaN (a gap)
+    return np.concatenate([tt, t[m:]]), np.concatenate([yy, y[m:]])
 
 
 def plot(a: Analysis, out_dir: Path) -> list[Path]:
@@ -384,6 +387,9 @@ def plot(a: Analysis, out_dir: Path) -> list[Path]:
     paths = []
 
     def band(ax, t, m, s, label, color):
+        # estimates are smooth: every k-th row of a long run draws the same curve
+        k = max(1, t.size // 8000)
+        t, m, s = t[::k], m[::k], (s[::k] if s is not None else None)
         ax.plot(t, m, color=color, lw=1.2, label=label)
         if s is not None:
             ax.fill_between(t, m - 2 * s, m + 2 * s, color=color, alpha=0.2, lw=0, label=f"{label} ±2σ")
@@ -403,9 +409,9 @@ def plot(a: Analysis, out_dir: Path) -> list[Path]:
     # Fig 8.1: strut force estimate vs measurement (front left), whole run and a zoom
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(9, 6))
     meas = a.log.columns["strut_force_fl_N"]
-    ax1.plot(t_log, meas, color="0.6", lw=0.6, label="measured")
+    ax1.plot(*envelope(t_log, meas), color="0.6", lw=0.6, label="measured")
     for name, r in a.runs.items():
-        ax1.plot(t_log, r.predicted_N[:, 0], lw=0.8, label=f"{name} estimate")
+        ax1.plot(*envelope(t_log, r.predicted_N[:, 0]), lw=0.8, label=f"{name} estimate")
     ax1.set_ylabel("strut force FL (N)")
     ax1.set_title(f"Front-left strut force: {a.log.path.name}")
     ax1.legend(fontsize=8)
@@ -422,9 +428,9 @@ def plot(a: Analysis, out_dir: Path) -> list[Path]:
     band(ax, run.t_s, run.geometry["sprung_mass_kg"], run.geometry_std["sprung_mass_kg"], run.name, "C0")
     for name, r in a.runs.items():
         if r is not run:
-            ax.plot(r.t_s, r.geometry["sprung_mass_kg"], lw=1.0, color="C3", label=name)
+            ax.plot(*envelope(r.t_s, r.geometry["sprung_mass_kg"]), lw=1.0, color="C3", label=name)
     if "sprung_mass_kg" in truth:
-        ax.plot(t_log, truth["sprung_mass_kg"], "k--", lw=1.0, label="truth")
+        ax.plot(*envelope(t_log, truth["sprung_mass_kg"]), "k--", lw=1.0, label="truth")
     finish(fig, ax, "fig_mass.png", "sprung mass (kg)", "Sprung mass estimate")
 
     # Fig 8.3: horizontal CG
@@ -433,7 +439,7 @@ def plot(a: Analysis, out_dir: Path) -> list[Path]:
     band(ax, run.t_s, run.geometry["l_m"], run.geometry_std["l_m"], "l (left track to CG)", "C1")
     for key in ("a_m", "l_m"):
         if key in truth:
-            ax.plot(t_log, truth[key], "k--", lw=0.8)
+            ax.plot(*envelope(t_log, truth[key]), "k--", lw=0.8)
     finish(fig, ax, "fig_cg.png", "distance (m)", "Horizontal CG position (dashed: truth)")
 
     # Fig 8.4 / 8.5: roll and pitch centre heights
@@ -457,8 +463,9 @@ def _plot_stability(a: Analysis, run: EstimatorRun, out_dir: Path, plt) -> list[
     has_truth = all(f"true_tire_fz_{c}_N" in a.log.columns for c in CORNERS)
     for i, (ax, c) in enumerate(zip(axes, CORNERS)):
         if has_truth:
-            ax.plot(t, a.log.columns[f"true_tire_fz_{c}_N"], color="0.55", lw=0.6, label="wheel-force truth")
-        ax.plot(t, run.normal_force_N[:, i], color="C0", lw=0.7, label="mapped")
+            ax.plot(*envelope(t, a.log.columns[f"true_tire_fz_{c}_N"]), color="0.55", lw=0.6,
+                    label="wheel-force truth")
+        ax.plot(*envelope(t, run.normal_force_N[:, i]), color="C0", lw=0.7, label="mapped")
         ax.set_ylabel(f"Fz {c} (N)")
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8, loc="upper right")
@@ -470,8 +477,8 @@ def _plot_stability(a: Analysis, run: EstimatorRun, out_dir: Path, plt) -> list[
     plt.close(fig)
     paths.append(p)
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(9, 5), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
-    ax1.plot(run.t_s, run.stability["ltr"], lw=0.9, label="LTR")
-    ax1.plot(run.t_s, run.stability["margin"], lw=0.9, label="|Ay| / threshold (2σ)")
+    ax1.plot(*envelope(run.t_s, run.stability["ltr"]), lw=0.9, label="LTR")
+    ax1.plot(*envelope(run.t_s, run.stability["margin"]), lw=0.9, label="|Ay| / threshold (2σ)")
     cfg = a.config.stability
     for y, name in ((cfg.caution_ltr, "caution"), (cfg.warning_ltr, "warning"), (cfg.critical_ltr, "critical")):
         ax1.axhline(y, color="0.5", ls=":", lw=0.8)
@@ -488,7 +495,7 @@ def _plot_stability(a: Analysis, run: EstimatorRun, out_dir: Path, plt) -> list[
     ax1.set_title("Rollover indices and warning level")
     lv = run.level.astype(float)
     lv[lv == int(Level.INVALID)] = -1
-    ax2.step(t, lv, where="post", color="k", lw=0.9)
+    ax2.step(*envelope(t, lv), where="post", color="k", lw=0.9)
     ax2.set_yticks([-1, 0, 1, 2, 3], ["invalid", "none", "caution", "warning", "critical"])
     ax2.set_xlabel("time (s)")
     ax2.grid(alpha=0.3)
@@ -509,6 +516,7 @@ def summary_json(a: Analysis) -> dict[str, Any]:
         "duration_s": a.log.duration_s,
         "estimator": main,
         "config": a.config.source,
+        "backend": getattr(a.runs[main], "backend", "numpy"),
     }
     out.update(s)
     if len(a.runs) > 1:
@@ -570,10 +578,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--summary-json", metavar="FILE", help="write a machine-readable summary")
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--backend", choices=BACKENDS, default=None,
+                   help="Pipeline implementation: auto (default: the compiled kernel when it is built), "
+                        "compiled, or numpy (the Python reference, about 6x slower); env RT_BACKEND")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    t_start = time.perf_counter()
     try:
         if args.every < 1:
             raise ValueError("--every must be >= 1")
@@ -597,7 +609,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"rt analyze: {e}", file=sys.stderr)
         return 2
     t0 = time.perf_counter()
-    a = analyze(log, cfg, args.every, tuple(args.compare), progress=not args.no_progress)
+    try:
+        a = analyze(log, cfg, args.every, tuple(args.compare), progress=not args.no_progress,
+                    backend=args.backend)
+    except ValueError as e:               # e.g. --backend compiled without the built kernel
+        print(f"rt analyze: {e}", file=sys.stderr)
+        return 2
     out = Path(args.out_dir) if args.out_dir else _default_out(log.path)
     out.mkdir(parents=True, exist_ok=True)
     est_path = write_estimates(a, out / "estimates.csv.gz")
@@ -607,9 +624,15 @@ def run(args: argparse.Namespace) -> int:
     for f in figs:
         print(f"figure:    {f}")
     if args.summary_json:
-        Path(args.summary_json).write_text(json.dumps(_clean(summary_json(a)), indent=2) + "\n")
+        summ = summary_json(a)
+        total = time.perf_counter() - t_start
+        summ["wall_s"] = {"estimation": next(iter(a.runs.values())).wall_s, "total": total}
+        summ["x_realtime_total"] = a.log.duration_s / total if total > 0 else None
+        Path(args.summary_json).write_text(json.dumps(_clean(summ), indent=2) + "\n")
         print(f"summary:   {args.summary_json}")
-    print(f"total wall time {time.perf_counter() - t0:.1f} s")
+    total = time.perf_counter() - t_start
+    print(f"total wall time {total:.1f} s ({a.log.duration_s / total:.0f}x real time: read, estimate, "
+          f"score, write, plot; Pipeline backend: {next(iter(a.runs.values())).backend})")
     return 0
 
 

@@ -37,7 +37,9 @@ def collect(log, config: ControllerConfig, every: int = 5):
         raise LogError(f"{log.path}: calibration needs column(s) {', '.join(missing)}")
     arr, first = _held(log, names)
     truth = np.column_stack([log.columns[f"true_tire_fz_{c}_N"] for c in CORNERS])
-    pipe = Pipeline(config)
+    # the Python path: the features below read the mapping's strut-velocity and yaw-acceleration
+    # state, which the compiled kernel keeps to itself (the two paths agree, tests/test_kernel.py)
+    pipe = Pipeline(config, backend="numpy")
     t = log.t_s
     X, Y, S, tt = [], [], [], []
     phi = np.zeros((4, N_FEATURES))
