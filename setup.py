@@ -3,13 +3,21 @@
 The extension is optional: without a C compiler the install still succeeds and the
 Pipeline runs its numpy reference path (``rt.kernel.UNAVAILABLE`` says why).
 """
+import hashlib
+import pathlib
+
 from setuptools import Extension, setup
+
+# the source's hash goes into the build, so that rt/kernel.py can refuse a stale .so
+SRC = pathlib.Path(__file__).parent / "rt" / "_kernel.c"
+SHA = hashlib.sha256(SRC.read_bytes()).hexdigest()[:16]
 
 setup(
     ext_modules=[
         Extension(
             "rt._kernel",
             sources=["rt/_kernel.c"],
+            define_macros=[("RT_KERNEL_SRC_SHA", f'"{SHA}"')],
             # IEEE semantics kept (no -ffast-math): the kernel's NaN and inf guards rely on them
             extra_compile_args=["-O2", "-std=c99", "-Wall", "-Wno-unused-function"],
             optional=True,

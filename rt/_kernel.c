@@ -1232,5 +1232,9 @@ PyMODINIT_FUNC PyInit__kernel(void)
     PyModule_AddIntConstant(mod, "SC_N", SC_N);
     PyModule_AddIntConstant(mod, "REC_W", REC_W);
     PyModule_AddIntConstant(mod, "ABI", 1);
+#ifndef RT_KERNEL_SRC_SHA
+#define RT_KERNEL_SRC_SHA ""
+#endif
+    PyModule_AddStringConstant(mod, "SOURCE_SHA", RT_KERNEL_SRC_SHA);
     return mod;
 }

@@ -52,9 +52,21 @@ REC_FIELDS = (tuple(f"mean{d}" for d in range(9)) + tuple(f"std{d}" for d in ran
 REC_W = len(REC_FIELDS)
 ENTRY_NAMES = ("none", "caution", "warning", "critical", "invalid")
 
-if _kernel is not None:                         # a stale build of an older layout is not used
+def _source_sha() -> str | None:
+    import hashlib
+    import pathlib
+
+    src = pathlib.Path(__file__).with_name("_kernel.c")
+    return hashlib.sha256(src.read_bytes()).hexdigest()[:16] if src.exists() else None
+
+
+if _kernel is not None:                         # a stale build is not used
     if _kernel.SC_N != len(SC_FIELDS) or _kernel.REC_W != REC_W:
         UNAVAILABLE = "the built rt._kernel does not match rt/kernel.py; rebuild it (pip install -e .)"
+        _kernel = None
+    elif _source_sha() not in (None, getattr(_kernel, "SOURCE_SHA", "")):
+        UNAVAILABLE = ("the built rt._kernel is older than rt/_kernel.c (edited since the build); "
+                       "rebuild it (pip install -e .)")
         _kernel = None
 
 

@@ -37,6 +37,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="override [diagnostics].listen, e.g. tcp/127.0.0.1:7447 (repeatable)")
     p.add_argument("--diag-connect", action="append", metavar="ENDPOINT",
                    help="override [diagnostics].connect (repeatable)")
+    p.add_argument("--backend", choices=("auto", "compiled", "numpy"), default=None,
+                   help="Pipeline implementation: auto (default: the compiled kernel when it is built), compiled, "
+                        "or numpy (the Python reference path, ~45 us per step); env RT_BACKEND")
     p.set_defaults(func=run)
 
 
@@ -67,13 +70,17 @@ def run(args: argparse.Namespace) -> int:
             dg = dataclasses.replace(dg, connect=tuple(args.diag_connect))
         cfg = dataclasses.replace(cfg, bus=bus.validate("--interface/--channel"), loop=loop.validate("--rate-hz"),
                                   estimator=est, diagnostics=dg.validate("--vehicle-id/--diag-*"))
+        from .estimation import Hfltm
+        from .kernel import resolve
+
+        backend, why = resolve(args.backend, Hfltm())         # a clear error before any bus is opened
     except (ConfigError, ValueError) as e:
         print(f"rt run: {e}", file=sys.stderr)
         return 2
     from .runtime import Controller, apply_realtime
 
     try:
-        ctrl = Controller(cfg)
+        ctrl = Controller(cfg, backend=backend)
     except (OSError, ValueError) as e:
         hint = ""
         if getattr(e, "errno", None) == 97:       # EAFNOSUPPORT: no AF_CAN in this kernel
@@ -108,7 +115,8 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, _stop)
     rt_report = apply_realtime(cfg.loop)
     print(f"rt run: {cfg.bus.interface}:{cfg.bus.channel} at {cfg.loop.rate_hz:g} Hz "
-          f"(time scale {cfg.loop.time_scale:g}); config {cfg.source}; "
+          f"(time scale {cfg.loop.time_scale:g}); config {cfg.source}; pipeline {backend}"
+          + (f" ({why})" if backend == "numpy" and why != "requested" else "") + "; "
           + "; ".join(f"{k}: {v}" for k, v in rt_report.items()), file=sys.stderr, flush=True)
     every = args.status_every
     state = {"next": every}

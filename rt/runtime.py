@@ -132,11 +132,12 @@ class _Output:
 class Controller:
     """The runtime: owns the bus link, the codec, the input groups and the pipeline."""
 
-    def __init__(self, config: ControllerConfig, link: BusLink | None = None, codec: Codec | None = None) -> None:
+    def __init__(self, config: ControllerConfig, link: BusLink | None = None, codec: Codec | None = None,
+                 backend: str | None = None) -> None:
         self.config = config
         self.codec = codec or Codec(config.bus.dbc or DEFAULT_DBC)
         lc = config.loop
-        self.pipe = Pipeline(config)
+        self.pipe = Pipeline(config, backend=backend)
         need = {"STRUT_FORCE", "AZ_BODY"}
         self.struts = [InputGroup(self.codec[n], lc.stale_factor, tuple(need)) for n in CORNER_MSGS]
         self.imu = InputGroup(self.codec["IMU_MOTION"], lc.stale_factor, ("AX", "AY"))
@@ -380,6 +381,7 @@ class Controller:
         r = self.pipe.result
         est = r.estimate
         out = {
+            "pipeline_backend": self.pipe.backend,
             "ticks": st.ticks, "overruns": st.overruns, "skipped_ticks": st.skipped_ticks,
             "estimator_steps": st.estimator_steps, "frozen_ticks": st.frozen_ticks, "invalid_ticks": st.invalid_ticks,
             "unknown_ids": st.unknown_ids, "own_echo": st.own_echo, "rejected_frames": sum(g.n_rejected for g in self.groups),

@@ -26,3 +26,19 @@ def test_pure_packages_import_only_maths(package):
                 if name.split(".")[0] not in ALLOWED:
                     bad.append(f"{path.relative_to(ROOT.parent)}:{node.lineno} imports {name}")
     assert not bad, "\n".join(bad)
+
+
+def test_compiled_kernel_is_pure_maths_too():
+    """rt/_kernel.c (the compiled Pipeline step) includes no I/O or clock header and calls none."""
+    import re
+
+    src = (ROOT / "_kernel.c").read_text()
+    includes = set(re.findall(r"#include\s*<([^>]+)>", src))
+    assert includes == {"Python.h", "math.h", "string.h", "stdlib.h"}, includes
+    code = re.sub(r"/\*.*?\*/", "", src, flags=re.S)        # comments may name anything
+    forbidden = ("printf", "fopen", "fwrite", "fread", "socket", "recv(", "send(", "clock_gettime", "time(",
+                 "sleep", "getenv", "system(")
+    hits = [f for f in forbidden if f in code]
+    assert not hits, hits
+    # memory is taken once, at construction (Kernel_init), never in a step
+    assert code.count("calloc(") == 1 and "malloc(" not in code and "realloc(" not in code

@@ -3,8 +3,9 @@
 
 1. Compute with full sensor traffic, in lockstep on the in-process virtual bus
    (30 s lap, 5 sensor frames per tick): decode + estimate + map + stability +
-   encode, p50/p99/max per tick; baseline in the same run: the Pipeline alone on
-   the same rows (no CAN).  Targets: compute p99 <= 150 us.
+   encode, p50/p99/max per tick; baselines in the same run: the Pipeline alone on
+   the same rows (no CAN), and everything again on the numpy reference path
+   (``--backend numpy``) against the compiled kernel.  Target: compute p99 <= 150 us.
 2. The real-time loop (absolute deadlines, 1 kHz) for a few seconds: idle, and with
    a busy Python thread in the same process (the GIL effect the issue asks to
    measure): lateness p50/p99/max, compute, CPU %.  Target: lateness p99 <= 100 us.
@@ -51,12 +52,12 @@ def _pct(a) -> str:
     return f"p50 {np.percentile(a, 50):6.1f}  p99 {np.percentile(a, 99):6.1f}  max {a.max():8.0f} us"
 
 
-def compute_lockstep() -> None:
+def compute_lockstep(backend: str) -> dict:
     log = read_log(LOG)
     cfg = ControllerConfig(vehicle=vehicle_from_sidecar(log.sidecar), bus=BusConfig(channel="bench-lockstep"))
     codec = Codec()
     ft = encode_log(log, codec)
-    ctrl = Controller(cfg, codec=codec)
+    ctrl = Controller(cfg, codec=codec, backend=backend)
     times = []
     tick = ctrl.tick
     perf = time.perf_counter_ns
@@ -101,7 +102,7 @@ def compute_lockstep() -> None:
             pass
 
     link = _ListLink()
-    ctrl2 = Controller(cfg, link=link, codec=Codec())
+    ctrl2 = Controller(cfg, link=link, codec=Codec(), backend=backend)
     ids, ts = ft.ids.tolist(), ft.t_s.tolist()
     pl = [ft.payload(i) for i in range(len(ft))]
     j, n = 0, len(ft)
@@ -126,7 +127,7 @@ def compute_lockstep() -> None:
     names = ([f"strut_force_{c}_N" for c in CORNERS] + [f"az_body_{c}_mps2" for c in CORNERS] + ["ax_mps2", "ay_mps2"]
              + [f"az_unsprung_{c}_mps2" for c in CORNERS] + [f"strut_disp_{c}_m" for c in CORNERS] + ["yaw_rate_radps"])
     arr, first = _held(log, names)
-    pipe = Pipeline(cfg)
+    pipe = Pipeline(cfg, backend=backend)
     rows = [(r[4:10].copy(), r[0:4].copy(), r[10:14].copy(), r[14:18].copy(), float(r[18])) for r in arr[first:]]
     base = []
     gc.collect()
@@ -139,12 +140,14 @@ def compute_lockstep() -> None:
     finally:
         gc.enable()
     base_us = np.array(base[100:]) / 1e3
-    print("1. per-tick compute, full sensor traffic (5 frames/tick), lockstep on the virtual bus:")
+    print(f"1. per-tick compute, full sensor traffic (5 frames/tick), lockstep on the virtual bus; "
+          f"Pipeline backend {pipe.backend}:")
     print(f"   controller tick (drain+decode+estimate+map+stability+encode+send): {_pct(tick_us)}")
     print(f"   the same, frames handed over as tuples (raw-socket path, no syscall): {_pct(list_us)}")
     print(f"   baseline, Pipeline.step alone on the same rows:                     {_pct(base_us)}")
     print(f"   ratio tick/baseline: p50 {np.percentile(tick_us, 50) / np.percentile(base_us, 50):.2f}, "
           f"p99 {np.percentile(tick_us, 99) / np.percentile(base_us, 99):.2f}   (target compute p99 <= 150 us)")
+    return {"tick": tick_us, "list": list_us, "pipe": base_us}
 
 
 def realtime(seconds: float, busy: bool) -> dict:
@@ -203,7 +206,12 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     print(f"Python {platform.python_version()}, NumPy {np.__version__}, {os.cpu_count()} cores, "
           f"{platform.processor() or platform.machine()}")
-    compute_lockstep()
+    res = {b: compute_lockstep(b) for b in ("compiled", "numpy")}
+    c, n = res["compiled"], res["numpy"]
+    print("   compiled kernel against the numpy path (numpy / compiled), p50 and p99: "
+          + "; ".join(f"{k} {np.percentile(n[k], 50) / np.percentile(c[k], 50):.1f}x, "
+                      f"{np.percentile(n[k], 99) / np.percentile(c[k], 99):.1f}x"
+                      for k in ("tick", "list", "pipe")))
     print(f"2. real-time loop at 1 kHz for {a.seconds:g} s, no traffic (target lateness p99 <= 100 us):")
     for busy in (False, True):
         p = realtime(a.seconds, busy)

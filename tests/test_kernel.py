@@ -1,0 +1,206 @@
+"""The compiled Pipeline step (rt/_kernel.c) against the Python reference path, step by step.
+
+The kernel is a transcription of rt/estimation/gpc_ekf.py, rt/stability/mapping.py and
+rt/stability/warnings.py; these tests run both on the same inputs and require the same
+decisions (flags, gates, convergence, warning levels, traction flags, validity) on every
+step and the same numbers to rounding (plain loops against BLAS: not bit for bit).
+"""
+import dataclasses
+import math
+import pathlib
+
+import numpy as np
+import pytest
+
+from rt import kernel
+from rt.config import ControllerConfig, load_config, vehicle_from_sidecar
+from rt.estimation import hfltm_config
+from rt.logio import read_log
+from rt.pipeline import Pipeline
+from tools.analysis.analyze import analyze
+
+DATA = pathlib.Path(__file__).parent / "data"
+C = ("fl", "fr", "rl", "rr")
+
+pytestmark = pytest.mark.skipif(
+    bool(kernel.UNAVAILABLE),
+    reason=f"rt._kernel is not built here: {kernel.UNAVAILABLE} (.ci/run builds it with pip install -e .)")
+
+
+def _rows(log):
+    c = log.columns
+    U = np.column_stack([c[f"az_body_{x}_mps2"] for x in C] + [c["ax_mps2"], c["ay_mps2"]])
+    Z = np.column_stack([c[f"strut_force_{x}_N"] for x in C])
+    A = np.column_stack([c[f"az_unsprung_{x}_mps2"] for x in C])
+    D = np.column_stack([c[f"strut_disp_{x}_m"] for x in C])
+    return U, Z, A, D, c["yaw_rate_radps"]
+
+
+SHIPPED = pathlib.Path(__file__).parent.parent / "config" / "defender110.toml"
+
+
+def _config(log, mode="sqrt", shipped=False):
+    # shipped: the calibrated mapping (every feature weighted) and its converged prior
+    cfg = load_config(SHIPPED) if shipped else ControllerConfig(vehicle=vehicle_from_sidecar(log.sidecar))
+    if mode != "sqrt":
+        cfg = dataclasses.replace(cfg, estimator=hfltm_config(mode))
+    dt = float(np.median(np.diff(log.t_s)))
+    return dataclasses.replace(cfg, estimator=cfg.estimator.replace(dt_s=dt)), dt
+
+
+def _close(a, b, rel, what, k):
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    same_nan = np.isnan(a) == np.isnan(b)
+    assert same_nan.all(), f"step {k}: {what} NaN pattern differs: {a} vs {b}"
+    fa, fb = a[~np.isnan(a)], b[~np.isnan(b)]
+    same = fa == fb                                  # covers equal infinities (no lift predicted)
+    with np.errstate(invalid="ignore"):
+        ok = same | (np.abs(fa - fb) <= rel * np.maximum(np.abs(fa), 1.0))
+    assert ok.all(), f"step {k}: {what}: {fa} vs {fb}"
+
+
+def _compare(pn, pc, U, Z, A, D, Y, dt, rows, drop_aux=False, every_check=1):
+    decisions = 0
+    for k in rows:
+        azu = None if drop_aux else A[k]
+        disp = None if drop_aux else D[k]
+        yaw = None if drop_aux else float(Y[k])
+        rn = pn.step(U[k], Z[k], azu, disp, dt, True, yaw)
+        rc = pc.step(U[k], Z[k], azu, disp, dt, True, yaw)
+        en, ec = rn.estimate, rc.estimate
+        # decisions: exactly equal
+        assert en.flags == ec.flags, (k, en.flags, ec.flags)
+        assert (en.excited == ec.excited).all() and (en.converged == ec.converged).all(), k
+        assert rn.valid == rc.valid and rn.stability.level == rc.stability.level, k
+        assert (rn.stability.traction == rc.stability.traction).all(), k
+        assert (en.steps, en.skipped, en.resets, en.outliers) == (ec.steps, ec.skipped, ec.resets, ec.outliers), k
+        decisions += int(en.flags != 0) + int(rn.stability.level != 0)
+        if k % every_check:
+            continue
+        # numbers: to rounding
+        _close(en.mean, ec.mean, 1e-7, "mean", k)
+        _close(en.std, ec.std, 1e-7, "std", k)
+        _close(en.predicted, ec.predicted, 1e-9, "predicted strut force", k)
+        _close(en.nis, ec.nis, 1e-6, "NIS", k)
+        _close(rn.normal_force_N, rc.normal_force_N, 1e-8, "normal force", k)
+        _close(rn.stability.force_N, rc.stability.force_N, 1e-8, "filtered normal force", k)
+        _close(rn.normal_force_std_N, rc.normal_force_std_N, 1e-7, "normal-force band", k)
+        _close(rn.static_N, rc.static_N, 1e-9, "static loads", k)
+        _close([rn.sprung_mass_kg, rn.a_m, rn.l_m, rn.sigma_m_kg, rn.sigma_a_m, rn.sigma_l_m],
+               [rc.sprung_mass_kg, rc.a_m, rc.l_m, rc.sigma_m_kg, rc.sigma_a_m, rc.sigma_l_m], 1e-8, "geometry", k)
+        sn, sc = rn.stability, rc.stability
+        _close([sn.ltr, sn.ltr_front, sn.ltr_rear, sn.ssf, sn.threshold_g, sn.threshold_low_g, sn.margin,
+                sn.min_load_frac], [sc.ltr, sc.ltr_front, sc.ltr_rear, sc.ssf, sc.threshold_g, sc.threshold_low_g,
+                                    sc.margin, sc.min_load_frac], 1e-7, "stability indices", k)
+        _close(sn.ttl_s, sc.ttl_s, 1e-6, "time to lift", k)
+    assert pn.monitor.result.entries == pc.monitor.result.entries
+    assert pn.estimates_converged == pc.estimates_converged
+    return decisions
+
+
+@pytest.mark.parametrize("name, mode, shipped", [("lap_30s", "sqrt", False), ("lap_30s", "sqrt", True),
+                                                 ("fishhook", "sqrt", True), ("fishhook", "seed", False),
+                                                 ("urban_20s_200hz", "sqrt", False)])
+def test_kernel_equals_the_python_path_step_by_step(name, mode, shipped):
+    log = read_log(DATA / f"{name}.csv.gz")
+    cfg, dt = _config(log, mode, shipped)
+    pn, pc = Pipeline(cfg, backend="numpy"), Pipeline(cfg, backend="compiled")
+    assert (pn.backend, pc.backend) == ("numpy", "compiled")
+    U, Z, A, D, Y = _rows(log)
+    decisions = _compare(pn, pc, U, Z, A, D, Y, dt, range(log.n_rows), every_check=7)
+    # the drive exercised the decisions compared (gating, outliers, warning levels)
+    assert decisions > 100
+    if name == "fishhook":
+        assert pc.monitor.result.entries["critical"] >= 1
+
+
+def test_kernel_without_wheel_accelerometers_displacements_or_gyro():
+    log = read_log(DATA / "lap_30s.csv.gz")
+    cfg, dt = _config(log, shipped=True)
+    pn, pc = Pipeline(cfg, backend="numpy"), Pipeline(cfg, backend="compiled")
+    U, Z, A, D, Y = _rows(log)
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(12000), drop_aux=True, every_check=11)
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")   # the reference path warns on the bad rows
+def test_kernel_guards_match_bad_inputs_freeze_and_reset():
+    log = read_log(DATA / "lap_30s.csv.gz")
+    cfg, dt = _config(log, shipped=True)
+    pn, pc = Pipeline(cfg, backend="numpy"), Pipeline(cfg, backend="compiled")
+    U, Z, A, D, Y = _rows(log)
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(0, 15000))
+    bad_u = U.copy()
+    bad_z = Z.copy()
+    bad_z[15003, 2] = math.nan                  # a NaN strut force: skipped
+    bad_u[15010, 5] = math.inf                  # an infinite ay: skipped
+    bad_z[15020, 0] = 1e308                     # overflow in the innovation: skipped or reset, alike
+    _compare(pn, pc, bad_u, bad_z, A, D, Y, dt, range(15000, 15100))
+    assert pc.result.estimate.skipped >= 2
+    # frozen (a stale input): parameters held, the monitor still runs
+    for p in (pn, pc):
+        p.estimator.freeze(True)
+    m_before = pc.result.estimate.mean.copy()
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(15100, 15400))
+    np.testing.assert_array_equal(pc.result.estimate.mean, m_before)
+    assert pc.result.estimate.flags & 32
+    for p in (pn, pc):
+        p.estimator.freeze(False)
+        p.reset()
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(15400, 22000), every_check=5)
+
+
+def test_run_rows_is_the_step_loop_for_both_backends():
+    log = read_log(DATA / "fishhook.csv.gz")
+    cfg = ControllerConfig(vehicle=vehicle_from_sidecar(log.sidecar))
+    an = analyze(log, cfg, every=5, backend="numpy")
+    ac = analyze(log, cfg, every=5, backend="compiled")
+    rn, rc = next(iter(an.runs.values())), next(iter(ac.runs.values()))
+    assert (rn.backend, rc.backend) == ("numpy", "compiled")
+    np.testing.assert_allclose(rc.mean, rn.mean, rtol=1e-7, atol=1e-9)
+    np.testing.assert_allclose(rc.std, rn.std, rtol=1e-7, atol=1e-9)
+    np.testing.assert_allclose(rc.predicted_N, rn.predicted_N, rtol=1e-9, atol=1e-6)
+    np.testing.assert_allclose(rc.normal_force_N, rn.normal_force_N, rtol=1e-8, atol=1e-6)
+    np.testing.assert_array_equal(rc.level, rn.level)
+    np.testing.assert_array_equal(rc.traction, rn.traction)
+    np.testing.assert_array_equal(rc.excited, rn.excited)
+    for k in rn.stability:
+        np.testing.assert_allclose(rc.stability[k], rn.stability[k], rtol=1e-6, atol=1e-9)
+    assert rc.entries == rn.entries
+    sn, sc = an.scores[rn.name], ac.scores[rc.name]
+    assert sc["warnings"] == sn["warnings"]
+    assert sc["sprung_mass_err_pct"] == pytest.approx(sn["sprung_mass_err_pct"], abs=1e-6)
+
+
+def test_backend_choice(monkeypatch):
+    log = read_log(DATA / "fishhook.csv.gz")
+    cfg = ControllerConfig(vehicle=vehicle_from_sidecar(log.sidecar))
+    assert Pipeline(cfg).backend == "compiled"
+    monkeypatch.setenv("RT_BACKEND", "numpy")
+    assert Pipeline(cfg).backend == "numpy"
+    assert Pipeline(cfg, backend="compiled").backend == "compiled"        # the argument wins
+    monkeypatch.setenv("RT_BACKEND", "fortran")
+    with pytest.raises(ValueError, match="auto, compiled, numpy"):
+        Pipeline(cfg)
+    monkeypatch.delenv("RT_BACKEND")
+    # without the built extension: auto falls back and says why, compiled refuses
+    monkeypatch.setattr(kernel, "UNAVAILABLE", "not built (test)")
+    p = Pipeline(cfg)
+    assert p.backend == "numpy" and "not built" in p.backend_reason
+    with pytest.raises(ValueError, match="not available: not built"):
+        Pipeline(cfg, backend="compiled")
+    # models other than HFLTM have no compiled form
+    monkeypatch.setattr(kernel, "UNAVAILABLE", "")
+    from rt.estimation.models import Mltm
+    assert kernel.resolve("auto", Mltm()) == ("numpy", "the compiled kernel implements HFLTM only, not Mltm")
+
+
+def test_kernel_refuses_a_malformed_spec():
+    log = read_log(DATA / "fishhook.csv.gz")
+    cfg = ControllerConfig(vehicle=vehicle_from_sidecar(log.sidecar))
+    p = Pipeline(cfg, backend="numpy")
+    p.estimator.coef = np.zeros((3, 9))          # wrong size for S x n
+    with pytest.raises(ValueError, match="coef"):
+        kernel.make_kernel(p)
+    with pytest.raises(TypeError, match="az_unsprung"):
+        Pipeline(cfg, backend="compiled")._kern.step(np.zeros(4, dtype=np.float32), None, 0.001, True,
+                                                      math.nan, False)
