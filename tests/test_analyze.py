@@ -50,6 +50,11 @@ def test_scores_on_the_checked_in_lap(lap_summary):
     assert abs(s["sprung_mass_err_pct"]) < 2.0
     assert abs(s["a_err_cm"]) < 3.0 and abs(s["l_err_cm"]) < 3.0
     assert s["strut_force_rms_N"]["fl"] < 116.0
+    # the errors over the run, from halfway through this short log, bound the final ones' spread
+    e = s["error_rms"]
+    assert e["from_s"] == pytest.approx(15.0, abs=0.5)
+    assert 0 < e["sprung_mass_pct"] < 2.0 and 0 < e["a_cm"] < 3.0 and 0 < e["l_cm"] < 3.0
+    assert e["a_max_abs_cm"] >= abs(s["a_err_cm"]) - 1e-9 and e["l_max_abs_cm"] >= abs(s["l_err_cm"]) - 1e-9
 
 
 def test_outputs_written(lap_summary):

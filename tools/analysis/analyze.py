@@ -233,6 +233,18 @@ def score(log: DriveLog, run: EstimatorRun, first: int, warmup_s: float = 10.0) 
             s["a_err_cm"] = float(100.0 * (run.geometry["a_m"][-1] - truth["a_m"][idx][-1]))
         if "l_m" in truth:
             s["l_err_cm"] = float(100.0 * (run.geometry["l_m"][-1] - truth["l_m"][idx][-1]))
+        # over the run, not just its last sample: a drive can end on a good or a bad moment
+        t_from = t[first] + min(30.0, 0.5 * (t[-1] - t[first]))
+        late = run.t_s >= t_from
+        if late.sum() >= 10:
+            s["error_rms"] = {
+                "from_s": float(t_from),
+                "sprung_mass_pct": float(100.0 * np.sqrt(np.mean(((m_est - m_true) / m_true)[late] ** 2))),
+                **{f"{k[0]}_cm": float(100.0 * np.sqrt(np.nanmean((run.geometry[k] - truth[k][idx])[late] ** 2)))
+                   for k in ("a_m", "l_m") if k in truth},
+                **{f"{k[0]}_max_abs_cm": float(100.0 * np.nanmax(np.abs(run.geometry[k] - truth[k][idx])[late]))
+                   for k in ("a_m", "l_m") if k in truth},
+            }
         rel = np.abs(m_est - m_true) / m_true
         outside = np.nonzero(~(rel <= 0.02))[0]
         if outside.size == 0:
@@ -548,6 +560,10 @@ def print_report(a: Analysis, file=sys.stdout) -> None:
     row("a error (cm)", lambda s: s["a_err_cm"], "{:+.1f}")
     row("l (m)", lambda s: s["estimates"]["l_m"], "{:.3f}")
     row("l error (cm)", lambda s: s["l_err_cm"], "{:+.1f}")
+    row("mass error RMS (%)", lambda s: s["error_rms"]["sprung_mass_pct"], "{:.2f}")
+    row("a error RMS (cm)", lambda s: s["error_rms"]["a_cm"], "{:.1f}")
+    row("l error RMS (cm)", lambda s: s["error_rms"]["l_cm"], "{:.1f}")
+    row("errors RMS from (s)", lambda s: s["error_rms"]["from_s"], "{:.0f}")
     for c in CORNERS:
         row(f"strut force RMS {c} (N)", lambda s, c=c: s["strut_force_rms_N"][c], "{:.0f}")
     for c in CORNERS:
