@@ -20,7 +20,11 @@ def _scores(maneuver, suspension="soft", seed=1):
     res = simulate(veh, MANEUVERS[maneuver](seed=seed), seed=seed)
     log = DriveLog(path=pathlib.Path(f"{maneuver}.csv.gz"), columns=res.columns, sidecar=res.sidecar)
     a = analyze(log, ControllerConfig(vehicle=vehicle_from_sidecar(res.sidecar)))
-    return next(iter(a.scores.values()))
+    s = next(iter(a.scores.values()))
+    # Over the run, not just at the last sample: the mass holds the 2 % all along
+    # (README: 0.9-1.2 % RMS on these drives).
+    assert s["error_rms"]["sprung_mass_pct"] < 2.0, s["error_rms"]
+    return s
 
 
 def test_dynamic_lap_soft(record_property):
@@ -48,4 +52,7 @@ def test_general_driving_cg(maneuver, record_property):
     record_property("l_err_cm", s["l_err_cm"])
     print(maneuver, s["a_err_cm"], s["l_err_cm"], s["sprung_mass_err_pct"])
     assert abs(s["a_err_cm"]) < 3.0 and abs(s["l_err_cm"]) < 3.0
+    # A regression guard on the wander over the drive, looser than the final-value target:
+    # rural wanders 3.3 cm RMS in a (README: the corner-mass model's dynamic index of 1).
+    assert s["error_rms"]["a_cm"] < 4.0 and s["error_rms"]["l_cm"] < 3.0, s["error_rms"]
     assert abs(s["sprung_mass_err_pct"]) < 2.0
