@@ -9,10 +9,10 @@ import pytest
 
 from rt.config import ControllerConfig, vehicle_from_sidecar
 from rt.logio import DriveLog
-from tools.analysis.analyze import analyze
-from tools.sim.maneuvers import MANEUVERS
-from tools.sim.simulator import simulate
-from tools.sim.vehicle import load_vehicle
+from rt.tools.analysis.analyze import analyze
+from rt.tools.sim.maneuvers import MANEUVERS
+from rt.tools.sim.simulator import simulate
+from rt.tools.sim.vehicle import load_vehicle
 
 
 def _scores(maneuver, suspension="soft", seed=1):

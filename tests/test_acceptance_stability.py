@@ -11,11 +11,11 @@ import pytest
 
 from rt.config import ControllerConfig, load_config, vehicle_from_sidecar
 from rt.logio import DriveLog
-from tools.analysis.analyze import analyze
-from tools.calibrate.calibrate import collect, errors, fit, write_toml
-from tools.sim.maneuvers import MANEUVERS
-from tools.sim.simulator import simulate
-from tools.sim.vehicle import load_vehicle
+from rt.tools.analysis.analyze import analyze
+from rt.tools.calibrate.calibrate import collect, errors, fit, write_toml
+from rt.tools.sim.maneuvers import MANEUVERS
+from rt.tools.sim.simulator import simulate
+from rt.tools.sim.vehicle import load_vehicle
 
 
 def _log(maneuver, seed=1):

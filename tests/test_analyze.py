@@ -11,7 +11,7 @@ from rt.cli import main
 from rt.config import ControllerConfig, vehicle_from_sidecar
 from rt.logio import read_log
 from rt.pipeline import Pipeline
-from tools.analysis.analyze import analyze
+from rt.tools.analysis.analyze import analyze
 
 DATA = pathlib.Path(__file__).parent / "data"
 

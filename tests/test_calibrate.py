@@ -6,7 +6,7 @@ import pytest
 
 from rt.cli import main
 from rt.config import load_config
-from tools.calibrate.calibrate import fit
+from rt.tools.calibrate.calibrate import fit
 
 DATA = pathlib.Path(__file__).parent / "data"
 

@@ -17,8 +17,8 @@ from rt.drivers.codec import Codec, RxStatus, crc8_j1850
 from rt.drivers.inputs import InputFault, InputGroup
 from rt.drivers.logmap import SIGNAL_COLUMNS
 from rt.logio import read_log
-from tools.replay.encode import encode_log
-from tools.sim.vehicle import Sensors as SensorConfig
+from rt.tools.replay.encode import encode_log
+from rt.tools.sim.vehicle import Sensors as SensorConfig
 
 DATA = pathlib.Path(__file__).parent / "data"
 
@@ -307,7 +307,7 @@ def test_bus_and_loop_config_errors_name_key_value_and_range(tmp_path, text, mat
 def test_shipped_example_config_loads_and_matches_the_simulator_vehicle():
     from pathlib import Path
 
-    from tools.sim.vehicle import load_vehicle
+    from rt.tools.sim.vehicle import load_vehicle
     cfg = load_config(Path(__file__).resolve().parents[1] / "config" / "defender110.toml")
     v = load_vehicle()
     assert cfg.bus.interface == "socketcan" and cfg.loop.rate_hz == 1000.0 and cfg.estimator.dt_s == 0.001

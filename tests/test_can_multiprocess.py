@@ -17,7 +17,7 @@ import sys
 
 import pytest
 
-from tools.hil.check import analyse_recording, fishhook_drop_problems
+from rt.tools.hil.check import analyse_recording, fishhook_drop_problems
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 DATA = ROOT / "tests" / "data"

@@ -23,9 +23,9 @@ from rt.drivers.codec import Codec, RxStatus
 from rt.logio import read_log
 from rt.runtime import STALE_BITS, Controller
 from rt.stability.warnings import Level
-from tools.analysis.analyze import run_pipeline
-from tools.replay.encode import encode_log
-from tools.replay.lockstep import run_lockstep
+from rt.tools.analysis.analyze import run_pipeline
+from rt.tools.replay.encode import encode_log
+from rt.tools.replay.lockstep import run_lockstep
 
 DATA = pathlib.Path(__file__).parent / "data"
 _chan = itertools.count()

@@ -27,8 +27,8 @@ from rt.diagnostics import Diagnostics, DiagError, config_digest
 from rt.drivers.codec import Codec
 from rt.logio import read_log
 from rt.runtime import Controller
-from tools.replay.encode import encode_log
-from tools.replay.lockstep import run_lockstep
+from rt.tools.replay.encode import encode_log
+from rt.tools.replay.lockstep import run_lockstep
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 DATA = ROOT / "tests" / "data"

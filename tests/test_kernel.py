@@ -17,7 +17,7 @@ from rt.config import ControllerConfig, load_config, vehicle_from_sidecar
 from rt.estimation import hfltm_config
 from rt.logio import read_log
 from rt.pipeline import Pipeline
-from tools.analysis.analyze import analyze
+from rt.tools.analysis.analyze import analyze
 
 DATA = pathlib.Path(__file__).parent / "data"
 C = ("fl", "fr", "rl", "rr")

@@ -12,8 +12,8 @@ import pytest
 from rt.cli import main
 from rt.drivers.codec import Codec
 from rt.logio import read_log
-from tools.replay.cli import load_source, parse_filter
-from tools.replay.player import play
+from rt.tools.replay.cli import load_source, parse_filter
+from rt.tools.replay.player import play
 
 DATA = pathlib.Path(__file__).parent / "data"
 LOG = DATA / "fishhook.csv.gz"

@@ -6,9 +6,9 @@ import pathlib
 import numpy as np
 import pytest
 
-from tools.sim.maneuvers import MANEUVERS, Maneuver
-from tools.sim.simulator import simulate
-from tools.sim.vehicle import G, load_vehicle
+from rt.tools.sim.maneuvers import MANEUVERS, Maneuver
+from rt.tools.sim.simulator import simulate
+from rt.tools.sim.vehicle import G, load_vehicle
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 C4 = ("fl", "fr", "rl", "rr")

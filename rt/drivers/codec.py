@@ -27,9 +27,12 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..resources import dbc_path
+
 __all__ = ["Codec", "MessageCodec", "SignalCodec", "crc8_j1850", "DEFAULT_DBC", "RxStatus"]
 
-DEFAULT_DBC = Path(__file__).resolve().parents[2] / "dbc" / "rt.dbc"
+#: the shipped dbc/rt.dbc, wherever the package is installed (package data: rt/resources.py)
+DEFAULT_DBC = dbc_path()
 
 
 def _crc_table() -> tuple[int, ...]:

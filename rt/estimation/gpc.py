@@ -36,7 +36,7 @@ from itertools import combinations_with_replacement
 from math import comb, sqrt
 
 import numpy as np
-from scipy import special, stats
+from scipy import special
 
 __all__ = [
     "Family",
@@ -72,7 +72,7 @@ class Family:
         """Map uniform [0, 1] points to this family's measure on [-1, 1]."""
         if self.is_legendre:
             return 2.0 * u - 1.0
-        return 2.0 * stats.beta.ppf(u, self.alpha, self.beta) - 1.0
+        return 2.0 * special.betaincinv(self.alpha, self.beta, u) - 1.0   # the Beta ppf, without scipy.stats (~0.5 s to import)
 
     def sample(self, rng: np.random.Generator, size: int) -> np.ndarray:
         if self.is_legendre:

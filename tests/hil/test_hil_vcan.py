@@ -19,7 +19,7 @@ import sys
 
 import pytest
 
-from tools.hil.check import analyse_recording, fishhook_drop_problems
+from rt.tools.hil.check import analyse_recording, fishhook_drop_problems
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 DATA = ROOT / "tests" / "data"

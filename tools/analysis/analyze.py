@@ -580,8 +580,7 @@ def print_report(a: Analysis, file=sys.stdout) -> None:
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        "analyze", help="run the estimator over a drive log: estimates CSV, figures, scores",
-        description="Run the real-time estimator (the same Pipeline the controller runs) over a drive log "
+        "analyze", description="Run the real-time estimator (the same Pipeline the controller runs) over a drive log "
                     "(LOG_FORMAT.md), much faster than real time, and write an estimates CSV, figures "
                     "like the dissertation's 8.1-8.5 and, when the sidecar has truth, scores.",
         epilog="Example: rt sim dynamic-lap -o lap.csv.gz && rt analyze lap.csv.gz --compare rls")

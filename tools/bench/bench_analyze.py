@@ -30,10 +30,10 @@ import numpy as np  # noqa: E402
 
 from rt.config import ControllerConfig, vehicle_from_sidecar  # noqa: E402
 from rt.logio import DriveLog, write_log  # noqa: E402
-from tools.analysis.analyze import analyze, run_pipeline  # noqa: E402
-from tools.sim.maneuvers import MANEUVERS  # noqa: E402
-from tools.sim.simulator import simulate  # noqa: E402
-from tools.sim.vehicle import load_vehicle  # noqa: E402
+from rt.tools.analysis.analyze import analyze, run_pipeline  # noqa: E402
+from rt.tools.sim.maneuvers import MANEUVERS  # noqa: E402
+from rt.tools.sim.simulator import simulate  # noqa: E402
+from rt.tools.sim.vehicle import load_vehicle  # noqa: E402
 
 
 def main(argv=None) -> int:

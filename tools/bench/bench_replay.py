@@ -20,8 +20,8 @@ import sys
 import can
 import numpy as np
 
-from tools.replay.cli import load_source
-from tools.replay.player import play
+from rt.tools.replay.cli import load_source
+from rt.tools.replay.player import play
 
 LOG = pathlib.Path(__file__).resolve().parents[2] / "tests" / "data" / "lap_30s.csv.gz"
 

@@ -40,8 +40,8 @@ from rt.drivers.codec import Codec  # noqa: E402
 from rt.logio import read_log  # noqa: E402
 from rt.pipeline import Pipeline  # noqa: E402
 from rt.runtime import Controller  # noqa: E402
-from tools.replay.encode import encode_log  # noqa: E402
-from tools.replay.lockstep import run_lockstep  # noqa: E402
+from rt.tools.replay.encode import encode_log  # noqa: E402
+from rt.tools.replay.lockstep import run_lockstep  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 LOG = ROOT / "tests" / "data" / "lap_30s.csv.gz"
@@ -122,7 +122,7 @@ def compute_lockstep(backend: str) -> dict:
         gc.enable()
     list_us = np.array(times2[100:]) / 1e3
     # baseline: the pipeline alone on the same rows
-    from tools.analysis.analyze import _held
+    from rt.tools.analysis.analyze import _held
     from rt.logio import CORNERS
     names = ([f"strut_force_{c}_N" for c in CORNERS] + [f"az_body_{c}_mps2" for c in CORNERS] + ["ax_mps2", "ay_mps2"]
              + [f"az_unsprung_{c}_mps2" for c in CORNERS] + [f"strut_disp_{c}_m" for c in CORNERS] + ["yaw_rate_radps"])

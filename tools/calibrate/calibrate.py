@@ -26,7 +26,7 @@ WARMUP_S = 10.0
 
 def collect(log, config: ControllerConfig, every: int = 5):
     """Features (k, 4, F), truth (k, 4), static loads (k, 4), time (k,) after the warm-up."""
-    from tools.analysis.analyze import _held, config_for_log
+    from rt.tools.analysis.analyze import _held, config_for_log
 
     config = config_for_log(log, config)
     names = ([f"strut_force_{c}_N" for c in CORNERS] + [f"az_body_{c}_mps2" for c in CORNERS]
@@ -114,8 +114,7 @@ def write_toml(path: Path, cfg: ControllerConfig, coef: np.ndarray, pipe: Pipeli
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        "calibrate", help="fit the normal-force mapping from a wheel-force-transducer log",
-        description="Fit the per-wheel normal-force mapping coefficients by least squares from a drive "
+        "calibrate", description="Fit the per-wheel normal-force mapping coefficients by least squares from a drive "
                     "log with true_tire_fz_* columns, report training/validation errors per wheel and write "
                     "a controller TOML with the calibration.",
         epilog="Example: rt calibrate lap1.csv.gz --validate lap2.csv.gz -o vehicle.toml")

@@ -24,7 +24,8 @@ import time
 
 import numpy as np
 
-ROOT = pathlib.Path(__file__).resolve().parents[2]
+from rt.resources import example_config
+
 LEVELS = {0: "none", 1: "CAUTION", 2: "WARNING", 3: "CRITICAL", 7: "invalid"}
 
 
@@ -156,19 +157,20 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="out/demo")
     ap.add_argument("--log", help="replay this drive log instead of simulating a lap")
-    ap.add_argument("--config", default=str(ROOT / "config" / "defender110.toml"))
+    ap.add_argument("--config", default=str(example_config("defender110")))
     ap.add_argument("--bus", choices=("udp_multicast", "virtual"), default="udp_multicast")
-    ap.add_argument("--duration", type=float, help="replay only the first S seconds")
+    ap.add_argument("--duration", type=float, help="simulate and replay only the first S seconds of the lap")
     a = ap.parse_args(argv)
     out = pathlib.Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     py = sys.executable
-    env = dict(os.environ, PYTHONPATH=str(ROOT), OPENBLAS_NUM_THREADS="1")
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
     log_path = pathlib.Path(a.log) if a.log else out / "lap.csv.gz"
     if not a.log:
-        print("1/4 simulating a dynamic-handling lap (seed 2, 110 s at 1 kHz) ...", flush=True)
-        subprocess.run([py, "-m", "rt.cli", "sim", "dynamic-lap", "--seed", "2", "-o", str(log_path)], check=True,
-                       env=env)
+        span = f"its first {a.duration:g} s" if a.duration else "110 s"
+        print(f"1/4 simulating a dynamic-handling lap (seed 2, {span} at 1 kHz) ...", flush=True)
+        subprocess.run([py, "-m", "rt.cli", "sim", "dynamic-lap", "--seed", "2", "-o", str(log_path)]
+                       + (["--duration", str(a.duration)] if a.duration else []), check=True, env=env)
     from rt.logio import read_log
 
     log = read_log(log_path)
@@ -219,7 +221,7 @@ def main(argv=None) -> int:
         run_summary, view = _in_process(a, log_path, total)
     print("4/4 rt analyze on the same log, offline, for comparison ...", flush=True)
     from rt.config import load_config
-    from tools.analysis.analyze import analyze, summary_json
+    from rt.tools.analysis.analyze import analyze, summary_json
 
     an = summary_json(analyze(log, load_config(a.config)))
     (out / "summary.json").write_text(json.dumps(an, indent=1, default=float))
@@ -237,8 +239,8 @@ def _in_process(a, log_path, total):
 
     from rt.config import load_config
     from rt.runtime import Controller
-    from tools.replay.cli import load_source
-    from tools.replay.player import play
+    from rt.tools.replay.cli import load_source
+    from rt.tools.replay.player import play
 
     print("   (no private network namespace: in-process virtual bus, replay in a thread; the GIL "
           "makes the loop's timing worse)", flush=True)

@@ -30,8 +30,7 @@ def _session(a):
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("diag", help="watch, record or query a controller's live diagnostics over Zenoh",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = sub.add_parser("diag", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     s = p.add_subparsers(dest="diag_command", metavar="{watch,record,status}")
 
     def common(q):

@@ -150,8 +150,7 @@ def load_source(path: str | Path, dbc: str | None = None, start_s: float | None 
 
 # ---------------------------------------------------------------------------------------
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("replay", help="replay drive logs or CAN logs onto a bus; convert and decode logs",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = sub.add_parser("replay", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     s = p.add_subparsers(dest="replay_command", metavar="{play,convert,decode}")
     pl = s.add_parser("play", help="send a log onto a bus (the default: 'rt replay LOG' means 'rt replay play LOG')",
                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)

@@ -1,0 +1,1 @@
+"""Example controller configurations, installed as package data (``rt.resources.example_config``)."""
