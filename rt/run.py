@@ -7,13 +7,15 @@ import json
 import signal
 import sys
 
+import numpy as np
+
 from .config import INTERFACES, ConfigError, load_config
+from .stability.warnings import Level
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        "run", help="run the controller on a CAN bus (frames in, warnings out)",
-        description="Run the fixed-rate controller: read strut and IMU frames (dbc/rt.dbc), estimate mass, "
+        "run", description="Run the fixed-rate controller: read strut and IMU frames (dbc/rt.dbc), estimate mass, "
                     "CG and roll/pitch centres, map tyre normal forces and send STABILITY, NORMAL_FORCES, "
                     "ESTIMATES_* and CONTROLLER_STATUS frames. Stops cleanly on Ctrl-C / SIGTERM. "
                     "Example: rt run --config config/defender110.toml --interface socketcan --channel can0",
@@ -26,7 +28,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--time-scale", type=float, help="override [loop].time_scale (drive s per wall s; "
                                                      "0.05 lets a slow VM keep up)")
     p.add_argument("--duration", type=float, help="stop after this many wall seconds (default: until signalled)")
-    p.add_argument("--status-every", type=float, default=5.0, help="seconds between status lines on stderr; 0 = off")
+    p.add_argument("--status-every", type=float, default=5.0,
+                   help="seconds between status lines (stderr or the journal, and systemd's STATUS=); 0 = off")
+    p.add_argument("--log", choices=("auto", "journal", "stderr"), default="auto",
+                   help="where messages go: the systemd journal with RT_* fields (auto: when stderr is the "
+                        "journal stream, as under systemd), or stderr")
     p.add_argument("--summary-json", help="write the final counters, timing and estimates to this file")
     d = p.add_mutually_exclusive_group()
     d.add_argument("--diag", dest="diag", action="store_true", default=None,
@@ -44,43 +50,63 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from .service import Notifier, Supervisor, setup_logging
+
+    if args.status_every < 0 or args.status_every != args.status_every:
+        print(f"rt run: --status-every {args.status_every}: must be >= 0 (0 = off)", file=sys.stderr)
+        return 2
     try:
-        cfg = load_config(args.config)
-        bus = cfg.bus
-        if args.interface and args.interface != bus.interface:
-            # another interface: the config's channel belongs to the old one unless given
-            default_ch = "can0" if args.interface == "socketcan" else "rt"
-            bus = dataclasses.replace(bus, interface=args.interface, channel=args.channel or default_ch)
-        if args.channel:
-            bus = dataclasses.replace(bus, channel=args.channel)
-        loop = cfg.loop
-        if args.rate_hz is not None:
-            loop = dataclasses.replace(loop, rate_hz=args.rate_hz)
-        if args.time_scale is not None:
-            loop = dataclasses.replace(loop, time_scale=args.time_scale)
-        est = dataclasses.replace(cfg.estimator, dt_s=1.0 / loop.rate_hz)
-        dg = cfg.diagnostics
-        if args.diag is not None:
-            dg = dataclasses.replace(dg, enabled=args.diag)
-        if args.vehicle_id:
-            dg = dataclasses.replace(dg, vehicle_id=args.vehicle_id)
-        if args.diag_listen is not None:
-            dg = dataclasses.replace(dg, listen=tuple(args.diag_listen))
-        if args.diag_connect is not None:
-            dg = dataclasses.replace(dg, connect=tuple(args.diag_connect))
-        cfg = dataclasses.replace(cfg, bus=bus.validate("--interface/--channel"), loop=loop.validate("--rate-hz"),
-                                  estimator=est, diagnostics=dg.validate("--vehicle-id/--diag-*"))
+        cfg = _configure(args)
+        from .drivers.codec import DEFAULT_DBC, Codec
         from .estimation import Hfltm
         from .kernel import resolve
 
+        codec = Codec(cfg.bus.dbc or DEFAULT_DBC)               # a DBC error is the DBC's, not the bus's
         backend, why = resolve(args.backend, Hfltm())         # a clear error before any bus is opened
-    except (ConfigError, ValueError) as e:
+        notifier = Notifier()
+        log, listener = setup_logging(args.log, cfg.diagnostics.vehicle_id)
+    except (ConfigError, ValueError, RuntimeError) as e:
         print(f"rt run: {e}", file=sys.stderr)
         return 2
+    try:
+        return _run(args, cfg, codec, backend, why, notifier, log, Supervisor)
+    finally:
+        listener.stop()                                       # flushes what is queued
+
+
+def _configure(args: argparse.Namespace):
+    cfg = load_config(args.config)
+    bus = cfg.bus
+    if args.interface and args.interface != bus.interface:
+        # another interface: the config's channel belongs to the old one unless given
+        default_ch = "can0" if args.interface == "socketcan" else "rt"
+        bus = dataclasses.replace(bus, interface=args.interface, channel=args.channel or default_ch)
+    if args.channel:
+        bus = dataclasses.replace(bus, channel=args.channel)
+    loop = cfg.loop
+    if args.rate_hz is not None:
+        loop = dataclasses.replace(loop, rate_hz=args.rate_hz)
+    if args.time_scale is not None:
+        loop = dataclasses.replace(loop, time_scale=args.time_scale)
+    est = dataclasses.replace(cfg.estimator, dt_s=1.0 / loop.rate_hz)
+    dg = cfg.diagnostics
+    if args.diag is not None:
+        dg = dataclasses.replace(dg, enabled=args.diag)
+    if args.vehicle_id:
+        dg = dataclasses.replace(dg, vehicle_id=args.vehicle_id)
+    if args.diag_listen is not None:
+        dg = dataclasses.replace(dg, listen=tuple(args.diag_listen))
+    if args.diag_connect is not None:
+        dg = dataclasses.replace(dg, connect=tuple(args.diag_connect))
+    return dataclasses.replace(cfg, bus=bus.validate("--interface/--channel"), loop=loop.validate("--rate-hz"),
+                               estimator=est, diagnostics=dg.validate("--vehicle-id/--diag-*"))
+
+
+def _run(args, cfg, codec, backend, why, notifier, log, Supervisor) -> int:
     from .runtime import Controller, apply_realtime
 
     try:
-        ctrl = Controller(cfg, backend=backend)
+        ctrl = Controller(cfg, codec=codec, backend=backend)
     except (OSError, ValueError) as e:
         hint = ""
         if getattr(e, "errno", None) == 97:       # EAFNOSUPPORT: no AF_CAN in this kernel
@@ -88,22 +114,25 @@ def run(args: argparse.Namespace) -> int:
                     "tools/hil/run_vm.sh)")
         elif getattr(e, "errno", None) == 19:     # ENODEV
             hint = f" (no interface {cfg.bus.channel}: 'ip link add dev vcan0 type vcan' for a virtual one)"
-        print(f"rt run: cannot open {cfg.bus.interface} channel {cfg.bus.channel!r}: {e}{hint}", file=sys.stderr)
+        log.error(f"cannot open {cfg.bus.interface} channel {cfg.bus.channel!r}: {e}{hint}")
         return 3
     except Exception as e:  # python-can raises CanInitializationError and others: name them all plainly
-        print(f"rt run: cannot open {cfg.bus.interface} channel {cfg.bus.channel!r}: {type(e).__name__}: {e}",
-              file=sys.stderr)
+        log.error(f"cannot open {cfg.bus.interface} channel {cfg.bus.channel!r}: {type(e).__name__}: {e}")
         return 3
 
     diag = None
     if cfg.diagnostics.enabled:
-        from .diagnostics import Diagnostics, DiagError
-
+        try:
+            from .diagnostics import Diagnostics, DiagError
+        except ImportError as e:
+            log.error(f"diagnostics are on in the config but cannot load: {e} (pip install eclipse-zenoh, or --no-diag)")
+            ctrl.close()
+            return 2
         diag = Diagnostics(cfg.diagnostics, ctrl)
         try:
-            print(f"rt run: {diag.start()}", file=sys.stderr, flush=True)
+            log.info(diag.start())
         except (DiagError, ImportError) as e:
-            print(f"rt run: {e}", file=sys.stderr)
+            log.error(str(e))
             ctrl.close()
             return 2
         ctrl.diag = diag
@@ -113,45 +142,59 @@ def run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGINT, _stop)
     signal.signal(signal.SIGTERM, _stop)
-    rt_report = apply_realtime(cfg.loop)
-    print(f"rt run: {cfg.bus.interface}:{cfg.bus.channel} at {cfg.loop.rate_hz:g} Hz "
-          f"(time scale {cfg.loop.time_scale:g}); config {cfg.source}; pipeline {backend}"
-          + (f" ({why})" if backend == "numpy" and why != "requested" else "") + "; "
-          + "; ".join(f"{k}: {v}" for k, v in rt_report.items()), file=sys.stderr, flush=True)
-    every = args.status_every
-    state = {"next": every}
+    lc = cfg.loop
 
-    def on_second(c) -> None:
-        if every <= 0 or c.uptime_s / cfg.loop.time_scale < state["next"]:
-            return
-        state["next"] += every
-        r = c.pipe.result
-        p = c.stats.percentiles()
-        try:
-            print(f"t {c.uptime_s:7.1f} s  m {r.sprung_mass_kg:7.1f} kg  a {r.a_m:5.3f} m  l {r.l_m:5.3f} m  "
-                  f"level {c.pipe.result.stability.level}  stale 0x{c.stale_mask:02x}  "
-                  f"late p99 {p.get('lateness_p99_us', 0):.0f} us  compute p99 {p.get('compute_p99_us', 0):.0f} us  "
-                  f"overruns {c.stats.overruns}", file=sys.stderr, flush=True)
-        except (BlockingIOError, BrokenPipeError):
-            pass                      # a stuck stderr never stalls the loop
+    def snapshot() -> dict:
+        st, r = ctrl.stats, ctrl.pipe.result
+        return {"ticks": st.ticks, "overruns": st.overruns, "skipped_ticks": st.skipped_ticks,
+                "stale_mask": ctrl.stale_mask, "uptime_s": round(ctrl.uptime_s, 3),
+                "sprung_mass_kg": round(float(r.sprung_mass_kg), 1), "a_m": round(float(r.a_m), 4),
+                "l_m": round(float(r.l_m), 4), "level": Level(int(r.stability.level)).name.lower()}
 
+    def status_line(s: dict, now: float) -> str:
+        # percentiles over the ticks since the last line, computed here, not on the loop thread
+        late, comp = ctrl.stats.recent(int(args.status_every * lc.rate_hz * lc.time_scale) + 1)
+        lp = float(np.percentile(late, 99)) / 1e3 if late.size else 0.0
+        cp = float(np.percentile(comp, 99)) / 1e3 if comp.size else 0.0
+        s["lateness_p99_us"], s["compute_p99_us"] = round(lp, 1), round(cp, 1)
+        return (f"t {s['uptime_s']:7.1f} s  m {s['sprung_mass_kg']:7.1f} kg  a {s['a_m']:5.3f} m  "
+                f"l {s['l_m']:5.3f} m  level {s['level']}  stale 0x{s['stale_mask']:02x}  late p99 {lp:.0f} us  "
+                f"compute p99 {cp:.0f} us  overruns {s['overruns']}")
+
+    # started before SCHED_FIFO is asked for: it inherits a normal policy, only the loop runs real-time
+    sup = Supervisor(notifier, lc.rate_hz * lc.time_scale, snapshot, status_line, args.status_every, log)
+    sup.start()
+    rt_report = apply_realtime(lc)
+    log.info(f"{cfg.bus.interface}:{cfg.bus.channel} at {lc.rate_hz:g} Hz "
+             f"(time scale {lc.time_scale:g}); config {cfg.source}; DBC {codec.path}; pipeline {backend}"
+             + (f" ({why})" if backend == "numpy" and why != "requested" else "") + "; "
+             + "; ".join(f"{k}: {v}" for k, v in rt_report.items())
+             + (f"; systemd watchdog {notifier.watchdog_s:g} s" if notifier.watchdog_s else ""))
+    notifier.ready()
     try:
-        ctrl.run(args.duration, on_second)
+        ctrl.run(args.duration)
     finally:
+        notifier.stopping()
+        sup.halt()
+        sup.join(2.0)
         summary = ctrl.summary()
         summary["realtime"] = rt_report
+        summary["service"] = {"notify": notifier.enabled, "sent": dict(notifier.sent), "notify_errors": notifier.errors,
+                              "watchdog_s": notifier.watchdog_s, "watchdog_pings": sup.pings,
+                              "intervals_not_on_time": sup.missed_pings, "log": log.rt_target,
+                              "log_dropped": log.rt_queue_handler.dropped}
         if diag is not None:
             summary["diagnostics"] = {"puts": diag.puts, "put_errors": diag.put_errors, "slow_puts": diag.slow_puts,
                                       "queries": diag.queries, "unavailable": diag.unavailable_reason}
-            print(f"rt run: {diag.close()}", file=sys.stderr)
+            log.info(diag.close())
         ctrl.close()
     if args.summary_json:
         with open(args.summary_json, "w") as f:
             json.dump(summary, f, indent=1, default=float)
     e = summary["estimates"]
-    print(f"rt run: stopped after {summary['ticks']} ticks; overruns {summary['overruns']}; "
-          f"lateness p99 {summary.get('lateness_p99_us', float('nan')):.0f} us; "
-          f"compute p99 {summary.get('compute_p99_us', float('nan')):.0f} us; "
-          f"sprung mass {e['sprung_mass_kg']:.1f} kg, a {e['a_m']:.3f} m, l {e['l_m']:.3f} m",
-          file=sys.stderr)
+    log.info(f"stopped after {summary['ticks']} ticks; overruns {summary['overruns']}; "
+             f"lateness p99 {summary.get('lateness_p99_us', float('nan')):.0f} us; "
+             f"compute p99 {summary.get('compute_p99_us', float('nan')):.0f} us; "
+             f"sprung mass {e['sprung_mass_kg']:.1f} kg, a {e['a_m']:.3f} m, l {e['l_m']:.3f} m",
+             extra={"rt_ticks": summary["ticks"], "rt_overruns": summary["overruns"]})
     return 0

@@ -73,13 +73,21 @@ class LoopStats:
     cpu_percent: float = 0.0     # process CPU time / wall time over run() (100 = one core)
 
     def record(self, late_ns: int, comp_ns: int) -> None:
-        i = self.ticks & (_RING - 1)
+        """The tick just completed (``tick()`` has counted it: it is number ``ticks - 1``)."""
+        i = (self.ticks - 1) & (_RING - 1)
         self.lateness_ns[i] = late_ns
         self.compute_ns[i] = comp_ns
         if late_ns > self.max_lateness_ns:
             self.max_lateness_ns = late_ns
         if comp_ns > self.max_compute_ns:
             self.max_compute_ns = comp_ns
+
+    def recent(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """Copies of the last ``n`` ticks' lateness and compute (ns), oldest first."""
+        end = self.ticks
+        n = max(0, min(n, end, _RING))
+        idx = np.arange(end - n, end) & (_RING - 1)
+        return self.lateness_ns[idx], self.compute_ns[idx]
 
     def percentiles(self) -> dict[str, float]:
         n = min(self.ticks, _RING)
@@ -369,8 +377,8 @@ class Controller:
                     st.gc_collections += 1
                 if on_second is not None:
                     on_second(self)
-                if end >= t_end:
-                    break
+            if end >= t_end:
+                break
         wall = mono() - t_start
         st.cpu_percent = 100.0 * (time.process_time() - cpu0) / wall if wall > 0 else 0.0
         return st

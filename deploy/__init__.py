@@ -1,0 +1,1 @@
+"""Gateway deployment files: systemd unit, sysusers, sysctl and systemd-networkd files (``rt service``)."""
