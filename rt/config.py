@@ -78,7 +78,7 @@ class BusConfig:
 
 @dataclass(frozen=True)
 class LoopConfig:
-    rate_hz: float = 1000.0               # the method's 1 ms step (ESTIMATION.md)
+    rate_hz: float = 1000.0               # the method's 1 ms step (docs/METHOD.md)
     time_scale: float = 1.0               # drive seconds per wall second: < 1 slows everything (HIL in a VM)
     spin_us: float = 200.0                # sleep until this long before the deadline, then spin
     stale_factor: float = 10.0            # an input group is stale after this many of its cycle times

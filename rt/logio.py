@@ -1,4 +1,4 @@
-"""Drive logs: the one CSV(+gz) + JSON-sidecar format of LOG_FORMAT.md.
+"""Drive logs: the one CSV(+gz) + JSON-sidecar format of docs/LOG_FORMAT.md.
 
 Reading validates what every consumer relies on and says exactly what is wrong:
 a missing required column, a non-numeric cell (column, line and file), a time
@@ -89,7 +89,7 @@ def read_log(path: str | Path, required: Iterable[str] = REQUIRED) -> DriveLog:
     if missing:
         names = list(cols)
         raise LogError(f"{p}: missing required column(s) {', '.join(missing)} "
-                       f"(LOG_FORMAT.md; present: {', '.join(names[:12])}"
+                       f"(docs/LOG_FORMAT.md; present: {', '.join(names[:12])}"
                        f"{' ...' if len(names) > 12 else ''})")
     if not cols or len(next(iter(cols.values()))) == 0:
         raise LogError(f"{p}: no data rows")

@@ -38,7 +38,7 @@ def test_number_of_terms(n, po):
 
 
 def test_hammersley_conditioning_matches_the_design_note():
-    # ESTIMATION.md: n = 9, PO = 1: Q = 1 singular (~1e18), Q = 2 about 3.4, Q = 3 about 2.4
+    # docs/METHOD.md: n = 9, PO = 1: Q = 1 singular (~1e18), Q = 2 about 3.4, Q = 3 about 2.4
     with pytest.raises(ValueError, match="ill-conditioned"):
         GpcBasis(9, 1, q=1)
     assert 3.0 < GpcBasis(9, 1, q=2).cond < 3.9

@@ -1,4 +1,4 @@
-"""Which drive-log column each DBC signal carries (LOG_FORMAT.md <-> dbc/rt.dbc).
+"""Which drive-log column each DBC signal carries (docs/LOG_FORMAT.md <-> dbc/rt.dbc).
 
 The one table that the replay encoder, ``rt replay decode`` and the tests share.
 Log columns with no signal here (``steer_rad``, ``true_*``) are not carried on CAN.

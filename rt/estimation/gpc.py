@@ -141,7 +141,7 @@ def hammersley(n_points: int, dim: int) -> np.ndarray:
 
     The radical inverses start at index 1 (index 0 would put a point at the
     corner of every coordinate).  This is the design whose condition numbers
-    ESTIMATION.md quotes (1e18 / 3.4 / 2.4 for N = 10 / 20 / 30 at n = 9).
+    docs/METHOD.md quotes (1e18 / 3.4 / 2.4 for N = 10 / 20 / 30 at n = 9).
     """
     if dim - 1 > len(_PRIMES):
         raise ValueError(f"hammersley supports up to {len(_PRIMES) + 1} dimensions, got {dim}")

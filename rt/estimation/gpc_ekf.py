@@ -1,7 +1,7 @@
 """gPC-EKF parameter estimation, regression form: the production estimator.
 
 Reference: Kolansky 2014, [33]-[42] (gPC-EKF), [49]-[52] (improvements),
-[3.6]-[3.7] (regression form), [8.2] (gating); ESTIMATION.md restates it.
+[3.6]-[3.7] (regression form), [8.2] (gating); docs/METHOD.md restates it.
 
 The filter holds gPC coefficients of the parameters, ``coef`` (S x n, row 0 the
 means, rows 1.. the higher coefficients).  One step for inputs ``u`` and

@@ -1,6 +1,6 @@
 """Vehicle and demonstration models, vectorised over gPC samples.
 
-Reference: Kolansky 2014.  Conventions (ESTIMATION.md): ISO 8855 axes (x forward,
+Reference: Kolansky 2014.  Conventions (docs/METHOD.md): ISO 8855 axes (x forward,
 y left, z up), SI units, corners ordered fl, fr, rl, rr.  Accelerations come in
 as specific force in m/s^2 (vertical channels read about +9.81 at rest); the
 dissertation's ``Ax``, ``Ay`` in g are formed here, at the model boundary:

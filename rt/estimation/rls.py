@@ -1,6 +1,6 @@
 """Recursive least squares with exponential forgetting, the dissertation's baseline.
 
-Reference: Kolansky 2014, [80]-[85]; ESTIMATION.md: lambda = 0.999.
+Reference: Kolansky 2014, [80]-[85]; docs/METHOD.md: lambda = 0.999.
 
 For ``y = Phi theta + noise`` with ``Phi`` (m x n) stacking one regressor row per
 output, one update is::

@@ -18,7 +18,7 @@ dimension per parameter.  One step of length ``dt``:
    [49] adds ``c I`` over the whole augmented vector, and the text of Table 3.2
    confirms that the addition reaches the parameter covariance, so ``c_cov``
    takes one value per state and parameter (use 0 for the parameters to keep it
-   on the tracked states only, as ESTIMATION.md suggests);
+   on the tracked states only, as docs/METHOD.md suggests);
 5. ``K = C H^T (H C H^T + R)^-1`` [38]; parameter rows are gated by
    excitation (as in the regression form, with the sensitivity of the measured
    states to the parameters taken from the gPC coefficients by least squares);

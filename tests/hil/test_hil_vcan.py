@@ -69,3 +69,24 @@ def test_controller_on_vcan_receives_everything_through_kernel_filters(vcan_run)
 def test_warnings_estimates_e2e_and_stale_handling_on_vcan(vcan_run):
     rec = analyse_recording(vcan_run / "bus.log", DATA / "fishhook.csv.gz")
     assert fishhook_drop_problems(rec, (4.0, 5.0)) == []
+
+
+def test_doctor_in_the_vm_passes_socketcan_and_names_what_vcan_lacks():
+    """rt doctor on a kernel with SocketCAN: the interface checks pass on vcan0; bitrate does not apply."""
+    r = subprocess.run([sys.executable, "-m", "rt", "doctor", "--interface", "socketcan", "--channel", "vcan0",
+                        "--json"], capture_output=True, text=True, timeout=600, cwd=ROOT)
+    print(r.stdout[-3000:])
+    rep = json.loads(r.stdout)
+    c = {x["name"]: x for x in rep["checks"]}
+    assert c["socketcan"]["status"] == "ok" and c["interface"]["status"] == "ok", c
+    assert c["bitrate"]["status"] == "skip" and "virtual CAN" in c["bitrate"]["detail"]
+    assert c["txqueuelen"]["status"] in ("ok", "warn") and c["rmem_max"]["status"] in ("ok", "warn")
+    # vcan0 down: the same check fails and says how to bring it up
+    subprocess.run(["ip", "link", "set", "vcan0", "down"], check=True)
+    try:
+        r = subprocess.run([sys.executable, "-m", "rt", "doctor", "--interface", "socketcan", "--channel", "vcan0",
+                            "--json"], capture_output=True, text=True, timeout=600, cwd=ROOT)
+    finally:
+        subprocess.run(["ip", "link", "set", "vcan0", "up"], check=True)
+    c = {x["name"]: x for x in json.loads(r.stdout)["checks"]}
+    assert r.returncode == 1 and c["interface"]["status"] == "fail" and "ip link set vcan0 up" in c["interface"]["fix"]

@@ -10,7 +10,7 @@ from .maneuvers import MANEUVERS
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "sim", description="Simulate a drive of the default Defender 110-like vehicle (or --vehicle TOML) "
-                    "with an independent multibody model, and write a drive log (LOG_FORMAT.md) with "
+                    "with an independent multibody model, and write a drive log (docs/LOG_FORMAT.md) with "
                     "ground truth: wheel-force-transducer tyre loads, body angles, mass and CG.",
         epilog="maneuvers: " + ", ".join(MANEUVERS) + ".  Example: rt sim dynamic-lap -o lap.csv.gz",
     )

@@ -4,11 +4,11 @@ The default is a Land Rover Defender 110-like off-roader, the dissertation's tes
 vehicle [4.1].  Figures and their sources:
 
 * wheelbase 2.794 m (110 in), track 1.486 m: Land Rover's published Defender 110
-  dimensions (ESTIMATION.md rounds them to 2.79 / 1.49);
+  dimensions (docs/METHOD.md rounds them to 2.79 / 1.49);
 * 2400 kg total with about 500 kg unsprung: the issue's figures (beam axles with
   hubs, wheels and tyres, 125 kg per corner);
 * sprung CG 1.35 m behind the front axle and 0.74 m from the left track line,
-  0.95 m high: LOG_FORMAT.md's example sidecar;
+  0.95 m high: docs/LOG_FORMAT.md's example sidecar;
 * coil-spring wheel rates, dampers, roll-centre heights (Panhard rod front, A-frame
   rear), anti-dive geometry, inertias: typical values for a beam-axle 4x4, our
   choice, stated here so that a reader can change them;
@@ -144,7 +144,7 @@ class Vehicle:
         return self
 
     def sidecar(self) -> dict[str, Any]:
-        """The drive-log sidecar's ``vehicle`` and ``truth`` blocks (LOG_FORMAT.md)."""
+        """The drive-log sidecar's ``vehicle`` and ``truth`` blocks (docs/LOG_FORMAT.md)."""
         return {
             "vehicle": {
                 "wheelbase_m": self.wheelbase_m, "track_m": self.track_m,
