@@ -1,0 +1,91 @@
+#!/bin/bash
+# Runs inside the VM that systemd_vm.sh boots with systemd as init (systemd.run= on the
+# kernel command line).  Installs the shipped unit with `rt service install`, starts the
+# controller on vcan0 through systemd, and checks what systemd sees: READY (active),
+# STATUS=, watchdog pings, the journal's RT_* fields, then a `kill -STOP` stall that the
+# watchdog must turn into a restart.  Writes out/hil-systemd/result (PASS or FAIL: why).
+set -u
+ROOT="$(cd "$(dirname "$0")/../.." && pwd)"
+OUT="$ROOT/out/hil-systemd"
+# virtme-ng mounts --rwdir from its own init, which systemd mode never runs: mount the
+# host's out/ (the first --rwdir, tag virtme.initmount0) here, so results reach the host
+if ! touch "$ROOT/out/.rw" 2>/dev/null; then
+    mount -n -t 9p -o rw,version=9p2000.L,trans=virtio,access=any,msize=524288 virtme.initmount0 "$ROOT/out" \
+        || { echo "FAIL: cannot mount out/ read-write"; systemctl poweroff --no-block; exit 1; }
+fi
+mkdir -p "$OUT"
+exec > "$OUT/log" 2>&1
+trap 'sync; systemctl poweroff --no-block' EXIT
+PY="$(cat "$OUT/python")"
+RT="$(dirname "$PY")/rt"
+fail() { echo "FAIL: $*" | tee "$OUT/result"; systemctl status rt --no-pager -l; journalctl -u rt --no-pager | tail -50; exit 1; }
+t0=$(date +%s)
+echo "systemd $(systemctl --version | head -1); state $(systemctl is-system-running)"
+modprobe vcan && ip link add dev vcan0 type vcan && ip link set vcan0 up || fail "no vcan0"
+stage=/run/rt-stage
+"$RT" service install --root "$stage" --exec "$RT" --channel vcan0 || fail "rt service install"
+# (verified on the host by tests/test_gateway.py; here only reported: the guest's view of
+# the host's units is not the gateway's)
+systemd-analyze verify "$stage/etc/systemd/system/rt.service" || echo "note: systemd-analyze verify exit $? in the VM"
+cp "$stage/etc/systemd/system/rt.service" /run/systemd/system/rt.service
+mkdir -p /run/systemd/system/rt.service.d
+# What differs from a gateway, and why: this interpreter lives under /root (mode 700, so
+# no rt user can reach it and ProtectHome would hide it); Python under emulation is 20-50x
+# slower, so the start timeout and the watchdog are longer and the loop runs time-scaled;
+# the guest's root is the host's, exported read-only over 9p, where systemd cannot create
+# the mount points of its namespace sandboxing (ProtectSystem, PrivateDevices ...: exit
+# 226/NAMESPACE) or /etc/rt: those are off here.  The rest of the unit is as shipped:
+# Type=notify, the watchdog, the restart policy, capabilities, the syscall and
+# address-family filters.
+cat > /run/systemd/system/rt.service.d/vm.conf <<CONF
+[Service]
+ExecStart=
+ExecStart=$RT run --config $OUT/rt.toml --log journal --status-every 5
+User=root
+Group=root
+ConfigurationDirectory=
+ProtectSystem=no
+ProtectHome=no
+PrivateTmp=no
+PrivateDevices=no
+ProtectKernelTunables=no
+ProtectKernelModules=no
+ProtectKernelLogs=no
+ProtectControlGroups=no
+ProtectClock=no
+ProtectHostname=no
+ProtectProc=default
+TimeoutStartSec=600
+WatchdogSec=8s
+RestartSec=2s
+CONF
+printf '[bus]\ninterface = "socketcan"\nchannel = "vcan0"\n[loop]\ntime_scale = 0.1\nstale_factor = 30\n' > "$OUT/rt.toml"
+systemctl daemon-reload
+systemctl start rt || fail "systemctl start rt (Type=notify: READY never came?)"
+t_ready=$(( $(date +%s) - t0 ))
+[ "$(systemctl is-active rt)" = active ] || fail "not active after start"
+pid1=$(systemctl show -p MainPID --value rt)
+sleep 20
+status=$(systemctl show -p StatusText --value rt)
+echo "StatusText: $status"
+case "$status" in "t "*) ;; *) fail "no STATUS= line from the controller: '$status'";; esac
+[ "$(systemctl show -p NRestarts --value rt)" = 0 ] || fail "restarted while healthy (watchdog pings missing?)"
+journalctl -u rt -o json --no-pager > "$OUT/journal.json"
+grep -q '"RT_TICKS"' "$OUT/journal.json" || fail "no RT_TICKS field in the journal"
+grep -q '"RT_VEHICLE_ID"' "$OUT/journal.json" || fail "no RT_VEHICLE_ID field in the journal"
+# the stall: the process stops, the pings stop, systemd must restart it
+kill -STOP "$pid1"
+t_stop=$(date +%s)
+for _ in $(seq 1 240); do
+    n=$(systemctl show -p NRestarts --value rt)
+    pid2=$(systemctl show -p MainPID --value rt)
+    [ "$n" -ge 1 ] && [ "$pid2" != "$pid1" ] && [ "$pid2" != 0 ] && [ "$(systemctl is-active rt)" = active ] && break
+    sleep 1
+done
+t_restart=$(( $(date +%s) - t_stop ))
+[ "${n:-0}" -ge 1 ] || fail "not restarted within 240 s of kill -STOP"
+[ "$(systemctl is-active rt)" = active ] || fail "restarted but not active again"
+journalctl -u rt --no-pager | grep -iE "watchdog|timeout" | tail -5
+result=$(systemctl show -p Result --value rt)
+systemctl stop rt
+echo "PASS: READY after ${t_ready} s of boot script; watchdog restart ${t_restart} s after kill -STOP (WatchdogSec 8 s); NRestarts $n; pid $pid1 -> $pid2" | tee "$OUT/result"
