@@ -172,12 +172,32 @@ class ControllerConfig:
         self.diagnostics.validate()
 
 
+def _near(key: str, known) -> str | None:
+    """The known name closest to a misspelt one, if any is close."""
+    import difflib
+
+    near = difflib.get_close_matches(key, sorted(known), n=1, cutoff=0.6)
+    return near[0] if near else None
+
+
+def _unknown(where: str, key: str, known) -> ConfigError:
+    """An unknown key: named with its section and the nearest known key."""
+    near = _near(key, known)
+    hint = f"did you mean '{near}'? " if near else ""
+    return ConfigError(f"{where}.{key}: unknown key ({hint}known: {', '.join(sorted(known))})")
+
+
 def _range(key: str, val: Any, lo: float, hi: float) -> None:
     if not isinstance(val, (int, float)) or isinstance(val, bool) or not math.isfinite(val) or not lo <= val <= hi:
         raise ConfigError(f"{key} = {val!r}: must be a number in [{lo:g}, {hi:g}]")
 
 
-def _vehicle_from(table: dict[str, Any], where: str) -> VehicleConfig:
+def _vehicle_from(table: dict[str, Any], where: str, strict: bool = True) -> VehicleConfig:
+    """``strict``: a controller config, where an unknown key is an error; a drive log's
+    sidecar (``strict=False``) also describes the vehicle for the simulator, whose keys
+    the controller does not read."""
+    if not isinstance(table, dict):
+        raise ConfigError(f"{where}: must be a table")
     known = {f.name for f in dataclasses.fields(VehicleConfig)}
     kw: dict[str, Any] = {}
     for k, v in table.items():
@@ -185,7 +205,9 @@ def _vehicle_from(table: dict[str, Any], where: str) -> VehicleConfig:
             kw.setdefault("track_m", 0.0)
             continue
         if k not in known:
-            continue                      # the vehicle table is shared with the simulator's own keys
+            if strict:
+                raise _unknown(where, k, known | {"track_front_m", "track_rear_m"})
+            continue
         if k == "unsprung_mass_kg":
             if isinstance(v, dict):
                 missing = [c for c in CORNERS if c not in v]
@@ -220,7 +242,7 @@ def _estimator_from(table: dict[str, Any], where: str) -> GpcEkfConfig:
     known = {f.name for f in dataclasses.fields(GpcEkfConfig)}
     for k in table:
         if k not in known:
-            raise ConfigError(f"{where}.{k}: unknown key (known: mode, {', '.join(sorted(known))})")
+            raise _unknown(where, k, known | {"mode"})
     try:
         return hfltm_config(mode, **table)
     except (ValueError, TypeError) as e:
@@ -231,7 +253,7 @@ def vehicle_from_sidecar(side: dict[str, Any]) -> VehicleConfig | None:
     veh = side.get("vehicle")
     if not isinstance(veh, dict):
         return None
-    return _vehicle_from(veh, "sidecar vehicle")
+    return _vehicle_from(veh, "sidecar vehicle", strict=False)
 
 
 def load_config(path: str | Path | None = None) -> ControllerConfig:
@@ -246,7 +268,9 @@ def load_config(path: str | Path | None = None) -> ControllerConfig:
         raise ConfigError(f"{p}: not valid TOML: {e}") from None
     for section in data:
         if section not in _SECTIONS:
-            raise ConfigError(f"{p}: unknown section [{section}] (known: {', '.join(_SECTIONS)})")
+            near = _near(section, _SECTIONS)
+            raise ConfigError(f"{p}: unknown section [{section}] ("
+                              + (f"did you mean [{near}]? " if near else "") + f"known: {', '.join(_SECTIONS)})")
     veh = _vehicle_from(data.get("vehicle", {}), f"{p}: vehicle")
     est = _estimator_from(data.get("estimator", {}), f"{p}: estimator")
     stab = _dataclass_from(StabilityConfig, data.get("stability", {}), f"{p}: stability")
@@ -278,7 +302,7 @@ def _typed_from(cls, table: dict[str, Any], where: str):
     kw: dict[str, Any] = {}
     for k, v in table.items():
         if k not in fields:
-            raise ConfigError(f"{where}.{k}: unknown key (known: {', '.join(fields)})")
+            raise _unknown(where, k, fields)
         default = fields[k].default if fields[k].default is not dataclasses.MISSING else fields[k].default_factory()
         if isinstance(default, bool):
             if not isinstance(v, bool):
@@ -314,7 +338,7 @@ def _dataclass_from(cls, table: dict[str, Any], where: str):
     kw = {}
     for k, v in table.items():
         if k not in known:
-            raise ConfigError(f"{where}.{k}: unknown key (known: {', '.join(sorted(known))})")
+            raise _unknown(where, k, known)
         _range(f"{where}.{k}", v, -1e9, 1e9)
         kw[k] = float(v)
     try:
@@ -326,14 +350,20 @@ def _dataclass_from(cls, table: dict[str, Any], where: str):
 def _mapping_from(table: dict[str, Any] | None, veh: VehicleConfig, where: str) -> MappingConfig:
     if not table:
         return MappingConfig.dissertation(veh.unsprung_mass_kg)
+    top = set(CORNERS) | {"h_s_m", "source"}
+    for k in table:
+        if k not in top:
+            raise _unknown(where, k, top)
     rows = []
     for c in CORNERS:
         row = table.get(c)
         if not isinstance(row, dict):
             raise ConfigError(f"{where}.{c}: missing table of coefficients ({', '.join(FEATURES)})")
-        unknown = set(row) - set(FEATURES)
+        unknown = sorted(set(row) - set(FEATURES))
         if unknown:
-            raise ConfigError(f"{where}.{c}: unknown coefficient(s) {', '.join(sorted(unknown))}")
+            near = _near(unknown[0], FEATURES)
+            raise ConfigError(f"{where}.{c}: unknown coefficient(s) {', '.join(unknown)}"
+                              + (f" (did you mean '{near}'?)" if near else f" (known: {', '.join(FEATURES)})"))
         vals = []
         for f in FEATURES:
             v = row.get(f, 0.0)

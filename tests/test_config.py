@@ -1,0 +1,50 @@
+"""Config fails closed: an unknown key in any section is an error naming it, its section and the nearest key."""
+import pytest
+
+from rt.config import ConfigError, load_config, vehicle_from_sidecar
+from rt.resources import example_config
+
+TYPOS = [
+    ("[vehicle]\nwheel_base_m = 3.6\n", "vehicle.wheel_base_m", "wheelbase_m"),
+    ("[estimator]\nmeas_vr = 10\n", "estimator.meas_vr", "meas_var"),
+    ("[stability]\nwarning_lt = 0.7\n", "stability.warning_lt", "warning_ltr"),
+    ("[calibration]\nsorce = 'x'\n", "calibration.sorce", "source"),
+    ("[bus]\nchanel = 'can0'\n", "bus.chanel", "channel"),
+    ("[loop]\nrate_hx = 100\n", "loop.rate_hx", "rate_hz"),
+    ("[diagnostics]\nvehicle = 'x'\n", "diagnostics.vehicle", "vehicle_id"),
+]
+
+
+@pytest.mark.parametrize("text, key, near", TYPOS, ids=[t[1] for t in TYPOS])
+def test_a_misspelt_key_in_any_section_is_an_error_with_the_nearest_key(tmp_path, text, key, near):
+    p = tmp_path / "c.toml"
+    p.write_text(text)
+    with pytest.raises(ConfigError) as e:
+        load_config(p)
+    msg = str(e.value)
+    assert f"{key}: unknown key" in msg and f"did you mean '{near}'?" in msg, msg
+
+
+def test_wheelbase_typo_no_longer_loads_the_default_silently(tmp_path):
+    p = tmp_path / "c.toml"
+    p.write_text("[vehicle]\nwheelbase_m = 3.6\n")
+    assert load_config(p).vehicle.wheelbase_m == 3.6
+    p.write_text("[vehicle]\nwheel_base_m = 3.6\n")
+    with pytest.raises(ConfigError, match="wheelbase_m"):
+        load_config(p)
+
+
+def test_a_misspelt_section_or_coefficient_names_the_nearest(tmp_path):
+    p = tmp_path / "c.toml"
+    p.write_text("[diagnostic]\nenabled = true\n")
+    with pytest.raises(ConfigError, match=r"unknown section \[diagnostic\] \(did you mean \[diagnostics\]\?"):
+        load_config(p)
+    text = example_config("defender110").read_text().replace("sf_own = 0.99082067", "sf_onw = 0.99082067")
+    p.write_text(text)
+    with pytest.raises(ConfigError, match=r"calibration.fl: unknown coefficient\(s\) sf_onw \(did you mean 'sf_own'\?\)"):
+        load_config(p)
+
+
+def test_a_sidecar_may_carry_the_simulators_own_vehicle_keys():
+    v = vehicle_from_sidecar({"vehicle": {"wheelbase_m": 2.9, "suspension_spring_track_m": 1.2}})
+    assert v.wheelbase_m == 2.9
