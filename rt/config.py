@@ -150,6 +150,21 @@ class DiagConfig:
             raise ConfigError(f"{where}.auth_user/auth_password: give both or neither")
         return self
 
+    #: stream kind -> the rate key that sets it (estimates and normal forces share one)
+    STREAM_RATES = {1: "estimates_hz", 2: "estimates_hz", 3: "stability_hz", 4: "timing_hz", 5: "health_hz"}
+
+    def periods(self, rate_hz: float) -> dict[int, int]:
+        """Each stream's period in loop ticks (kind -> ticks, at least 1)."""
+        return {k: max(1, int(round(rate_hz / getattr(self, key)))) for k, key in self.STREAM_RATES.items()}
+
+    def check_rates(self, rate_hz: float, where: str = "diagnostics") -> None:
+        """At most one put per tick can carry every stream only if their rates fit in the loop's."""
+        load = sum(1.0 / p for p in self.periods(rate_hz).values())
+        if load > 1.0 + 1e-9:
+            raise ConfigError(f"{where}: estimates_hz x 2 (estimates and normal forces) + stability_hz + timing_hz "
+                              f"+ health_hz need {load * rate_hz:.0f} puts/s, more than the loop's {rate_hz:g} ticks/s "
+                              "(one put per tick): lower a rate")
+
 
 @dataclass(frozen=True)
 class ControllerConfig:
@@ -170,6 +185,8 @@ class ControllerConfig:
         self.bus.validate()
         self.loop.validate()
         self.diagnostics.validate()
+        if self.diagnostics.enabled:
+            self.diagnostics.check_rates(self.loop.rate_hz)
 
 
 def _near(key: str, known) -> str | None:

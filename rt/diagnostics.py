@@ -133,13 +133,16 @@ class Diagnostics:
         self._seq = {k: 0 for k in KINDS}
         self.put_ns = np.zeros(1 << 14, dtype=np.int64)     # recent put durations (benchmark)
         self._np = 0
-        rate = ctrl.config.loop.rate_hz
-        # (period in ticks, phase, kind): distinct phases, so at most one put per tick
-        def per(hz):
-            return max(1, int(round(rate / hz)))
-        self._sched = [(per(cfg.estimates_hz), 3, 1), (per(cfg.estimates_hz), 11, 2), (per(cfg.stability_hz), 7, 3),
-                       (per(cfg.timing_hz), 501, 4), (per(cfg.health_hz), 997, 5)]
-        self._sched = [(p, ph % p, k) for p, ph, k in self._sched]
+        # Scheduler: each stream is released every `period` ticks (staggered phases) and
+        # waits in a queue of at most one per stream; each tick publishes the pending stream
+        # with the earliest deadline (its next release), ties in this priority order.  With
+        # the rates' sum within the loop's (config.check_rates) every stream keeps its rate,
+        # and there is never more than one put per tick.
+        per = cfg.periods(ctrl.config.loop.rate_hz)
+        phases = {3: 7, 1: 3, 2: 11, 5: 997, 4: 501}           # priority order: stability first
+        self._sched = [(per[k], ph % per[k], k) for k, ph in phases.items()]
+        self._deadline = [-1] * 6          # per kind: tick by which the pending sample is due; -1 none
+        self.overtaken = 0                 # samples replaced by a newer one before they went out
         self._fill = {1: self._estimates, 2: self._forces, 3: self._stability, 4: self._timing, 5: self._health}
 
     # --- life cycle -------------------------------------------------------------------
@@ -209,12 +212,21 @@ class Diagnostics:
     def on_tick(self, k: int) -> None:
         if not self._ready:
             return
+        dl = self._deadline
+        best, best_d = 0, 1 << 62
         for period, phase, kind in self._sched:
             if k % period == phase:
-                self._publish(kind)
-                if kind == 5:
-                    self._serve_status()
-                return
+                if dl[kind] >= 0:
+                    self.overtaken += 1
+                dl[kind] = k + period
+            d = dl[kind]
+            if 0 <= d < best_d:
+                best, best_d = kind, d
+        if best:
+            dl[best] = -1
+            self._publish(best)
+            if best == 5:
+                self._serve_status()
 
     def _publish(self, kind: int) -> None:
         vals = self._fill[kind]()

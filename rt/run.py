@@ -185,6 +185,7 @@ def _run(args, cfg, codec, backend, why, notifier, log, Supervisor) -> int:
                               "log_dropped": log.rt_queue_handler.dropped}
         if diag is not None:
             summary["diagnostics"] = {"puts": diag.puts, "put_errors": diag.put_errors, "slow_puts": diag.slow_puts,
+                                      "overtaken": diag.overtaken,
                                       "queries": diag.queries, "unavailable": diag.unavailable_reason}
             log.info(diag.close())
         ctrl.close()
