@@ -95,10 +95,51 @@ def test_bad_diagnostics_config_is_refused_naming_the_key(tmp_path):
             load_config(p)
 
 
-def test_the_controller_has_no_write_path_from_zenoh():
-    src = (ROOT / "rt" / "diagnostics.py").read_text()
-    assert "declare_subscriber" not in src and "declare_querier" not in src
-    assert "CongestionControl.DROP" in src and "Locality.REMOTE" in src
+class _RecordingSession:
+    """Stands in for a zenoh session: records what the publisher declares, refuses anything else."""
+
+    def __init__(self):
+        self.calls = []
+
+    def declare_publisher(self, key, **kw):
+        self.calls.append(("publisher", key, kw))
+        return type("Pub", (), {"put": lambda self, payload: None})()
+
+    def declare_queryable(self, key, handler=None, **kw):
+        self.calls.append(("queryable", key, kw))
+        return type("Q", (), {"try_recv": lambda self: None})()
+
+    def liveliness(self):
+        outer = self
+
+        class _L:
+            def declare_token(self, key):
+                outer.calls.append(("token", key, {}))
+                return object()
+        return _L()
+
+    def __getattr__(self, name):           # a subscriber, querier, get ... would be a way in
+        raise AssertionError(f"the controller asked zenoh for {name}")
+
+
+def test_the_controller_declares_only_drop_remote_publishers_and_no_write_path():
+    import zenoh
+
+    dcfg = DiagConfig(enabled=True, vehicle_id="decl")
+    ctrl = _controller(dcfg)
+    diag = Diagnostics(dcfg, ctrl)
+    sess = _RecordingSession()
+    diag._declare(sess)
+    for k in range(2000):                  # every stream published, status served, through the recorder
+        diag.on_tick(k)
+    ctrl.close()
+    pubs = [c for c in sess.calls if c[0] == "publisher"]
+    assert len(pubs) == 5
+    for _, key, kw in pubs:
+        assert kw.get("congestion_control") == zenoh.CongestionControl.DROP, key
+        assert kw.get("allowed_destination") == zenoh.Locality.REMOTE, key
+    assert {c[0] for c in sess.calls} == {"publisher", "queryable", "token"}
+    assert diag.puts > 0 and diag.put_errors == 0
 
 
 # --- a controller with a subscriber in another process --------------------------------------
@@ -200,7 +241,14 @@ os._exit(0)                    # closing a session with a callback backlog waits
 
 def _run_realtime(ctrl, seconds):
     ctrl.run(seconds)
-    return ctrl.stats
+    st = ctrl.stats
+    # held up = deadlines missed or met late: at least 90 % of the ticks (the watchdog's
+    # criterion, rt/service.py) and a p99 lateness below the GIL's 5 ms switch interval,
+    # which any Python callback holding the loop would show
+    assert st.ticks >= 0.9 * seconds * ctrl.config.loop.rate_hz, (st.ticks, st.skipped_ticks)
+    late_us = st.percentiles()["lateness_p99_us"]
+    assert late_us < 5000.0, late_us
+    return st
 
 
 def test_slow_subscriber_in_another_process_does_not_hold_the_loop():
@@ -225,7 +273,6 @@ def test_slow_subscriber_in_another_process_does_not_hold_the_loop():
     # the worst put stays far below that.  The bound is loose: this VM pauses for tens of
     # ms now and then (timing figures are in tools/bench/bench_diag.py, not here)
     assert put_ms.max() < 250.0 and put_ms.sum() < 0.05 * 4000.0
-    assert st.ticks > 2000
 
 
 def test_missing_router_in_client_mode_is_bounded_and_the_loop_runs():
