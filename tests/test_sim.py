@@ -79,13 +79,15 @@ def test_payload_step_shows_in_truth_and_in_strut_forces():
 
 
 def test_simulator_never_uses_the_estimator_models():
-    for path in sorted((ROOT / "tools" / "sim").glob("*.py")):
-        tree = ast.parse(path.read_text())
-        for node in ast.walk(tree):
-            if isinstance(node, ast.ImportFrom) and node.module:
-                assert not node.module.startswith("rt.estimation"), f"{path.name} imports {node.module}"
-            if isinstance(node, ast.Import):
-                assert not any(a.name.startswith("rt.estimation") for a in node.names), path.name
+    from test_architecture import imported_modules
+
+    files = sorted((ROOT / "tools" / "sim").glob("*.py"))
+    assert files
+    for path in files:
+        # relative imports resolved too: tools/ is installed as rt.tools, so ``from ...estimation``
+        # in rt/tools/sim/x.py is rt.estimation
+        for lineno, name in imported_modules(path, ROOT / "tools", "rt.tools"):
+            assert not name.startswith("rt.estimation"), f"{path.name}:{lineno} imports {name}"
 
 
 def test_vehicle_toml_overrides_and_errors(tmp_path):
