@@ -197,9 +197,11 @@ def test_nonfinite_state_resets_to_prior_and_is_counted(drive20):
     assert r.resets == 1
     assert r.flags & (EstimatorFlag.RESET_NOT_PD | EstimatorFlag.RESET_NONFINITE)
     np.testing.assert_array_equal(r.mean, cfg.prior_mean)
-    # absurd but finite inputs never raise
+    # absurd but finite inputs never raise: the step is skipped and counted, the state untouched
+    before, skipped, resets = r.mean.copy(), r.skipped, r.resets
     r = f.step(np.full(6, 1e300), np.full(4, -1e300))
-    assert math.isfinite(r.nis) or r.skipped or r.resets
+    assert r.skipped == skipped + 1 and r.resets == resets
+    np.testing.assert_array_equal(r.mean, before)
     r = f.step(drive20.u[101], drive20.z[101])
     assert np.all(np.isfinite(r.mean))
 
