@@ -148,6 +148,7 @@ def _run(args, cfg, codec, backend, why, notifier, log, Supervisor) -> int:
         st, r = ctrl.stats, ctrl.pipe.result
         return {"ticks": st.ticks, "overruns": st.overruns, "skipped_ticks": st.skipped_ticks,
                 "stale_mask": ctrl.stale_mask, "uptime_s": round(ctrl.uptime_s, 3),
+                "tick_errors": st.tick_errors, "first_tick_error": ctrl.first_tick_error,
                 "sprung_mass_kg": round(float(r.sprung_mass_kg), 1), "a_m": round(float(r.a_m), 4),
                 "l_m": round(float(r.l_m), 4), "level": Level(int(r.stability.level)).name.lower()}
 

@@ -49,6 +49,9 @@ CORNER_MSGS = ("STRUT_FL", "STRUT_FR", "STRUT_RL", "STRUT_RR")
 STALE_BITS = {"STRUT_FL": 0, "STRUT_FR": 1, "STRUT_RL": 2, "STRUT_RR": 3, "IMU_MOTION": 4, "IMU_AUX": 5,
               "VEHICLE_SPEED": 6}
 _RING = 1 << 16                 # ticks kept for the timing percentiles (65 s at 1 kHz)
+#: the longest step handed to the pipeline; a longer gap (a stalled process) is taken as
+#: one nominal step: by then every input is stale and the estimator frozen anyway
+_DT_MAX_S = 0.25
 #: first-send offsets (s): no two outputs ever fall due on the same tick (cycles 20/50/100/100/100 ms)
 OUTPUT_PHASE_S = {"STABILITY": 0.0, "NORMAL_FORCES": 0.003, "ESTIMATES_MASS": 0.007, "ESTIMATES_GEOMETRY": 0.013,
                   "CONTROLLER_STATUS": 0.017}
@@ -65,6 +68,7 @@ class LoopStats:
     frozen_ticks: int = 0
     invalid_ticks: int = 0
     tx_due: int = 0
+    tick_errors: int = 0         # exceptions caught in a tick (outputs INVALID until a clean one)
     gc_collections: int = 0
     lateness_ns: np.ndarray = field(default_factory=lambda: np.zeros(_RING, dtype=np.int64))
     compute_ns: np.ndarray = field(default_factory=lambda: np.zeros(_RING, dtype=np.int64))
@@ -185,10 +189,39 @@ class Controller:
         self._stop = False
         self.uptime_s = 0.0
         self.diag = None                  # rt.diagnostics.Diagnostics, attached by rt run
+        self._t_prev = None
+        self._dt_meas = self.dt_s
+        self._tick_failed = False             # outputs INVALID: a tick raised, and STABILITY has not said so yet
+        self._fail_sent = False
+        self.first_tick_error = ""
 
     # ---------------------------------------------------------------------------------
     def tick(self, now_s: float) -> None:
-        """One loop iteration at controller time ``now_s`` (seconds)."""
+        """One loop iteration at controller time ``now_s`` (seconds).
+
+        Never raises: an exception inside a tick is caught and counted
+        (``stats.tick_errors``; the first one's text in ``first_tick_error`` for whoever
+        reports it, off this thread), and the outputs say INVALID until a tick completes
+        and a STABILITY frame has carried the INVALID (so a brief fault is seen on the bus).
+        """
+        try:
+            self._tick(now_s)
+        except Exception as e:            # the loop must go on, and say that it cannot judge
+            st = self.stats
+            st.tick_errors += 1
+            if not self.first_tick_error:
+                import traceback
+
+                self.first_tick_error = "".join(traceback.format_exception_only(type(e), e)).strip()[:500]
+            self._tick_failed = True
+            self._fail_sent = False
+            st.ticks += 1
+            st.invalid_ticks += 1
+            return
+        if self._tick_failed and self._fail_sent:
+            self._tick_failed = False         # a clean tick, and STABILITY has said INVALID once
+
+    def _tick(self, now_s: float) -> None:
         st = self.stats
         link = self.link
         if self._t0 is None:
@@ -196,6 +229,13 @@ class Controller:
             for o in self.outputs.values():
                 o.next_t = now_s + o.phase - 1e-9
         self.uptime_s = now_s - self._t0
+        # the drive time since the last tick, as measured: after an overrun the filters,
+        # timers and the time to lift must see the real step, not the nominal one
+        dt = now_s - self._t_prev if self._t_prev is not None else self.dt_s
+        self._t_prev = now_s
+        if not 0.0 < dt <= _DT_MAX_S or abs(dt - self.dt_s) < 1e-9 * self.dt_s:
+            dt = self.dt_s                 # a stall beyond the limit, or the nominal step up to rounding
+        self._dt_meas = dt
         link.service(now_s)
         by_id = self.by_id
         while True:
@@ -263,7 +303,7 @@ class Controller:
         if not ok:
             st.frozen_ticks += 1
             st.invalid_ticks += 1
-        pipe.step_in_place(azu if have_azu else None, disp if have_disp else None, self.dt_s, ok,
+        pipe.step_in_place(azu if have_azu else None, disp if have_disp else None, self._dt_meas, ok,
                            yaw if yaw == yaw else None)
         st.estimator_steps += 1
 
@@ -284,7 +324,9 @@ class Controller:
                 link.send(o.msg)
 
     def _fill_stability(self, v: list) -> None:
-        r = self.pipe.result.stability if self._started else None
+        if self._tick_failed:
+            self._fail_sent = True
+        r = self.pipe.result.stability if self._started and not self._tick_failed else None
         if r is None:
             v[:] = [math.nan, math.nan, math.nan, math.nan, math.nan, int(Level.INVALID), 0, 0, 0, 0]
             return
@@ -301,7 +343,7 @@ class Controller:
             v[:] = [math.nan] * 4 + [0, 0, 0, 0]
             return
         f = self.pipe.result.stability.force_N.tolist()
-        ok = self.pipe.estimates_converged and self.imu_ok
+        ok = self.pipe.estimates_converged and self.imu_ok and not self._tick_failed
         cv = self.corner_valid
         for c in range(4):
             x = f[c]
@@ -318,7 +360,7 @@ class Controller:
         v[0], v[1], v[2], v[3] = r.sprung_mass_kg, r.a_m, r.l_m, r.sigma_m_kg
         v[4] = int(conv[0] and conv[1] and conv[2] and conv[3])
         v[5] = v[4]
-        v[6] = int(r.valid)
+        v[6] = int(r.valid and not self._tick_failed)
         v[7] = int(self.pipe.estimator._frozen)
 
     def _fill_geometry(self, v: list) -> None:
@@ -393,7 +435,8 @@ class Controller:
             "ticks": st.ticks, "overruns": st.overruns, "skipped_ticks": st.skipped_ticks,
             "estimator_steps": st.estimator_steps, "frozen_ticks": st.frozen_ticks, "invalid_ticks": st.invalid_ticks,
             "unknown_ids": st.unknown_ids, "own_echo": st.own_echo, "rejected_frames": sum(g.n_rejected for g in self.groups),
-            "tx_due": st.tx_due, "gc_collections": st.gc_collections, "cpu_percent": round(st.cpu_percent, 1), "stale_mask": self.stale_mask,
+            "tx_due": st.tx_due, "tick_errors": st.tick_errors, "first_tick_error": self.first_tick_error,
+            "gc_collections": st.gc_collections, "cpu_percent": round(st.cpu_percent, 1), "stale_mask": self.stale_mask,
             **st.percentiles(),
             "bus": self.link.stats.as_dict(),
             "inputs": {g.name: g.counts() for g in self.groups},

@@ -126,6 +126,7 @@ class Supervisor(threading.Thread):
         self.interval_s = min(1.0, wd / 3.0) if wd else 1.0
         self.pings = 0
         self.missed_pings = 0          # intervals in which the loop was not on time
+        self.reported_tick_error = False
         self._halt = threading.Event()
 
     def halt(self) -> None:
@@ -149,6 +150,10 @@ class Supervisor(threading.Thread):
             else:
                 self.missed_pings += 1
             t_prev, ticks_prev = now, s["ticks"]
+            if s.get("tick_errors") and not self.reported_tick_error:
+                self.reported_tick_error = True          # once; later ones are counted, not logged
+                self.log.error(f"a tick raised: {s.get('first_tick_error', '?')}; the outputs say INVALID until a "
+                               "clean tick (counted as tick_errors)", extra=_fields(s))
             if now >= next_status:
                 next_status += self.status_every_s
                 if self.status_line is not None:

@@ -138,3 +138,71 @@ def test_the_issue_frame_makes_the_level_invalid_within_one_tick_and_the_outputs
     t1, lv1 = _series(out, "STABILITY", "ROLLOVER_LEVEL")
     _, lv0 = _series(clean_out, "STABILITY", "ROLLOVER_LEVEL")
     assert np.array_equal(lv1[t1 >= t_tick + 1.0], lv0[t1 >= t_tick + 1.0])
+
+
+def test_an_exception_in_a_tick_is_caught_counted_and_makes_the_outputs_invalid_until_a_clean_tick():
+    from rt.config import BusConfig, ControllerConfig, vehicle_from_sidecar
+    from rt.logio import read_log
+    from rt.runtime import Controller
+    from rt.tools.replay.encode import encode_log
+    from rt.tools.replay.lockstep import run_lockstep
+
+    log = read_log(DATA / "lap_30s.csv.gz")
+    ft = encode_log(log, Codec())
+    ctrl = Controller(ControllerConfig(vehicle=vehicle_from_sidecar(log.sidecar),
+                                       bus=BusConfig(interface="virtual", channel="test-tick-raises")))
+    real = ctrl.pipe.step_in_place
+    calls = {"n": 0}
+
+    def flaky(*a, **kw):                 # raises on 3 steps in a row at 15 s
+        calls["n"] += 1
+        if 15000 <= calls["n"] < 15003:
+            raise FloatingPointError("injected")
+        return real(*a, **kw)
+
+    ctrl.pipe.step_in_place = flaky
+    ref = Codec()
+    levels = []
+
+    def on_output(t, m):
+        if m.arbitration_id == 0x080:
+            vals = [0.0] * len(ref["STABILITY"].signals)
+            ref["STABILITY"].decode_into(bytes(m.data), vals)
+            levels.append((t, int(vals[ref["STABILITY"].index["ROLLOVER_LEVEL"]])))
+
+    run_lockstep(ctrl, ft, on_output, t_end_s=20.0)           # no exception escapes
+    ctrl.close()
+    s = ctrl.summary()
+    assert s["tick_errors"] == 3 and "FloatingPointError: injected" in s["first_tick_error"]
+    # the first STABILITY frame after the failing ticks says INVALID, the ones before and later do not
+    after = [v for t, v in levels if t > 14.999 + 3e-3][:1]
+    assert after and after[0] == int(Level.INVALID)
+    assert all(v != int(Level.INVALID) for t, v in levels if 10.0 < t < 14.99)
+    assert all(v != int(Level.INVALID) for t, v in levels if 15.1 < t)
+
+
+def test_the_pipeline_gets_the_measured_step_after_an_overrun():
+    from rt.config import BusConfig, ControllerConfig, vehicle_from_sidecar
+    from rt.logio import read_log
+    from rt.runtime import Controller
+    from rt.tools.replay.encode import encode_log
+    from rt.tools.replay.lockstep import run_lockstep
+
+    log = read_log(DATA / "lap_30s.csv.gz")
+    ctrl = Controller(ControllerConfig(vehicle=vehicle_from_sidecar(log.sidecar),
+                                       bus=BusConfig(interface="virtual", channel="test-dt")))
+    real = ctrl.pipe.step_in_place
+    dts = []
+
+    def spy(az, disp, dt, ok, yaw):
+        dts.append(dt)
+        return real(az, disp, dt, ok, yaw)
+
+    ctrl.pipe.step_in_place = spy
+    run_lockstep(ctrl, encode_log(log, Codec()), t_end_s=1.0)
+    assert set(dts) == {0.001}                          # on time: the nominal step, exactly
+    ctrl.tick(1.004)                                    # three deadlines skipped
+    ctrl.tick(1.005)
+    ctrl.tick(2.0)                                      # a stall past 0.25 s: taken as one nominal step
+    ctrl.close()
+    assert dts[-3:] == [pytest.approx(0.004), pytest.approx(0.001), 0.001]

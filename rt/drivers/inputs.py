@@ -85,6 +85,7 @@ class InputGroup:
         self.n_ok = self.n_bad_crc = self.n_bad_dlc = self.n_bad_counter = self.n_stuck = 0
         self.n_not_finite = self.n_out_of_range = self.n_invalid_events = self.n_recoveries = 0
         self.n_rejected = 0               # frames whose values were not taken
+        self.n_accepted = 0               # frames whose values were taken: every frame is one or the other
         self.ever_valid = False
         self.codec.reset_rx()
 
@@ -123,6 +124,7 @@ class InputGroup:
             self.values, self._scratch = scratch, self.values
             self.t_s = t_s
             self.n_ok += 1
+            self.n_accepted += 1
             self.good_run += 1
             if self.bad:
                 self.bad -= 1
@@ -137,6 +139,7 @@ class InputGroup:
                 return
             self.values, self._scratch = scratch, self.values
             self.t_s = t_s
+            self.n_accepted += 1
             self.n_bad_counter += 1
             self.faults |= _CTR
         elif st == RxStatus.STUCK_COUNTER:      # a repeat: stale data, rejected
@@ -182,4 +185,4 @@ class InputGroup:
                 "bad_counter": self.n_bad_counter, "stuck_counter": self.n_stuck,
                 "not_available": self.n_not_finite, "out_of_range": self.n_out_of_range,
                 "invalid_events": self.n_invalid_events,
-                "recoveries": self.n_recoveries, "rejected": self.n_rejected}
+                "recoveries": self.n_recoveries, "rejected": self.n_rejected, "accepted": self.n_accepted}

@@ -1,0 +1,1 @@
+"""Fault injection and fuzzing of the controller (issue 13)."""
