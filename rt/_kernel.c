@@ -49,7 +49,7 @@ enum {
     SC_NIS, SC_FLAGS, SC_STEPS, SC_SKIPPED, SC_RESETS, SC_OUTLIERS,
     SC_MS, SC_A, SC_L, SC_SIG_M, SC_SIG_A, SC_SIG_L, SC_VALID,
     SC_LEVEL, SC_LTR, SC_LTR_F, SC_LTR_R, SC_SSF, SC_THR, SC_THR_LOW, SC_MARGIN, SC_MIN_FRAC,
-    SC_LATCHED, SC_RACC, SC_N
+    SC_LATCHED, SC_RACC, SC_MON_NONFINITE, SC_N
 };
 
 /* record row layout for run_rows, mirrored by rt/kernel.py REC_FIELDS */
@@ -115,6 +115,7 @@ typedef struct {
     int level, pending;
     double since, pending_t, traction_t[4], dt_cached, a_f, a_d;
     double ltr, ltr_f, ltr_r, ssf, thr, thr_low, margin, min_frac;
+    long long mon_nonfinite;            /* monitor steps refused (StabilityResult.nonfinite) */
     long long *entries;                 /* shared (8) */
     double *sc;                         /* shared (SC_N) */
 } Kernel;
@@ -712,11 +713,33 @@ static double ltr_floor(const Kernel *k, int level)
 
 static int level_slot(int level) { return level == LV_INVALID ? 4 : level; }
 
+/* a step that cannot be judged: counted, INVALID at once (StabilityMonitor._refuse); 1 if the level changed */
+static int monitor_refuse(Kernel *k)
+{
+    k->mon_nonfinite++;
+    for (int i = 0; i < 4; i++) {
+        k->traction_t[i] = 0.0;
+        k->traction[i] = 0;
+    }
+    if (k->level != LV_INVALID) {
+        k->level = LV_INVALID;
+        k->since = 0.0;
+        k->pending = 0;
+        k->pending_t = 0.0;
+        k->entries[level_slot(LV_INVALID)]++;
+        return 1;
+    }
+    return 0;
+}
+
 /* returns 1 when the level changed */
 static int monitor_step(Kernel *k, double dt, double ay, double roll, double l_m, double r_m,
                         double sigma_l, int valid)
 {
     const double *fin = k->force;
+    double sf = fin[0] + fin[1] + fin[2] + fin[3];
+    if (sf - sf != 0.0)                  /* a force not finite: not judged, filters untouched */
+        return monitor_refuse(k);
     if (!k->m_init) {
         for (int i = 0; i < 4; i++) {
             k->fl[i] = fin[i];
@@ -737,8 +760,14 @@ static int monitor_step(Kernel *k, double dt, double ay, double roll, double l_m
         df[i] += a_d * ((fi - prev[i]) * inv_dt - df[i]);
         prev[i] = fi;
         f[i] = fi;
-        k->sforce[i] = fi;
     }
+    sf = f[0] + f[1] + f[2] + f[3] + df[0] + df[1] + df[2] + df[3];
+    if (sf - sf != 0.0) {                /* the filters went non-finite: start them again */
+        k->m_init = 0;
+        return monitor_refuse(k);
+    }
+    for (int i = 0; i < 4; i++)
+        k->sforce[i] = f[i];
     double w = f[0] + f[1] + f[2] + f[3];
     k->ltr = w > 0 ? (f[1] + f[3] - f[0] - f[2]) / w : 0.0;
     double wf = f[0] + f[1], wr = f[2] + f[3];
@@ -861,6 +890,7 @@ static void report(Kernel *k)
 {
     double *s = k->sc;
     s[SC_NIS] = k->nis;
+    s[SC_MON_NONFINITE] = (double)k->mon_nonfinite;
     s[SC_FLAGS] = k->flags;
     s[SC_STEPS] = (double)k->steps;
     s[SC_SKIPPED] = (double)k->skipped;

@@ -73,6 +73,7 @@ def _compare(pn, pc, U, Z, A, D, Y, dt, rows, drop_aux=False, every_check=1):
         assert (en.excited == ec.excited).all() and (en.converged == ec.converged).all(), k
         assert rn.valid == rc.valid and rn.stability.level == rc.stability.level, k
         assert (rn.stability.traction == rc.stability.traction).all(), k
+        assert rn.stability.nonfinite == rc.stability.nonfinite, k
         assert (en.steps, en.skipped, en.resets, en.outliers) == (ec.steps, ec.skipped, ec.resets, ec.outliers), k
         decisions += int(en.flags != 0) + int(rn.stability.level != 0)
         if k % every_check:
@@ -136,6 +137,10 @@ def test_kernel_guards_match_bad_inputs_freeze_and_reset():
     bad_z[15020, 0] = 1e308                     # overflow in the innovation: skipped or reset, alike
     _compare(pn, pc, bad_u, bad_z, A, D, Y, dt, range(15000, 15100))
     assert pc.result.estimate.skipped >= 2
+    # the NaN force reached the monitor's second line in both (refused, counted, INVALID), and the
+    # monitor judges again afterwards
+    assert pc.monitor.result.nonfinite >= 1 and pc.monitor.result.entries["invalid"] >= 1
+    assert pc.result.stability.level != 7
     # frozen (a stale input): parameters held, the monitor still runs
     for p in (pn, pc):
         p.estimator.freeze(True)

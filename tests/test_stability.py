@@ -152,3 +152,26 @@ def test_uncertainty_band_equals_the_per_sample_mapping():
     c = basis.A_pinv @ F
     np.testing.assert_allclose(std, np.sqrt((c[1:] ** 2).sum(axis=0)), rtol=1e-10)
     assert np.all(std > 0)
+
+
+def test_the_monitor_refuses_non_finite_forces_and_state_as_a_second_line():
+    """Behind the input edge: a NaN force, or filter state gone non-finite, is counted, INVALID at once,
+    and the monitor judges again from the next finite step (issue 13: a NaN once stuck in the filters)."""
+    from rt.stability.warnings import StabilityConfig, StabilityMonitor
+
+    m = StabilityMonitor(StabilityConfig(), track_m=1.5)
+    static = np.full(4, 5000.0)
+    good = np.array([5200.0, 4800.0, 5100.0, 4900.0])
+    for _ in range(200):
+        r = m.step(0.001, good, static, 1.0, 0.0, 0.75, 0.75, 0.01, True)
+    assert r.level == Level.NONE and r.nonfinite == 0
+    r = m.step(0.001, np.array([np.nan, 4800.0, 5100.0, 4900.0]), static, 1.0, 0.0, 0.75, 0.75, 0.01, True)
+    assert r.level == Level.INVALID and r.nonfinite == 1 and r.entries["invalid"] == 1
+    assert np.isfinite(m._fl).all()                     # the filters never saw it
+    r = m.step(0.001, good, static, 1.0, 0.0, 0.75, 0.75, 0.01, True)
+    assert r.level == Level.NONE                        # judged again at once (leaving INVALID: no debounce yet)
+    m._dfl[2] = np.inf                                  # state gone bad some other way
+    r = m.step(0.001, good, static, 1.0, 0.0, 0.75, 0.75, 0.01, True)
+    assert r.level == Level.INVALID and r.nonfinite == 2
+    r = m.step(0.001, good, static, 1.0, 0.0, 0.75, 0.75, 0.01, True)
+    assert r.level == Level.NONE and np.isfinite(m._dfl).all() and np.isfinite(r.force_N).all()

@@ -104,6 +104,7 @@ class StabilityResult:
     force_N: np.ndarray = field(default_factory=lambda: np.zeros(4))   # filtered normal forces
     min_load_frac: float = 1.0
     entries: dict = field(default_factory=lambda: {lv.name.lower(): 0 for lv in Level})
+    nonfinite: int = 0                     # steps refused: a non-finite force in, or filter state gone non-finite
 
 
 class StabilityMonitor:
@@ -133,6 +134,9 @@ class StabilityMonitor:
              l_m: float, r_m: float, sigma_l_m: float, valid: bool) -> StabilityResult:
         cfg, r = self.config, self.result
         fin = force_N.tolist()
+        sf = fin[0] + fin[1] + fin[2] + fin[3]
+        if sf - sf != 0.0:                               # a force not finite: not judged, filters untouched
+            return self._refuse()
         if not self._init:
             self._fl = list(fin)
             self._prevl = list(fin)
@@ -150,6 +154,10 @@ class StabilityMonitor:
             df[i] += a_d * ((fi - prev[i]) * inv_dt - df[i])
             prev[i] = fi
             f[i] = fi
+        sf = f[0] + f[1] + f[2] + f[3] + df[0] + df[1] + df[2] + df[3]
+        if sf - sf != 0.0:                               # the filters went non-finite: start them again
+            self._init = False
+            return self._refuse()
         fo = r.force_N
         fo[0], fo[1], fo[2], fo[3] = f
         fl, fr, rl, rr = f
@@ -226,6 +234,21 @@ class StabilityMonitor:
             self._pending, self._pending_t = 0, 0.0
             r.entries[Level(new).name.lower()] += 1
         r.level = self._level
+        return r
+
+    def _refuse(self) -> StabilityResult:
+        """A step that cannot be judged: counted, and INVALID at once (a second line behind the input edge)."""
+        r = self.result
+        r.nonfinite += 1
+        if self._level != int(Level.INVALID):
+            self._level = int(Level.INVALID)
+            self._since = 0.0
+            self._pending, self._pending_t = 0, 0.0
+            r.entries["invalid"] += 1
+        r.level = self._level
+        for i in range(4):
+            self._traction_t[i] = 0.0
+            r.traction[i] = False
         return r
 
     def _ltr_floor(self, level: int) -> float:
