@@ -242,7 +242,10 @@ def test_interface_down_reconnects_with_backoff(monkeypatch):
     for t, n in ((0.11, 1), (0.2, 1), (0.32, 2), (0.5, 2), (0.73, 3)):
         clock[0] = 1000.0 + t                # attempt 1 fails -> 0.2 s, attempt 2 fails -> 0.4 s
         link.service(123456.0)
+        link.settle()                        # the attempt runs on its own thread, never in the tick
         assert len(attempts) == n, t
+    assert not link.up                       # the tick adopts the new bus on its next look
+    link.service(123456.0)
     assert link.up
     assert link.stats.reconnect_attempts == 3 and link.stats.reconnects == 1
     assert link.send(msg)
@@ -313,3 +316,34 @@ def test_shipped_example_config_loads_and_matches_the_simulator_vehicle():
     assert cfg.bus.interface == "socketcan" and cfg.loop.rate_hz == 1000.0 and cfg.estimator.dt_s == 0.001
     assert cfg.vehicle.wheelbase_m == pytest.approx(v.wheelbase_m)
     assert cfg.mapping.coef and cfg.mapping.source != "dissertation Table 9.1"
+
+
+def test_a_reconnect_that_blocks_never_holds_the_tick(monkeypatch):
+    """make_bus stuck for a second (a driver waiting on a device): service() returns at once."""
+    import threading
+    import time
+
+    down = can.CanOperationError("Failed to transmit: [Errno 100] Network is down", errno.ENETDOWN)
+    link = BusLink(BusConfig(reconnect_min_s=0.001), bus=_FlakyBus([down]))
+    gate = threading.Event()
+
+    def slow_make_bus(cfg, rx_ids):
+        gate.wait(5.0)
+        return _FlakyBus()
+
+    monkeypatch.setattr("rt.drivers.bus.make_bus", slow_make_bus)
+    msg = can.Message(arbitration_id=0x80, data=bytes(8), is_extended_id=False)
+    assert not link.send(msg)
+    time.sleep(0.01)
+    worst = 0.0
+    for _ in range(50):
+        t0 = time.perf_counter()
+        link.service(0.0)
+        worst = max(worst, time.perf_counter() - t0)
+        time.sleep(0.001)
+    assert worst < 0.05 and not link.up and link.stats.reconnect_attempts == 1
+    gate.set()
+    link.settle()
+    link.service(0.0)
+    assert link.up and link.stats.reconnects == 1
+    link.close()

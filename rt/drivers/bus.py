@@ -19,6 +19,9 @@ python-can and SocketCAN set (issue 5):
   retried a bounded number of times within the tick, then dropped and counted.
 - An interface that goes down (ENETDOWN, ENODEV, a closed socket) marks the link
   down; it is reopened with exponential backoff, each attempt and success counted.
+  Neither the old bus's ``shutdown()`` nor ``make_bus()`` runs in a tick (both can block
+  on a socket or a driver): each runs on a short-lived helper thread, and the tick only
+  looks whether an attempt has finished (``service``).
 - The ``virtual`` bus deep-copies every frame into every other receiver's unbounded
   queue: a sender that outruns its receiver grows memory instead of dropping.  The
   loop drains every tick, so this only matters for senders (the replay tool paces).
@@ -27,6 +30,7 @@ from __future__ import annotations
 
 import errno
 import socket
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -87,6 +91,34 @@ class BusStats:
         return dict(self.__dict__)
 
 
+def _quiet(fn):
+    def run():
+        try:
+            fn()
+        except Exception:
+            pass
+    return run
+
+
+class _Attempt(threading.Thread):
+    """One ``make_bus`` on a helper thread; its result is read by the tick once it is done."""
+
+    def __init__(self, fn, t_start: float) -> None:
+        super().__init__(name="rt-bus-reconnect", daemon=True)
+        self.fn, self.t_start = fn, t_start
+        self.bus = None
+        self.error: BaseException | None = None
+        self.start()
+
+    def run(self) -> None:
+        try:
+            self.bus = self.fn()
+        except (can.CanError, OSError, ValueError) as e:
+            self.error = e
+        except Exception as e:            # anything else a driver raises: a failed attempt, counted
+            self.error = e
+
+
 @dataclass
 class BusLink:
     """A bus as the loop uses it: ``recv_nowait``, ``send``, reconnect on ``service``."""
@@ -98,6 +130,7 @@ class BusLink:
 
     def __post_init__(self) -> None:
         self._retry_at = 0.0
+        self._attempt: _Attempt | None = None   # a reconnect in flight
         self._clock = time.monotonic            # replaceable in tests
         self._backoff = self.cfg.reconnect_min_s
         # wall -> monotonic offset, measured once (see module docstring)
@@ -225,15 +258,13 @@ class BusLink:
     def _down(self, e: BaseException) -> None:
         self.stats.down_events += 1
         self.stats.last_error = str(e)[:120]
-        try:
-            if self.bus is not None:
-                self.bus.shutdown()
-        except Exception:        # shutting down a broken socket may itself fail; it is gone anyway
-            pass
-        self.bus = None
+        old, self.bus = self.bus, None
         self._raw = None
         self._recv = None
         self._retry_at = self._clock() + self._backoff
+        if old is not None:
+            # off the tick: closing a broken socket can block, and may itself fail (it is gone anyway)
+            threading.Thread(target=_quiet(old.shutdown), name="rt-bus-shutdown", daemon=True).start()
 
     def service(self, now_s: float | None = None) -> None:
         """Called once per tick: reopen a down interface when its backoff has passed.
@@ -246,21 +277,36 @@ class BusLink:
             self._service(self._clock())
 
     def _service(self, now_mono: float) -> None:
+        att = self._attempt
+        if att is not None:
+            if att.is_alive():
+                return                                   # still trying, on its own thread
+            self._attempt = None
+            if att.bus is not None:
+                self.bus = att.bus
+                self.stats.reconnects += 1
+                self._backoff = self.cfg.reconnect_min_s
+                self._attach()
+                return
+            self.stats.last_error = str(att.error)[:120]
+            self._backoff = min(2.0 * self._backoff, self.cfg.reconnect_max_s)
+            self._retry_at = att.t_start + self._backoff
         if now_mono < self._retry_at:
             return
         self.stats.reconnect_attempts += 1
-        try:
-            self.bus = make_bus(self.cfg, self.rx_ids)
-        except (can.CanError, OSError, ValueError) as e:
-            self.stats.last_error = str(e)[:120]
-            self._backoff = min(2.0 * self._backoff, self.cfg.reconnect_max_s)
-            self._retry_at = now_mono + self._backoff
-            return
-        self.stats.reconnects += 1
-        self._backoff = self.cfg.reconnect_min_s
-        self._attach()
+        self._attempt = _Attempt(lambda: make_bus(self.cfg, self.rx_ids), now_mono)
+
+    def settle(self, timeout_s: float = 5.0) -> None:
+        """Wait for a reconnect attempt in flight (tests, and close)."""
+        if self._attempt is not None:
+            self._attempt.join(timeout_s)
 
     def close(self) -> None:
+        att, self._attempt = self._attempt, None
+        if att is not None:
+            att.join(2.0)
+            if att.bus is not None:
+                _quiet(att.bus.shutdown)()
         if self.bus is not None:
             try:
                 self.bus.shutdown()
