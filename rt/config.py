@@ -85,6 +85,10 @@ class LoopConfig:
     sched_fifo_priority: int = 0          # 1..99 asks for SCHED_FIFO; 0 leaves the scheduler alone
     cpu_affinity: tuple[int, ...] = ()    # CPUs to pin the loop to; empty leaves it
     gc_freeze: bool = True                # gc.collect + gc.freeze + gc.disable at start (openpilot does)
+    # how long another Python thread may hold the interpreter lock while the loop waits for
+    # it (sys.setswitchinterval); Python's 5000 us let 10 Hz status lines on a helper thread
+    # take the loop's lateness p99 from 19 to 40 us, 100 us keeps it at the noise (bench_status)
+    gil_switch_us: float = 100.0
 
     def validate(self, where: str = "loop") -> "LoopConfig":
         _range(f"{where}.rate_hz", self.rate_hz, 1.0, 5000.0)
@@ -92,6 +96,7 @@ class LoopConfig:
         _range(f"{where}.spin_us", self.spin_us, 0.0, 5000.0)
         _range(f"{where}.stale_factor", self.stale_factor, 2.0, 1000.0)
         _range(f"{where}.sched_fifo_priority", self.sched_fifo_priority, 0, 99)
+        _range(f"{where}.gil_switch_us", self.gil_switch_us, 10.0, 100000.0)
         for c in self.cpu_affinity:
             _range(f"{where}.cpu_affinity[]", c, 0, 4095)
         return self

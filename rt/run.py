@@ -154,16 +154,16 @@ def _run(args, cfg, codec, backend, why, notifier, log, Supervisor) -> int:
 
     def status_line(s: dict, now: float) -> str:
         # percentiles over the ticks since the last line, computed here, not on the loop thread
-        late, comp = ctrl.stats.recent(int(args.status_every * lc.rate_hz * lc.time_scale) + 1)
-        lp = float(np.percentile(late, 99)) / 1e3 if late.size else 0.0
-        cp = float(np.percentile(comp, 99)) / 1e3 if comp.size else 0.0
+        n = int(args.status_every * lc.rate_hz * lc.time_scale) + 1
+        lp, cp = ctrl.stats.recent_p99_us(n, "lateness"), ctrl.stats.recent_p99_us(n, "compute")
         s["lateness_p99_us"], s["compute_p99_us"] = round(lp, 1), round(cp, 1)
         return (f"t {s['uptime_s']:7.1f} s  m {s['sprung_mass_kg']:7.1f} kg  a {s['a_m']:5.3f} m  "
                 f"l {s['l_m']:5.3f} m  level {s['level']}  stale 0x{s['stale_mask']:02x}  late p99 {lp:.0f} us  "
                 f"compute p99 {cp:.0f} us  overruns {s['overruns']}")
 
     # started before SCHED_FIFO is asked for: it inherits a normal policy, only the loop runs real-time
-    sup = Supervisor(notifier, lc.rate_hz * lc.time_scale, snapshot, status_line, args.status_every, log)
+    sup = Supervisor(notifier, lc.rate_hz * lc.time_scale, snapshot, status_line, args.status_every, log,
+                     window=ctrl.idle_window)
     sup.start()
     rt_report = apply_realtime(lc)
     log.info(f"{cfg.bus.interface}:{cfg.bus.channel} at {lc.rate_hz:g} Hz "

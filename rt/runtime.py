@@ -27,6 +27,7 @@ from __future__ import annotations
 import gc
 import math
 import os
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -86,6 +87,21 @@ class LoopStats:
         if comp_ns > self.max_compute_ns:
             self.max_compute_ns = comp_ns
 
+    def recent_p99_us(self, n: int, which: str = "lateness") -> float:
+        """p99 of the last ``n`` ticks' lateness (or ``compute``), cheaply: a slice and a sort
+        take 3 us for 100 ticks where np.percentile takes 30 us of a helper thread's
+        interpreter lock, which the loop may be waiting for."""
+        ring = self.lateness_ns if which == "lateness" else self.compute_ns
+        end = self.ticks
+        n = max(0, min(n, end, _RING))
+        if n == 0:
+            return 0.0
+        i = (end - n) & (_RING - 1)
+        j = i + n
+        a = ring[i:j].tolist() if j <= _RING else ring[i:].tolist() + ring[:j - _RING].tolist()
+        a.sort()
+        return a[min(n - 1, int(0.99 * n))] / 1e3
+
     def recent(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         """Copies of the last ``n`` ticks' lateness and compute (ns), oldest first."""
         end = self.ticks
@@ -120,6 +136,10 @@ def apply_realtime(cfg, pid: int = 0) -> dict[str, str]:
             rep["cpu_affinity"] = ",".join(map(str, sorted(os.sched_getaffinity(pid))))
         except (PermissionError, OSError, AttributeError) as e:
             rep["cpu_affinity"] = f"not applied: {e}"
+    import sys
+
+    sys.setswitchinterval(cfg.gil_switch_us * 1e-6)
+    rep["gil_switch"] = f"{sys.getswitchinterval() * 1e6:.0f} us"
     if cfg.gc_freeze:
         gc.collect()
         gc.freeze()
@@ -191,6 +211,8 @@ class Controller:
         self.diag = None                  # rt.diagnostics.Diagnostics, attached by rt run
         self._t_prev = None
         self._dt_meas = self.dt_s
+        self._window = threading.Event()
+        self._window_wanted = False
         self._tick_failed = False             # outputs INVALID: a tick raised, and STABILITY has not said so yet
         self._fail_sent = False
         self.first_tick_error = ""
@@ -381,6 +403,21 @@ class Controller:
         v[3] = min(self.pipe.result.estimate.resets, 255)
 
     # --- the loop ---------------------------------------------------------------------
+    def idle_window(self, timeout_s: float = 0.05) -> bool:
+        """For a helper thread: block until the loop has just finished a tick and sleeps.
+
+        Python threads share one interpreter lock: a helper that runs while the loop wants
+        to wake delays it (measured: 10 Hz status lines took the loop's lateness p99 from
+        30 to 82 us).  Work started right after a tick has the loop's sleep, most of a
+        period, to itself.  Returns False if the loop did not tick within ``timeout_s``
+        (stopped, or not running), and the helper then goes ahead anyway.
+        """
+        self._window.clear()
+        self._window_wanted = True
+        ok = self._window.wait(timeout_s)
+        self._window_wanted = False
+        return ok
+
     def stop(self) -> None:
         self._stop = True
 
@@ -405,6 +442,9 @@ class Controller:
             self.tick(t_start * scale + (now - t_start) * scale)
             comp_ns = perf() - c0
             st.record(late_ns, comp_ns)
+            if self._window_wanted:            # a helper thread waits for the loop's idle time
+                self._window_wanted = False
+                self._window.set()
             nxt += period
             end = mono()
             if end > nxt:

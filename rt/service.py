@@ -18,8 +18,9 @@ Rules (each implemented below, in this order):
 4. **No status work on the loop thread**: the status line, its percentiles and STATUS=
    are computed by the supervisor thread from the loop's counters (plain ints, read
    without locks; a sample may be one tick old).  The thread is started before the loop
-   asks for SCHED_FIFO, so it stays a normal thread, and it holds the GIL only for short
-   bursts (about 100 us a second).
+   asks for SCHED_FIFO, so it stays a normal thread; each wake it first waits for the
+   loop's idle window (``Controller.idle_window``: just after a tick, while the loop
+   sleeps), so its share of the interpreter lock never lands on the loop's wake-up.
 5. **Logs** go through a bounded queue to a listener thread (``logging.handlers``), so a
    slow stderr or journal never blocks the thread that logs; a full queue drops the record
    and counts it.  The handler is the journal (``cysystemd.journal``, with the structured
@@ -113,7 +114,8 @@ class Supervisor(threading.Thread):
 
     def __init__(self, notifier: Notifier, ticks_per_s: float, snapshot: Callable[[], dict],
                  status_line: Callable[[dict, float], str] | None, status_every_s: float,
-                 log: logging.Logger, clock: Callable[[], float] = time.monotonic) -> None:
+                 log: logging.Logger, clock: Callable[[], float] = time.monotonic,
+                 window: Callable[[], bool] | None = None) -> None:
         super().__init__(name="rt-supervisor", daemon=True)
         self.notifier = notifier
         self.ticks_per_s = ticks_per_s
@@ -122,6 +124,7 @@ class Supervisor(threading.Thread):
         self.status_every_s = status_every_s
         self.log = log
         self.clock = clock
+        self.window = window              # Controller.idle_window: run in the loop's sleep, not across a wake-up
         wd = notifier.watchdog_s
         self.interval_s = min(1.0, wd / 3.0) if wd else 1.0
         self.pings = 0
@@ -142,6 +145,8 @@ class Supervisor(threading.Thread):
         ticks_prev = s["ticks"]
         next_status = t_prev + self.status_every_s if self.status_every_s > 0 else float("inf")
         while not self._halt.wait(self.interval_s):
+            if self.window is not None:
+                self.window()
             now = self.clock()
             s = self.snapshot()
             if self.on_time(s["ticks"] - ticks_prev, now - t_prev):

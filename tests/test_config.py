@@ -48,3 +48,19 @@ def test_a_misspelt_section_or_coefficient_names_the_nearest(tmp_path):
 def test_a_sidecar_may_carry_the_simulators_own_vehicle_keys():
     v = vehicle_from_sidecar({"vehicle": {"wheelbase_m": 2.9, "suspension_spring_track_m": 1.2}})
     assert v.wheelbase_m == 2.9
+
+
+def test_the_gil_switch_interval_is_set_from_loop_config():
+    import sys
+
+    from rt.config import LoopConfig
+    from rt.runtime import apply_realtime
+
+    before = sys.getswitchinterval()
+    try:
+        rep = apply_realtime(LoopConfig(gil_switch_us=250.0, gc_freeze=False))
+        assert abs(sys.getswitchinterval() - 250e-6) < 1e-9 and rep["gil_switch"] == "250 us"
+    finally:
+        sys.setswitchinterval(before)
+    with pytest.raises(ConfigError, match="gil_switch_us"):
+        LoopConfig(gil_switch_us=1.0).validate()
