@@ -179,3 +179,15 @@ def test_out_of_range_log_values_are_clamped_and_reported(tmp_path, capsys):
     p = write_log(tmp_path / "oor.csv.gz", cols, src.sidecar)
     assert main(["replay", str(p), "--dry-run"]) == 0
     assert "IMU_MOTION.AX: 1 value(s) outside the DBC range, clamped" in capsys.readouterr().err
+
+
+def test_a_full_disk_for_record_is_reported_and_the_replay_goes_on():
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "rt", "replay", str(DATA / "lap_30s.csv.gz"), "--interface", "virtual",
+                        "--channel", "full-disk", "--end", "0.5", "--record", "/dev/full", "--no-progress"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
+    assert "--record /dev/full: OSError: [Errno 28] No space left on device" in r.stderr
+    assert "dropped 0" in r.stderr and "record_lost" in r.stderr

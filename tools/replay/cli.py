@@ -265,7 +265,9 @@ def _play(a: argparse.Namespace) -> int:
         rec_bus = rec_writer = None
         if a.record:
             rec_bus = can.Bus(interface=a.interface, channel=_group(a.interface, targets[0]), receive_own_messages=False)
-            rec_writer = can.CanutilsLogWriter(a.record, channel=targets[0])
+            from .player import RecordWriter
+
+            rec_writer = RecordWriter(can.CanutilsLogWriter(a.record, channel=targets[0]))
     except Exception as e:  # CanInitializationError, OSError: say which interface failed
         print(f"rt replay: cannot open {a.interface} {targets}: {type(e).__name__}: {e}", file=sys.stderr)
         return 3
@@ -305,13 +307,19 @@ def _play(a: argparse.Namespace) -> int:
     if len(reports) > 1:
         rep = dict(rep, loops=len(reports), sent=sum(r["sent"] for r in reports),
                    dropped=sum(r["dropped"] for r in reports))
+    record_failed = rec_writer is not None and rec_writer.error
+    if record_failed:
+        rep = dict(rep, record_error=rec_writer.error, record_lost=rec_writer.lost)
+        print(f"rt replay: --record {a.record}: {rec_writer.error}; the recording stopped at the first failed "
+              f"write: {rec_writer.lost} frames after it were not recorded, and what was still buffered may be "
+              "lost too (the replay itself went on)", file=sys.stderr)
     print("rt replay: " + ", ".join(f"{k} {v:.1f}" if isinstance(v, float) else f"{k} {v}" for k, v in rep.items()),
           file=sys.stderr)
     if a.report_json:
         import json
         with open(a.report_json, "w") as f:
             json.dump(rep, f, indent=1)
-    return 0 if rep.get("dropped", 0) == 0 else 1
+    return 0 if rep.get("dropped", 0) == 0 and not record_failed else 1
 
 
 def _play_multi(t, ids, payloads, chans, ext, buses, mapping, a):

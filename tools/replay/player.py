@@ -120,6 +120,33 @@ def play(times_s, ids, payloads, bus: can.BusABC, speed: float = 1.0, stall_poli
     return st
 
 
+class RecordWriter:
+    """A log writer that survives a full disk: the first write error stops the recording,
+    is kept (``error``), and every frame after it is counted (``lost``); the replay goes on."""
+
+    def __init__(self, writer) -> None:
+        self.writer = writer
+        self.error = ""
+        self.lost = 0
+
+    def on_message_received(self, m) -> None:
+        if self.error:
+            self.lost += 1
+            return
+        try:
+            self.writer.on_message_received(m)
+        except OSError as e:
+            self.error = f"{type(e).__name__}: {e}"
+            self.lost += 1
+
+    def stop(self) -> None:
+        try:
+            self.writer.stop()
+        except OSError as e:                 # the last flush can meet the full disk too
+            if not self.error:
+                self.error = f"{type(e).__name__}: {e}"
+
+
 def _drain(bus: can.BusABC, writer) -> int:
     k = 0
     while True:
