@@ -69,3 +69,38 @@ def test_arbitrary_frame_sequences_keep_every_invariant(warm, ticks):
         fz.tick(False)
     _assert_clean(fz)
     assert fz.ctrl.stale_mask == 0
+
+
+def test_the_fault_table_detects_every_fault_and_loses_nothing():
+    from rt.tools.faults.table import table
+
+    rows = table()
+    assert len(rows) == 28
+    for r in rows:
+        what = (r["input"], r["fault"])
+        assert r["violations"] == 0 and r["lost"] == 0 and not r["errors"], what
+        assert r["detected_ticks"] is not None and r["recovered_ticks"] is not None, what
+        if r["input"] in ("STRUT_FL", "IMU_MOTION"):               # required inputs: INVALID in the same tick
+            assert r["detected_ticks"] <= 10 and r["level_invalid_ticks"] == r["detected_ticks"], what
+        elif r["input"] != "the bus":                               # optional: flagged, never INVALID
+            assert r["level_invalid_ticks"] is None, what
+        if r["counter"] and r["input"] != "the bus":
+            # every faulty frame counted (a skipped counter also counts the jump back after the window;
+            # a stuck sender's first frame is still a good one)
+            assert r["injected"] - 1 <= r["counted"] <= r["injected"] + 1, (what, r["counted"], r["injected"])
+    na = {r["input"]: r["detected_ticks"] for r in rows if r["fault"].startswith("not available")}
+    assert na == {"STRUT_FL": 0, "IMU_MOTION": 0}                  # at once: the frame
+    bus = {r["fault"]: r for r in rows if r["input"] == "the bus"}
+    assert bus["bus down"]["detected_ticks"] == 0 and bus["bus down"]["level_invalid_ticks"] <= 10
+    assert "reconnects 1" in bus["bus down"]["counter"]
+
+
+def test_an_hour_of_driving_with_faults_sprinkled_keeps_memory_flat_and_counts_consistent():
+    from rt.tools.faults.fuzz import soak
+
+    fz, rss = soak(1.0)
+    _assert_clean(fz)
+    assert fz.truth.ticks >= 3_600_000 and min(fz.truth.injected.values()) > 500
+    after_warmup = [m for t, m in rss if t >= 600]
+    assert max(after_warmup) - min(after_warmup) < 5.0, rss        # MB: nothing grows with the drive
+    assert fz.ctrl.stale_mask == 0 and int(fz.ctrl.pipe.result.stability.level) != int(Level.INVALID)

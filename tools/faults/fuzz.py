@@ -287,13 +287,50 @@ def campaign(frames: int, seed: int = 1, fault_p: float = 0.2, warmup_s: float =
     return fz
 
 
+def _rss_mb() -> float:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * 4096 / 2**20
+
+
+def soak(hours: float, fault_p: float = 0.002, seed: int = 11, sample_every_s: float = 600.0) -> tuple[Fuzzer, list]:
+    """``hours`` of drive time (the lap, looped) with faults sprinkled at ``fault_p`` per frame.
+
+    Returns the fuzzer and ``[(drive_s, rss_mb)]`` sampled every ``sample_every_s``: memory
+    must stay flat, the counting identity hold and no invariant break over the whole run."""
+    fz = Fuzzer(seed, fault_p)
+    for _ in range(12_000):
+        fz.tick(False)
+    rss = [(fz._k / 1000.0, _rss_mb())]
+    n = int(hours * 3_600_000)
+    every = int(sample_every_s * 1000)
+    for k in range(1, n + 1):
+        fz.tick(True)
+        if k % every == 0:
+            rss.append((fz._k / 1000.0, _rss_mb()))
+    for _ in range(3000):
+        fz.tick(False)
+    return fz, rss
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=1_000_000)
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--fault-p", type=float, default=0.2, help="share of frames turned into a fault (default 0.2)")
+    ap.add_argument("--fault-p", type=float, default=None,
+                    help="share of frames turned into a fault (default 0.2; with --soak-hours 0.002)")
+    ap.add_argument("--soak-hours", type=float, help="instead: this much drive time with faults sprinkled; "
+                                                      "prints memory every 10 min of drive time")
     a = ap.parse_args(argv)
     t0 = time.perf_counter()
+    if a.soak_hours:
+        fz, rss = soak(a.soak_hours, 0.002 if a.fault_p is None else a.fault_p, a.seed)
+        print(f"soak: {fz.truth.ticks} ticks ({fz.truth.ticks / 3.6e6:.2f} h of drive time), {fz.truth.frames} frames, "
+              f"in {time.perf_counter() - t0:.0f} s; faults {fz.truth.injected}")
+        print("RSS MB over drive time: " + ", ".join(f"{t / 60:.0f} min {m:.1f}" for t, m in rss))
+        print(f"violations {len(fz.truth.violations)}; counting errors {fz.counting_errors()}; "
+              f"tick errors {fz.ctrl.summary()['tick_errors']}")
+        return 1 if fz.truth.violations or fz.counting_errors() else 0
+    a.fault_p = 0.2 if a.fault_p is None else a.fault_p
     fz = campaign(a.frames, a.seed, a.fault_p)
     s = fz.ctrl.summary()
     print(f"{fz.fault_frames} frames in the fault phase ({fz.truth.frames} in all, {fz.truth.ticks} ticks) in "
