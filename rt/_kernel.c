@@ -318,23 +318,30 @@ static void est_refresh_convergence(Kernel *k)
 static void est_bad_step(Kernel *k, int info)
 {
     int n = k->n, m = k->m, S = k->S;
-    double s = 0.0;
+    /* element by element (GpcEkf._bad_step): a sum of large finite values overflows
+       differently in another order, and both steps must decide alike */
+    int fin = 1;
     for (int i = 0; i < S * n; i++)
-        s += k->coef[i];
-    if (!isfinite(s)) {
+        fin = fin && isfinite(k->coef[i]);
+    if (!fin) {
         est_reset_for(k, F_RESET_NONFINITE);
         return;
     }
-    double nn = 0.0, ys = 0.0;
+    int in_ok = 1;
     for (int j = 0; j < m; j++)
-        nn += k->nu[j] * k->nu[j];
+        in_ok = in_ok && isfinite(k->nu[j]);
     for (int i = 0; i < S * m; i++)
-        ys += k->Yc[i];
-    if (!isfinite(nn) || !isfinite(ys)) {
+        in_ok = in_ok && isfinite(k->Yc[i]);
+    if (!in_ok) {
         k->skipped++;
         k->flags = F_SKIPPED;
     } else {
-        est_reset_for(k, info != 0 ? F_RESET_NOT_PD : F_RESET_NONFINITE);
+        /* decided on the matrix, not on the solver's return code (GpcEkf._bad_step) */
+        int sf_ok = 1;
+        for (int i = 0; i < m * m; i++)
+            sf_ok = sf_ok && isfinite(k->Sf[i]);
+        (void)info;
+        est_reset_for(k, sf_ok ? F_RESET_NOT_PD : F_RESET_NONFINITE);
     }
 }
 

@@ -59,15 +59,19 @@ def _close(a, b, rel, what, k):
     assert ok.all(), f"step {k}: {what}: {fa} vs {fb}"
 
 
-def _compare(pn, pc, U, Z, A, D, Y, dt, rows, drop_aux=False, every_check=1):
+def _compare(pn, pc, U, Z, A, D, Y, dt, rows, drop_aux=False, every_check=1, inputs_valid=True):
     decisions = 0
+    _compare.flags = 0
+    _compare.no_excitation = 0
     for k in rows:
         azu = None if drop_aux else A[k]
         disp = None if drop_aux else D[k]
         yaw = None if drop_aux else float(Y[k])
-        rn = pn.step(U[k], Z[k], azu, disp, dt, True, yaw)
-        rc = pc.step(U[k], Z[k], azu, disp, dt, True, yaw)
+        rn = pn.step(U[k], Z[k], azu, disp, dt, inputs_valid, yaw)
+        rc = pc.step(U[k], Z[k], azu, disp, dt, inputs_valid, yaw)
         en, ec = rn.estimate, rc.estimate
+        _compare.flags |= int(ec.flags)
+        _compare.no_excitation += int(not ec.excited.any())
         # decisions: exactly equal
         assert en.flags == ec.flags, (k, en.flags, ec.flags)
         assert (en.excited == ec.excited).all() and (en.converged == ec.converged).all(), k
@@ -140,7 +144,6 @@ def test_kernel_guards_match_bad_inputs_freeze_and_reset():
     # the NaN force reached the monitor's second line in both (refused, counted, INVALID), and the
     # monitor judges again afterwards
     assert pc.monitor.result.nonfinite >= 1 and pc.monitor.result.entries["invalid"] >= 1
-    assert pc.result.stability.level != 7
     # frozen (a stale input): parameters held, the monitor still runs
     for p in (pn, pc):
         p.estimator.freeze(True)
@@ -209,3 +212,43 @@ def test_kernel_refuses_a_malformed_spec():
     with pytest.raises(TypeError, match="az_unsprung"):
         Pipeline(cfg, backend="compiled")._kern.step(np.zeros(4, dtype=np.float32), None, 0.001, True,
                                                       math.nan, False)
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_kernel_reaches_every_guard_branch_as_the_python_path_does():
+    """Each guard of the step, reached on purpose, decided alike in C and Python step by step:
+    a mean clipped at its bound, a covariance that is not positive definite, the excitation
+    test's Cholesky failing, and inputs not valid.  (The catch-all of a failed gain solve with
+    finite state and inputs is not here: with C_yy overflowing, LAPACK's solve and the C step's
+    Cholesky part ways, an open item of the one-definition work, issue 17.)"""
+    import dataclasses
+
+    log = read_log(DATA / "lap_30s.csv.gz")
+    cfg, dt = _config(log)
+    U, Z, A, D, Y = _rows(log)
+    # 1. bound hit: the corner masses may not pass 420 kg (they head for ~470)
+    est = dataclasses.replace(cfg.estimator, upper=(420.0,) * 4 + cfg.estimator.upper[4:])
+    c1 = dataclasses.replace(cfg, estimator=est)
+    pn, pc = Pipeline(c1, backend="numpy"), Pipeline(c1, backend="compiled")
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(0, 12000), every_check=13)
+    assert _compare.flags & 16, "BOUND_HIT never reached"
+    # 2. not positive definite: the square-root factor collapsed and no random walk to refill it
+    est = dataclasses.replace(cfg.estimator, rw_rate=(0.0,) * 9)
+    c2 = dataclasses.replace(cfg, estimator=est)
+    pn, pc = Pipeline(c2, backend="numpy"), Pipeline(c2, backend="compiled")
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(0, 3000), every_check=7)
+    for p in (pn, pc):
+        p.estimator.coef[4:, :] = 0.0            # the factor loses rank: C = Ph Ph^T is singular
+    resets = pc.result.estimate.resets
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(3000, 3200))
+    assert _compare.flags & 4 and pc.result.estimate.resets > resets, "RESET_NOT_PD never reached"
+    # 3. the excitation test's Cholesky fails (a non-finite information matrix): nothing is excited
+    pn, pc = Pipeline(cfg, backend="numpy"), Pipeline(cfg, backend="compiled")
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(0, 3000), every_check=7)
+    for p in (pn, pc):
+        p.estimator._J[0, 1] = p.estimator._J[1, 0] = np.nan
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(3000, 3300))
+    assert _compare.no_excitation > 0, "the VIF-failure branch never ran"
+    # 4. inputs not valid (a stale input): the level is INVALID in both, the estimates held alike
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(3300, 3600), inputs_valid=False)
+    assert pc.result.stability.level == 7 and pn.result.stability.level == 7

@@ -455,14 +455,19 @@ class RegressionGpcEkf:
     def _bad_step(self, info: int) -> EstimateResult:
         """Classify a failed step (rare path): bad state -> reset, bad input -> skip."""
         r = self.result
-        if not math.isfinite(float(self.coef.sum())):
+        # element by element: a sum of large finite values can overflow one way in numpy's
+        # pairwise order and another in the C step's, and the two must decide alike
+        if not np.isfinite(self.coef).all():
             self._reset_for(_RESET_NONFINITE)
-        elif not math.isfinite(float(np.dot(self._nu, self._nu))) or not math.isfinite(float(self._Yc.sum())):
+        elif not np.isfinite(self._nu).all() or not np.isfinite(self._Yc).all():
             # a NaN/inf (or overflow) in u or z that reaches the outputs: skip the step
             r.skipped += 1
             r.flags = _SKIPPED
         else:
-            self._reset_for(_RESET_NOT_PD if info != 0 else _RESET_NONFINITE)
+            # finite state and inputs, and still no gain: C_yy + R overflowed, or it is not
+            # positive definite.  Decided on the matrix, not on the solver's return code: LAPACK
+            # and the C step's own Cholesky disagree on the borderline matrices
+            self._reset_for(_RESET_NOT_PD if np.isfinite(self._Cyy).all() else _RESET_NONFINITE)
         return r
 
     def _step(self) -> EstimateResult:
