@@ -49,7 +49,7 @@ enum {
     SC_NIS, SC_FLAGS, SC_STEPS, SC_SKIPPED, SC_RESETS, SC_OUTLIERS,
     SC_MS, SC_A, SC_L, SC_SIG_M, SC_SIG_A, SC_SIG_L, SC_VALID,
     SC_LEVEL, SC_LTR, SC_LTR_F, SC_LTR_R, SC_SSF, SC_THR, SC_THR_LOW, SC_MARGIN, SC_MIN_FRAC,
-    SC_LATCHED, SC_RACC, SC_MON_NONFINITE, SC_N
+    SC_LATCHED, SC_RACC, SC_MON_NONFINITE, SC_MAP_NONFINITE, SC_N
 };
 
 /* record row layout for run_rows, mirrored by rt/kernel.py REC_FIELDS */
@@ -116,6 +116,7 @@ typedef struct {
     double since, pending_t, traction_t[4], dt_cached, a_f, a_d;
     double ltr, ltr_f, ltr_r, ssf, thr, thr_low, margin, min_frac;
     long long mon_nonfinite;            /* monitor steps refused (StabilityResult.nonfinite) */
+    long long map_nonfinite;            /* mapping filters started again (MappingResult.nonfinite) */
     long long *entries;                 /* shared (8) */
     double *sc;                         /* shared (SC_N) */
 } Kernel;
@@ -660,6 +661,13 @@ static void mapping_map(Kernel *k, const double *azu, const double *disp, double
                 k->vel[i] = k->vel[i] * (1.0 - alpha) + dv[i] * alpha;
         }
         memcpy(k->prev_d, disp, sizeof(double) * 4);
+        double sv = k->vel[0] + k->vel[1] + k->vel[2] + k->vel[3];
+        if (sv - sv != 0.0) {            /* second line (NormalForceMapping.strut_velocity) */
+            k->map_nonfinite++;
+            for (int i = 0; i < 4; i++)
+                k->vel[i] = 0.0;
+            k->have_prev = 0;
+        }
     }
     /* yaw acceleration */
     double racc = 0.0;
@@ -669,6 +677,11 @@ static void mapping_map(Kernel *k, const double *azu, const double *disp, double
         double alpha = 1.0 - exp(-dt / 0.02);
         k->racc += alpha * ((yaw - k->prev_r) / dt - k->racc);
         k->prev_r = yaw;
+        if (k->racc - k->racc != 0.0) {  /* second line (NormalForceMapping.yaw_acceleration) */
+            k->map_nonfinite++;
+            k->racc = 0.0;
+            k->prev_r = NAN;
+        }
         racc = k->racc;
     }
     double L = k->L, B = k->B, ax = k->u[4], ay = k->u[5];
@@ -898,6 +911,7 @@ static void report(Kernel *k)
     double *s = k->sc;
     s[SC_NIS] = k->nis;
     s[SC_MON_NONFINITE] = (double)k->mon_nonfinite;
+    s[SC_MAP_NONFINITE] = (double)k->map_nonfinite;
     s[SC_FLAGS] = k->flags;
     s[SC_STEPS] = (double)k->steps;
     s[SC_SKIPPED] = (double)k->skipped;

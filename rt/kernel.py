@@ -42,7 +42,7 @@ BACKENDS = ("auto", "compiled", "numpy")
 SC_FIELDS = ("nis", "flags", "steps", "skipped", "resets", "outliers",
              "sprung_mass_kg", "a_m", "l_m", "sigma_m_kg", "sigma_a_m", "sigma_l_m", "valid",
              "level", "ltr", "ltr_front", "ltr_rear", "ssf", "threshold_g", "threshold_low_g", "margin",
-             "min_load_frac", "latched", "yaw_acc", "monitor_nonfinite")
+             "min_load_frac", "latched", "yaw_acc", "monitor_nonfinite", "mapping_nonfinite")
 # run_rows record columns (rt/_kernel.c, REC_W)
 REC_FIELDS = (tuple(f"mean{d}" for d in range(9)) + tuple(f"std{d}" for d in range(9)) + ("nis",)
               + tuple(f"excited{d}" for d in range(9)) + tuple(f"converged{d}" for d in range(9))
@@ -134,7 +134,7 @@ def make_kernel(pipe: "Pipeline"):
 def sync(pipe: "Pipeline", level_changed: int) -> None:
     """Copy the kernel's scalar report into the pipeline's result objects."""
     (nis, flags, steps, skipped, resets, outliers, ms, a, l_, sm, sa, sl, valid, level, ltr, ltr_f, ltr_r,
-     ssf, thr, thr_low, margin, min_frac, latched, _racc, mon_nf) = pipe._sc.tolist()
+     ssf, thr, thr_low, margin, min_frac, latched, _racc, mon_nf, map_nf) = pipe._sc.tolist()
     res = pipe.result
     e = res.estimate
     e.nis, e.flags, e.steps, e.skipped, e.resets, e.outliers = (nis, int(flags), int(steps), int(skipped),
@@ -147,6 +147,7 @@ def sync(pipe: "Pipeline", level_changed: int) -> None:
     s.ltr, s.ltr_front, s.ltr_rear, s.ssf = ltr, ltr_f, ltr_r, ssf
     s.threshold_g, s.threshold_low_g, s.margin, s.min_load_frac = thr, thr_low, margin, min_frac
     s.nonfinite = int(mon_nf)
+    pipe.mapping.result.nonfinite = int(map_nf)
     pipe._latched = latched != 0.0
     if level_changed:
         counts = pipe._entries.tolist()

@@ -139,7 +139,11 @@ def test_kernel_guards_match_bad_inputs_freeze_and_reset():
     bad_z[15003, 2] = math.nan                  # a NaN strut force: skipped
     bad_u[15010, 5] = math.inf                  # an infinite ay: skipped
     bad_z[15020, 0] = 1e308                     # overflow in the innovation: skipped or reset, alike
-    _compare(pn, pc, bad_u, bad_z, A, D, Y, dt, range(15000, 15100))
+    bad_d, bad_y = D.copy(), Y.copy()
+    bad_d[15030, 1] = math.inf                  # the mapping's filters: started again, alike
+    bad_y[15040] = math.inf
+    _compare(pn, pc, bad_u, bad_z, A, bad_d, bad_y, dt, range(15000, 15100))
+    assert pn.mapping.result.nonfinite == pc.mapping.result.nonfinite >= 2
     assert pc.result.estimate.skipped >= 2
     # the NaN force reached the monitor's second line in both (refused, counted, INVALID), and the
     # monitor judges again afterwards

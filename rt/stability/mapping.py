@@ -117,6 +117,7 @@ def features(sf_N: np.ndarray, az_unsprung_mps2: np.ndarray, disp_m: np.ndarray,
 class MappingResult:
     force_N: np.ndarray = field(default_factory=lambda: np.zeros(4))
     std_N: np.ndarray = field(default_factory=lambda: np.zeros(4))
+    nonfinite: int = 0               # filter state gone non-finite and started again (strut velocity, yaw acc)
 
 
 class NormalForceMapping:
@@ -171,6 +172,12 @@ class NormalForceMapping:
             np.multiply(self._vel, 1.0 - alpha, out=self._vel)
             np.add(self._vel, self._dv, out=self._vel)
         np.copyto(self._prev_d, disp_m)
+        v = self._vel
+        sv = v[0] + v[1] + v[2] + v[3]
+        if sv - sv != 0.0:             # a second line: the filter starts again from the next sample
+            self.result.nonfinite += 1
+            self._vel.fill(0.0)
+            self._have_prev = False
         return self._vel
 
     def yaw_acceleration(self, yaw_rate_radps: float | None, dt_s: float) -> float:
@@ -182,6 +189,9 @@ class NormalForceMapping:
         alpha = 1.0 - math.exp(-dt_s / 0.02)
         self._racc += alpha * ((yaw_rate_radps - self._prev_r) / dt_s - self._racc)
         self._prev_r = yaw_rate_radps
+        if self._racc - self._racc != 0.0:   # an infinite yaw rate: start again
+            self.result.nonfinite += 1
+            self._racc, self._prev_r = 0.0, None
         return self._racc
 
     def map(self, sf_N, az_unsprung_mps2, disp_m, ax_mps2, ay_mps2, sprung_mass_kg, a_m, l_m,
