@@ -169,7 +169,8 @@ class Supervisor(threading.Thread):
 
 def _fields(s: dict) -> dict:
     """Journal fields for a record (``RT_<NAME>``); cysystemd upper-cases them."""
-    return {f"rt_{k}": v for k, v in s.items() if isinstance(v, (int, float, str)) and not isinstance(v, bool)}
+    return {f"rt_{k}": v for k, v in s.items()
+            if isinstance(v, (int, float, str)) and not isinstance(v, bool) and v != ""}
 
 
 # --- 5: logging -------------------------------------------------------------------------
