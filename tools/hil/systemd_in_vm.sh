@@ -59,7 +59,8 @@ TimeoutStartSec=600
 WatchdogSec=8s
 RestartSec=2s
 CONF
-printf '[bus]\ninterface = "socketcan"\nchannel = "vcan0"\n[loop]\ntime_scale = 0.1\nstale_factor = 30\n' > "$OUT/rt.toml"
+# diagnostics on too: Zenoh must work under the unit's address-family and system-call filters
+printf '[bus]\ninterface = "socketcan"\nchannel = "vcan0"\n[loop]\ntime_scale = 0.1\nstale_factor = 30\n[diagnostics]\nenabled = true\nvehicle_id = "vm-1"\nlisten = ["tcp/127.0.0.1:7447"]\nopen_timeout_ms = 5000\n' > "$OUT/rt.toml"
 systemctl daemon-reload
 systemctl start rt || fail "systemctl start rt (Type=notify: READY never came?)"
 t_ready=$(( $(date +%s) - t0 ))
@@ -73,6 +74,7 @@ case "$status" in "t "*) ;; *) fail "no STATUS= line from the controller: '$stat
 journalctl -u rt -o json --no-pager > "$OUT/journal.json"
 grep -q '"RT_TICKS"' "$OUT/journal.json" || fail "no RT_TICKS field in the journal"
 grep -q '"RT_VEHICLE_ID"' "$OUT/journal.json" || fail "no RT_VEHICLE_ID field in the journal"
+grep -q 'diagnostics: zenoh peer on tcp/127.0.0.1:7447' "$OUT/journal.json" || fail "Zenoh did not start under the unit"
 # the stall: the process stops, the pings stop, systemd must restart it
 kill -STOP "$pid1"
 t_stop=$(date +%s)
