@@ -226,10 +226,11 @@ class Controller:
         reports it, off this thread), and the outputs say INVALID until a tick completes
         and a STABILITY frame has carried the INVALID (so a brief fault is seen on the bus).
         """
+        st = self.stats
+        ticks = st.ticks
         try:
             self._tick(now_s)
         except Exception as e:            # the loop must go on, and say that it cannot judge
-            st = self.stats
             st.tick_errors += 1
             if not self.first_tick_error:
                 import traceback
@@ -237,7 +238,8 @@ class Controller:
                 self.first_tick_error = "".join(traceback.format_exception_only(type(e), e)).strip()[:500]
             self._tick_failed = True
             self._fail_sent = False
-            st.ticks += 1
+            if st.ticks == ticks:             # raised before the tick was counted (not in the diagnostics after it)
+                st.ticks += 1
             st.invalid_ticks += 1
             return
         if self._tick_failed and self._fail_sent:

@@ -206,3 +206,22 @@ def test_the_pipeline_gets_the_measured_step_after_an_overrun():
     ctrl.tick(2.0)                                      # a stall past 0.25 s: taken as one nominal step
     ctrl.close()
     assert dts[-3:] == [pytest.approx(0.004), pytest.approx(0.001), 0.001]
+
+
+def test_a_tick_that_raises_after_it_was_counted_is_counted_once():
+    """An exception in the diagnostics hook (after the tick is counted) does not count the tick twice."""
+    from rt.config import BusConfig, ControllerConfig
+    from rt.runtime import Controller
+
+    ctrl = Controller(ControllerConfig(bus=BusConfig(interface="virtual", channel="test-tick-count")))
+
+    class _Diag:
+        def on_tick(self, k):
+            if k % 10 == 0:
+                raise RuntimeError("publisher broke")
+
+    ctrl.diag = _Diag()
+    for k in range(100):
+        ctrl.tick(k * 1e-3)
+    ctrl.close()
+    assert ctrl.stats.ticks == 100 and ctrl.stats.tick_errors == 10
