@@ -7,8 +7,6 @@ import json
 import signal
 import sys
 
-import numpy as np
-
 from .config import INTERFACES, ConfigError, load_config
 from .stability.warnings import Level
 
