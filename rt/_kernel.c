@@ -25,7 +25,7 @@
 
 #define G_MPS2 9.80665
 #define FRICTION_VEL_MPS 0.02
-#define NF 12
+#define NF 14                 /* rt.stability.mapping.N_FEATURES (the map_coef buffer's size checks it) */
 #define MAXBUF 48
 
 /* EstimatorFlag bits (rt/estimation/gpc_ekf.py) */
@@ -99,7 +99,7 @@ typedef struct {
     double *Pm, *Pa, *Pl, *F3;         /* N, N, N, N*4 */
     /* mapping */
     double mc[4][NF];
-    double h_s, m_u, unsprung[4];
+    double h_s, unsprung[4];
     double *force, *band_std;           /* shared (4) */
     int have_prev;
     double prev_d[4], vel[4];
@@ -107,13 +107,15 @@ typedef struct {
     /* monitor */
     double caution_ltr, warning_ltr, critical_ltr, caution_ttl, warning_ttl, critical_load_frac,
         critical_ttl, ltr_context, traction_load_frac, ttl_load_frac, ltr_hyst, hold_s, enter_s,
-        force_hz, rate_hz, cg_h;
+        force_hz, rate_hz, cg_h, ttl_tau, tyre_mu;
+    int ttl_model;                      /* 0 trend, 1 linear (rt.stability.warnings.TTL_MODELS) */
+    double ayf, prev_ay, day, gain;     /* trend predictor state */
     double *ttl, *sforce;               /* shared (4) */
     unsigned char *traction;            /* shared (4) */
     int m_init;
     double fl[4], prevl[4], dfl[4];
-    int level, pending;
-    double since, pending_t, traction_t[4], dt_cached, a_f, a_d;
+    int level;
+    double since, above_t[4], traction_t[4], dt_cached, a_f, a_d;
     double ltr, ltr_f, ltr_r, ssf, thr, thr_low, margin, min_frac;
     long long mon_nonfinite;            /* monitor steps refused (StabilityResult.nonfinite) */
     long long map_nonfinite;            /* mapping filters started again (MappingResult.nonfinite) */
@@ -611,7 +613,7 @@ static void refresh_band(Kernel *k, const double *disp)
         phi_g = G_MPS2 * (disp[1] + disp[3] - disp[0] - disp[2]) / (2.0 * B);
     }
     for (int s = 0; s < N; s++) {
-        double m = k->Pm[s] + k->m_u, kk = m / (L * B);
+        double m = k->Pm[s], kk = m / (L * B);
         double a = k->Pa[s], l = k->Pl[s], b = L - a, r = B - l;
         double share[4] = {-b * kk, b * kk, -a * kk, a * kk};
         double pitch[4] = {-r * (kk * ax), -l * (kk * ax), r * (kk * ax), l * (kk * ax)};
@@ -685,26 +687,30 @@ static void mapping_map(Kernel *k, const double *azu, const double *disp, double
         racc = k->racc;
     }
     double L = k->L, B = k->B, ax = k->u[4], ay = k->u[5];
-    double m = k->ms + k->m_u, a = k->a_m, l = k->l_m;
+    double m = k->ms, a = k->a_m, l = k->l_m;
     double b = L - a, r = B - l, kk = m / (L * B);
     double share[4] = {-b * kk, b * kk, -a * kk, a * kk};
     double pitch[4] = {-r * kk * ax, -l * kk * ax, r * kk * ax, l * kk * ax};
     double sgn = ay > 0 ? 1.0 : (ay < 0 ? -1.0 : 0.0);
-    double eh = 0.0, er = 0.0, phi_g = 0.0, fr[4] = {0.0, 0.0, 0.0, 0.0};
+    double eh = 0.0, er = 0.0, phi_g = 0.0, fr[4] = {0.0, 0.0, 0.0, 0.0}, tw[4] = {0.0, 0.0, 0.0, 0.0};
     if (disp) {
         eh = sgn * (disp[0] + disp[1] + disp[2] + disp[3]) / k->h_s;
         er = sgn * (disp[2] - disp[3]) / B;
-        for (int i = 0; i < 4; i++)
+        for (int i = 0; i < 4; i++) {
             fr[i] = tanh(k->vel[i] / FRICTION_VEL_MPS);
+            tw[i] = disp[i] - disp[PARTNER[i]];
+        }
         phi_g = G_MPS2 * (disp[1] + disp[3] - disp[0] - disp[2]) / (2.0 * B);
     }
+    static const double SY[4] = {-1.0, 1.0, -1.0, 1.0};
     for (int i = 0; i < 4; i++) {
         const double *c = k->mc[i];
         int j = PARTNER[i];
         double ro = share[i] * ay;
+        double ul = SY[i] * (k->unsprung[i] + k->unsprung[j]) / B;
         k->force[i] = c[0] * sf[i] + c[1] * sf[j] + c[2] * az[i] + c[3] * az[j] + c[4] * ro + c[5] * pitch[i]
                       + c[6] * ro * eh + c[7] * ro * er + c[8] * fr[i] + c[9] * racc + c[10] * share[i] * phi_g
-                      + c[11];
+                      + c[11] * tw[i] + c[12] * ul * ay + c[13];
     }
 }
 
@@ -714,10 +720,10 @@ static void monitor_reset(Kernel *k)
     k->m_init = 0;
     k->level = LV_INVALID;
     k->since = 0.0;
-    k->pending = 0;
-    k->pending_t = 0.0;
-    for (int i = 0; i < 4; i++)
+    for (int i = 0; i < 4; i++) {
         k->traction_t[i] = 0.0;
+        k->above_t[i] = 0.0;
+    }
     k->dt_cached = -1.0;
 }
 
@@ -741,11 +747,11 @@ static int monitor_refuse(Kernel *k)
         k->traction_t[i] = 0.0;
         k->traction[i] = 0;
     }
+    for (int i = 0; i < 4; i++)
+        k->above_t[i] = 0.0;
     if (k->level != LV_INVALID) {
         k->level = LV_INVALID;
         k->since = 0.0;
-        k->pending = 0;
-        k->pending_t = 0.0;
         k->entries[level_slot(LV_INVALID)]++;
         return 1;
     }
@@ -766,6 +772,9 @@ static int monitor_step(Kernel *k, double dt, double ay, double roll, double l_m
             k->prevl[i] = fin[i];
             k->dfl[i] = 0.0;
         }
+        k->ayf = k->prev_ay = ay;
+        k->day = 0.0;
+        k->gain = 2.0 * k->cg_h / (k->B * G_MPS2);
         k->m_init = 1;
     }
     if (dt != k->dt_cached) {
@@ -781,7 +790,10 @@ static int monitor_step(Kernel *k, double dt, double ay, double roll, double l_m
         prev[i] = fi;
         f[i] = fi;
     }
-    sf = f[0] + f[1] + f[2] + f[3] + df[0] + df[1] + df[2] + df[3];
+    double ayf = k->ayf + a_f * (ay - k->ayf);
+    k->day += a_d * ((ayf - k->prev_ay) * inv_dt - k->day);
+    k->prev_ay = k->ayf = ayf;
+    sf = f[0] + f[1] + f[2] + f[3] + df[0] + df[1] + df[2] + df[3] + ayf + k->day;
     if (sf - sf != 0.0) {                /* the filters went non-finite: start them again */
         k->m_init = 0;
         return monitor_refuse(k);
@@ -804,6 +816,26 @@ static int monitor_step(Kernel *k, double dt, double ay, double roll, double l_m
         k->thr_low = (l_m - 2.0 * sigma_l) / h + roll;
     }
     k->margin = k->thr_low > 0 ? fabs(Ay) / k->thr_low : INFINITY;
+    int trend = k->ttl_model == 0;
+    double ttr = INFINITY;
+    if (trend) {                         /* StabilityMonitor.step: ay settling, tyre limit */
+        if (fabs(ayf) > 2.0 && k->ltr * ayf > 0) {
+            double g = k->ltr / ayf;
+            k->gain += (1.0 - exp(-M_PI * dt)) * (g - k->gain);
+        }
+        double gain = k->gain, y = fabs(ayf), yd = ayf >= 0 ? k->day : -k->day;
+        double lift_ay = gain > 1e-3 ? 1.0 / gain : INFINITY;
+        if (fabs(k->ltr) >= 1.0 || y >= lift_ay) {
+            ttr = 0.0;
+        } else if (yd > 0.0) {
+            double tau = k->ttl_tau, y_inf = y + yd * tau, cap = k->tyre_mu * G_MPS2;
+            if (y_inf > cap)
+                y_inf = cap;
+            if (y_inf > lift_ay)
+                ttr = -tau * log(1.0 - (lift_ay - y) / (yd * tau));
+        }
+    }
+    int unl0 = ayf >= 0 ? 0 : 1;         /* the unloading side: wheels unl0 and unl0 + 2 */
     double min_frac = 1.0, ttl_min = INFINITY;
     for (int i = 0; i < 4; i++) {
         double s = k->static_N[i];
@@ -811,7 +843,10 @@ static int monitor_step(Kernel *k, double dt, double ay, double roll, double l_m
         if (frac < min_frac)
             min_frac = frac;
         double ttl = INFINITY;
-        if (frac < k->ttl_load_frac && df[i] < 0.0)
+        if (trend) {
+            if (i == unl0 || i == unl0 + 2)
+                ttl = ttr;
+        } else if (frac < k->ttl_load_frac && df[i] < 0.0)
             ttl = (f[i] > 0 ? f[i] : 0.0) / -df[i];
         k->ttl[i] = ttl;
         if (ttl < ttl_min)
@@ -841,27 +876,27 @@ static int monitor_step(Kernel *k, double dt, double ay, double roll, double l_m
     else
         target = LV_NONE;
     k->since += dt;
-    int cur = k->level, nw;
-    if (target == LV_INVALID || cur == LV_INVALID) {
+    int cur = k->level, nw, debounced = 0;
+    for (int lv = 1; lv <= 3; lv++) {   /* per level: time the target has been at or above it */
+        k->above_t[lv] = (target != LV_INVALID && target >= lv) ? k->above_t[lv] + dt : 0.0;
+        if (k->above_t[lv] >= k->enter_s)
+            debounced = lv;
+    }
+    if (target == LV_INVALID) {
         nw = target;
-    } else if (target > cur) {
-        if (k->pending != target) {
-            k->pending = target;
-            k->pending_t = 0.0;
-        }
-        k->pending_t += dt;
-        nw = k->pending_t >= k->enter_s ? target : cur;
-    } else {
-        k->pending = 0;
-        k->pending_t = 0.0;
+    } else if (cur == LV_INVALID) {
+        nw = debounced;
+    } else if (debounced > cur) {
+        nw = debounced;
+    } else if (target < cur) {
         int hyst_ok = a < ltr_floor(k, cur) - k->ltr_hyst;
         nw = (k->since >= k->hold_s && hyst_ok) ? target : cur;
+    } else {
+        nw = cur;
     }
     if (nw != cur) {
         k->level = nw;
         k->since = 0.0;
-        k->pending = 0;
-        k->pending_t = 0.0;
         k->entries[level_slot(nw)]++;
         return 1;
     }
@@ -958,7 +993,8 @@ static int Kernel_init(Kernel *k, PyObject *args, PyObject *kw)
     if (spec_i(spec, "n", &k->n) || spec_i(spec, "m", &k->m) || spec_i(spec, "S", &k->S) ||
         spec_i(spec, "N", &k->N) || spec_i(spec, "sqrt_mode", &k->sqrt_mode) ||
         spec_i(spec, "add_on", &k->add_on) || spec_i(spec, "vif_on", &k->vif_on) ||
-        spec_i(spec, "decim", &k->decim) || spec_i(spec, "every", &k->every))
+        spec_i(spec, "decim", &k->decim) || spec_i(spec, "every", &k->every) ||
+        spec_i(spec, "ttl_model", &k->ttl_model))
         return -1;
     int n = k->n, m = k->m, S = k->S, N = k->N;
     if (n != 9 || m != 4 || S < 1 || N < S || k->decim < 1 || k->every < 1 || (k->sqrt_mode && S - 1 != n)) {
@@ -1016,7 +1052,7 @@ static int Kernel_init(Kernel *k, PyObject *args, PyObject *kw)
     if (spec_f(spec, "nis_gate", &k->nis_gate) || spec_f(spec, "lam_x", &k->lam_x) ||
         spec_f(spec, "lam_c", &k->lam_c) || spec_f(spec, "L", &k->L) || spec_f(spec, "B", &k->B) ||
         spec_f(spec, "std_limit", &k->std_limit) || spec_f(spec, "dt_nom", &k->dt_nom) ||
-        spec_f(spec, "h_s", &k->h_s) || spec_f(spec, "m_u", &k->m_u) ||
+        spec_f(spec, "h_s", &k->h_s) ||
         spec_f(spec, "caution_ltr", &k->caution_ltr) || spec_f(spec, "warning_ltr", &k->warning_ltr) ||
         spec_f(spec, "critical_ltr", &k->critical_ltr) || spec_f(spec, "caution_ttl_s", &k->caution_ttl) ||
         spec_f(spec, "warning_ttl_s", &k->warning_ttl) ||
@@ -1026,7 +1062,8 @@ static int Kernel_init(Kernel *k, PyObject *args, PyObject *kw)
         spec_f(spec, "ttl_load_frac", &k->ttl_load_frac) || spec_f(spec, "ltr_hysteresis", &k->ltr_hyst) ||
         spec_f(spec, "hold_s", &k->hold_s) || spec_f(spec, "enter_s", &k->enter_s) ||
         spec_f(spec, "force_filter_hz", &k->force_hz) || spec_f(spec, "rate_filter_hz", &k->rate_hz) ||
-        spec_f(spec, "cg_height_m", &k->cg_h))
+        spec_f(spec, "cg_height_m", &k->cg_h) || spec_f(spec, "ttl_tau_s", &k->ttl_tau) ||
+        spec_f(spec, "tyre_mu", &k->tyre_mu))
         return -1;
     /* one block of scratch */
     size_t need = (size_t)N * n + (size_t)N * m + (size_t)S * m + (size_t)(n + 1) * n + (size_t)(n + 1) * m

@@ -25,6 +25,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from .stability.warnings import TTL_MODELS
+
 if TYPE_CHECKING:                               # pragma: no cover
     from .pipeline import Pipeline
 
@@ -118,12 +120,14 @@ def make_kernel(pipe: "Pipeline"):
         # pipeline, mapping and monitor constants
         "L": float(veh.wheelbase_m), "B": float(veh.track_m), "std_limit": pipe._std_limit,
         "dt_nom": float(cfg.dt_s), "map_coef": f64(mp.coef), "unsprung": f64(veh.unsprung_mass_kg),
-        "h_s": float(mp.config.h_s_m), "m_u": mp.m_u,
+        "h_s": float(mp.config.h_s_m),
     }
     for key in ("caution_ltr", "warning_ltr", "critical_ltr", "caution_ttl_s", "warning_ttl_s",
                 "critical_load_frac", "critical_ttl_s", "ltr_context", "traction_load_frac", "ttl_load_frac",
-                "ltr_hysteresis", "hold_s", "enter_s", "force_filter_hz", "rate_filter_hz", "cg_height_m"):
+                "ltr_hysteresis", "hold_s", "enter_s", "force_filter_hz", "rate_filter_hz", "cg_height_m",
+                "ttl_tau_s", "tyre_mu"):
         spec[key] = float(getattr(scfg, key))
+    spec["ttl_model"] = TTL_MODELS.index(scfg.ttl_model)
     for key in ("coef", "u", "z", "J", "ema"):
         arr = spec[key]
         if not (arr.flags.c_contiguous and arr.dtype == np.float64):

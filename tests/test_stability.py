@@ -22,9 +22,10 @@ def test_dissertation_mapping_signs():
     assert left[0] < 0 < left[1] and left[2] < 0 < left[3]          # ay > 0 unloads the left wheels
     accel = m.map(sf, g, None, 2.0, 0.0, 1900.0, 1.35, 0.74) - base
     assert accel[0] < 0 and accel[1] < 0 and accel[2] > 0 and accel[3] > 0
-    # [147]: the front-left roll share is b / (L B) h_rc m ay
+    # [147]: the front-left roll share is b / (L B) h_rc m_s ay (the sprung mass: the
+    # unsprung masses' own lateral force is the unsprung_lat feature)
     b = L - 1.35
-    assert left[0] == pytest.approx(-b / (L * B) * 0.57 * (1900 + 500) * 3.0)
+    assert left[0] == pytest.approx(-b / (L * B) * 0.57 * 1900 * 3.0)
 
 
 def test_fast_map_equals_feature_product():
@@ -37,7 +38,7 @@ def test_fast_map_equals_feature_product():
         sf, azu, d = rng.normal(5000, 500, 4), rng.normal(9.8, 1, 4), rng.normal(0, 0.02, 4)
         ax, ay, r = rng.normal(0, 2), rng.normal(0, 3), rng.normal(0, 0.3)
         got = m.map(sf, azu, d, ax, ay, 1900.0, 1.3, 0.75, 0.001, r).copy()
-        features(sf, azu, d, ax, ay, 1900.0 + 500.0, 1.3, 0.75, L, B, cfg.h_s_m, phi, m._vel, m._racc)
+        features(sf, azu, d, ax, ay, 1900.0, 1.3, 0.75, L, B, cfg.h_s_m, phi, m._vel, m._racc, MU)
         np.testing.assert_allclose(got, (phi * coef).sum(axis=1), rtol=1e-12)
 
 
@@ -117,7 +118,7 @@ def test_pothole_unloading_is_traction_not_rollover():
 
 
 def test_time_to_lift_predicts_a_falling_wheel():
-    mon = _monitor()
+    mon = _monitor(ttl_model="linear")        # the wheel-load slope predictor
     _run(mon, [[6000] * 4] * 200, ay=2.0)
     # the left wheels fall 10 kN/s while the right ones gain: lift in well under a second
     fl = np.linspace(6000, 2000, 400)
@@ -147,7 +148,7 @@ def test_uncertainty_band_equals_the_per_sample_mapping():
     phi = np.zeros((4, len(FEATURES)))
     F = np.empty((20, 4))
     for k in range(20):
-        features(sf, azu, d, 1.0, 2.0, ms[k] + 500, a[k], l_[k], L, B, 0.21, phi, None, 0.0)
+        features(sf, azu, d, 1.0, 2.0, ms[k], a[k], l_[k], L, B, 0.21, phi, None, 0.0, MU)
         F[k] = (phi * coef).sum(axis=1)
     c = basis.A_pinv @ F
     np.testing.assert_allclose(std, np.sqrt((c[1:] ** 2).sum(axis=0)), rtol=1e-10)
@@ -175,3 +176,77 @@ def test_the_monitor_refuses_non_finite_forces_and_state_as_a_second_line():
     assert r.level == Level.INVALID and r.nonfinite == 2
     r = m.step(0.001, good, static, 1.0, 0.0, 0.75, 0.75, 0.01, True)
     assert r.level == Level.NONE and np.isfinite(m._dfl).all() and np.isfinite(r.force_N).all()
+
+
+def test_the_entry_debounce_completes_while_the_target_moves_among_higher_levels():
+    """Issue 12: with the target alternating warning/critical faster than enter_s, the level
+    used to stay none (the debounce restarted on every change); it must reach warning."""
+    mon = _monitor(enter_s=0.05, hold_s=0.5, ttl_model="trend")   # LTR levels alone (no lift predicted at ay 1)
+    base = np.array([4000.0, 8000.0, 4000.0, 8000.0])
+    _run(mon, [base] * 50, ay=1.0)
+    assert mon.result.level == Level.NONE
+    # |LTR| alternating 0.80 / 0.94 every 20 ms (below enter_s): warning, critical, warning, ...
+    lo = np.array([1200.0, 10800.0, 1200.0, 10800.0])        # LTR 0.80
+    hi = np.array([360.0, 11640.0, 360.0, 11640.0])          # LTR 0.94
+    seq = ([lo] * 20 + [hi] * 20) * 10
+    levels = set()
+    for f in seq:
+        levels.add(mon.step(0.001, f, np.full(4, 6000.0), 1.0, 0.0, 0.74, 0.746, 0.01, True).level)
+    assert Level.WARNING in levels
+
+
+def test_leaving_invalid_goes_through_the_debounce():
+    mon = _monitor(enter_s=0.05, ttl_model="trend")
+    crit = np.array([300.0, 11700.0, 300.0, 11700.0])          # LTR 0.95
+    r = _run(mon, [crit] * 100, valid=False)
+    assert r.level == Level.INVALID
+    levels = [mon.step(0.001, crit, np.full(4, 6000.0), 1.0, 0.0, 0.74, 0.746, 0.01, True).level
+              for _ in range(80)]
+    assert levels[0] == Level.NONE                              # it can judge again at once...
+    first_crit = levels.index(Level.CRITICAL)                    # ...but warns only after enter_s
+    assert 45 <= first_crit <= 55
+
+
+def test_trend_time_to_lift_follows_where_the_load_is_going():
+    """The trend model predicts a lift while ay still rises toward the rollover threshold, and
+    none once ay holds (the driver stopped winding on) below it, at the same LTR."""
+    mon = _monitor(ttl_model="trend", cg_height_m=0.84)
+    static = np.full(4, 6000.0)
+    ay_lift = B * G_MPS2 / (2 * 0.84)                          # where the static gain puts LTR = 1
+    ttl_rising = []
+    for k in range(600):                                        # ay ramps up at 20 m/s^3 to 0.75 of ay_lift
+        ay = min(20.0 * k * 0.001, 0.75 * ay_lift)
+        ltr = ay / ay_lift
+        f = np.array([6000 * (1 - ltr), 6000 * (1 + ltr)] * 2)
+        r = mon.step(0.001, f, static, ay, 0.0, 0.74, 0.746, 0.01, True)
+        ttl_rising.append(float(r.ttl_s.min()))
+    assert min(ttl_rising) < 1.5                                # lift predicted while ay rose fast
+    for _ in range(1500):                                       # held: the rate decays, no lift ahead
+        r = mon.step(0.001, f, static, 0.75 * ay_lift, 0.0, 0.74, 0.746, 0.01, True)
+    assert math.isinf(r.ttl_s.min())
+    lin = _monitor(ttl_model="linear")
+    with pytest.raises(ValueError, match="ttl_model"):
+        _monitor(ttl_model="crystal-ball")
+    assert lin.config.ttl_model == "linear"
+
+
+def test_the_physical_mapping_comes_from_the_description():
+    """At rest an independent wheel carries its strut and its unsprung weight; a beam axle shares
+    its struts by the spring track; the anti-roll bar's twist and a roll centre add load that the
+    struts do not see."""
+    from rt.stability.mapping import Chassis, physical_coefficients
+
+    g = np.full(4, G_MPS2)
+    sf = np.array([4700.0, 4700.0, 4500.0, 4500.0])
+    ind = Chassis((("suspension_front", "independent"), ("suspension_rear", "independent"),
+                   ("anti_roll_bar_front_Npm", 20000.0), ("roll_centre_front_m", 0.1)))
+    m = NormalForceMapping(MappingConfig(coef=physical_coefficients(ind, L, B, MU)), L, B, MU)
+    d0 = np.zeros(4)
+    np.testing.assert_allclose(m.map(sf, g, d0, 0.0, 0.0, 1900.0, 1.35, 0.74), sf + np.array(MU) * G_MPS2)
+    twist = m.map(sf, g, np.array([0.01, -0.01, 0.0, 0.0]), 0.0, 0.0, 1900.0, 1.35, 0.74) - (sf + np.array(MU) * G_MPS2)
+    assert twist[0] == pytest.approx(20000.0 * 0.02, rel=0.02) and twist[1] == pytest.approx(-400.0, rel=0.02)
+    beam = Chassis((("suspension_front", "beam"), ("spring_track_front_m", 1.2)))
+    c = np.asarray(physical_coefficients(beam, L, B, MU))
+    assert c[0, 0] == pytest.approx((1 + 1.2 / B) / 2) and c[0, 1] == pytest.approx((1 - 1.2 / B) / 2)
+    assert c[0, 0] + c[0, 1] == pytest.approx(1.0) and c[2, 0] == 1.0
+    assert "roll_centre_rear_m" in beam.defaulted and "spring_track_rear_m" not in beam.defaulted

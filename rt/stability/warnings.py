@@ -11,9 +11,23 @@ Indices, from the mapped normal forces ``F`` (low-passed at ``force_filter_hz``)
   body roll, ISO: left side up positive); the margin is ``|Ay| / threshold``; the
   conservative threshold uses ``r - 2 sigma_r`` (``l - 2 sigma_l``) from the
   estimator's CG uncertainty;
-* time to wheel lift per wheel: the smoothed force over its smoothed rate of fall,
-  counted only once the wheel has lost most of its load (below ``ttl_load_frac`` of
-  its static share), so that ordinary load swings do not predict lifts.
+* time to wheel lift, by ``ttl_model``:
+
+  ``trend``: where the load is going.  With the steering held, the
+  lateral acceleration settles within ``ttl_tau_s``: ``ay(t) = ay + ay' tau (1 -
+  exp(-t / tau))``, and it can never pass the tyres' limit ``tyre_mu g``.  The LTR
+  follows ``ay`` with the gain ``LTR / ay`` measured online (the static ``2 h / (B g)``
+  until cornering has shown it).  The lift comes when that predicted LTR reaches 1;
+  if its asymptote stays below 1 (the driver has stopped winding on, or the tyres
+  would slide first) no lift is predicted.  The wheels of the unloading side get it.
+
+  ``linear`` (the default): the smoothed wheel force over its smoothed rate of fall,
+  counted once the wheel is below ``ttl_load_frac`` of its static share.  It cries
+  wolf when a fast load swing stops by itself (lane changes); ``trend`` does not, but
+  warns later on a fast fishhook: measured against each other by
+  ``python -m rt.tools.holdout.holdout --ttl-model {linear,trend}`` (README), neither
+  meets issue 12's lead times everywhere yet, and a late warning on a real lift is
+  the worse failure, so the default stays ``linear``.
 
 Defaults are the issue's (caution at |LTR| >= 0.6 or lift predicted within 1.5 s,
 warning at 0.75 or 0.75 s, critical at 0.9 or any wheel below 5 % of its static
@@ -26,6 +40,12 @@ traction flags, with a debounce to enter a level (``enter_s``, so a pothole's
 momentary unloading is not a rollover), hysteresis on LTR and a minimum hold time
 before stepping down; and ``invalid`` whenever the inputs are stale or the
 estimator has not converged: a warning system must say when it cannot judge.
+
+The debounce times each level separately: a level is entered once the conditions
+have asked for it *or a higher one* for ``enter_s`` without a break, so a target
+moving between warning and critical still completes warning.  Leaving ``invalid``
+goes to ``none`` at once (it can judge again) but to a warning level only through
+the same debounce.
 """
 from __future__ import annotations
 
@@ -64,6 +84,9 @@ class StabilityConfig:
     force_filter_hz: float = 15.0
     rate_filter_hz: float = 3.0
     cg_height_m: float = 0.84              # total CG height for SSF and the ay threshold
+    ttl_model: str = "linear"              # "linear" (wheel-load slope) or "trend" (ay settling, tyre limit)
+    ttl_tau_s: float = 0.25                # trend: time constant of ay settling with the steering held
+    tyre_mu: float = 1.0                   # trend: the lateral acceleration cannot pass tyre_mu g
 
     def validate(self) -> "StabilityConfig":
         if not 0 < self.ltr_context <= self.caution_ltr < self.warning_ltr < self.critical_ltr <= 1.0:
@@ -86,7 +109,16 @@ class StabilityConfig:
                 raise ValueError(f"stability.{key} = {v}: must be in [0.1, 200] Hz")
         if not 0.2 <= self.cg_height_m <= 3.0:
             raise ValueError(f"stability.cg_height_m = {self.cg_height_m}: must be in [0.2, 3] m")
+        if self.ttl_model not in TTL_MODELS:
+            raise ValueError(f"stability.ttl_model = {self.ttl_model!r}: must be one of {', '.join(TTL_MODELS)}")
+        if not 0.02 <= self.ttl_tau_s <= 2.0:
+            raise ValueError(f"stability.ttl_tau_s = {self.ttl_tau_s}: must be in [0.02, 2] s")
+        if not 0.1 <= self.tyre_mu <= 2.0:
+            raise ValueError(f"stability.tyre_mu = {self.tyre_mu}: must be in [0.1, 2]")
         return self
+
+
+TTL_MODELS = ("trend", "linear")            # index = the kernel's ttl_model code
 
 
 @dataclass
@@ -121,8 +153,7 @@ class StabilityMonitor:
         self._init = False
         self._level = int(Level.INVALID)
         self._since = 0.0                   # time at the current level
-        self._pending = 0                   # level whose entry condition is being debounced
-        self._pending_t = 0.0
+        self._above = [0.0, 0.0, 0.0, 0.0]  # per level 1..3: time the target has been at or above it
         self._traction_t = [0.0, 0.0, 0.0, 0.0]
         self._dt_cached = -1.0
         r.level = int(Level.INVALID)
@@ -141,6 +172,9 @@ class StabilityMonitor:
             self._fl = list(fin)
             self._prevl = list(fin)
             self._dfl = [0.0, 0.0, 0.0, 0.0]
+            self._ayf = self._prev_ay = ay_mps2
+            self._day = 0.0
+            self._gain = 2.0 * cfg.cg_height_m / (self.B * G_MPS2)
             self._init = True
         if dt_s != self._dt_cached:                      # filter gains depend only on dt
             self._dt_cached = dt_s
@@ -154,7 +188,10 @@ class StabilityMonitor:
             df[i] += a_d * ((fi - prev[i]) * inv_dt - df[i])
             prev[i] = fi
             f[i] = fi
-        sf = f[0] + f[1] + f[2] + f[3] + df[0] + df[1] + df[2] + df[3]
+        ayf = self._ayf + a_f * (ay_mps2 - self._ayf)
+        self._day += a_d * ((ayf - self._prev_ay) * inv_dt - self._day)
+        self._prev_ay = self._ayf = ayf
+        sf = f[0] + f[1] + f[2] + f[3] + df[0] + df[1] + df[2] + df[3] + ayf + self._day
         if sf - sf != 0.0:                               # the filters went non-finite: start them again
             self._init = False
             return self._refuse()
@@ -176,6 +213,24 @@ class StabilityMonitor:
             r.threshold_g = l_m / h + roll_rad
             r.threshold_low_g = (l_m - 2.0 * sigma_l_m) / h + roll_rad
         r.margin = abs(Ay) / r.threshold_low_g if r.threshold_low_g > 0 else math.inf
+        trend = cfg.ttl_model == "trend"
+        ttr = math.inf
+        if trend:
+            # the LTR / ay gain, measured while cornering (0.5 Hz), bounded to a physical range
+            if abs(ayf) > 2.0 and r.ltr * ayf > 0:
+                g = r.ltr / ayf
+                self._gain += (1.0 - math.exp(-math.pi * dt_s)) * (g - self._gain)
+            gain = self._gain
+            y, yd = abs(ayf), (self._day if ayf >= 0 else -self._day)
+            lift_ay = 1.0 / gain if gain > 1e-3 else math.inf
+            if abs(r.ltr) >= 1.0 or y >= lift_ay:
+                ttr = 0.0
+            elif yd > 0.0:
+                tau = cfg.ttl_tau_s
+                y_inf = min(y + yd * tau, cfg.tyre_mu * G_MPS2)
+                if y_inf > lift_ay:
+                    ttr = -tau * math.log(1.0 - (lift_ay - y) / (yd * tau))
+        unloading = (0, 2) if ayf >= 0 else (1, 3)
         min_frac = 1.0
         ttl_min = math.inf
         st = static_N.tolist()
@@ -186,7 +241,10 @@ class StabilityMonitor:
             if frac < min_frac:
                 min_frac = frac
             ttl = math.inf
-            if frac < cfg.ttl_load_frac and df[i] < 0.0:
+            if trend:
+                if i in unloading:
+                    ttl = ttr
+            elif frac < cfg.ttl_load_frac and df[i] < 0.0:
                 ttl = (f[i] if f[i] > 0 else 0.0) / -df[i]
             r.ttl_s[i] = ttl
             if ttl < ttl_min:
@@ -216,22 +274,27 @@ class StabilityMonitor:
             target = int(Level.NONE)
         self._since += dt_s
         cur = self._level
-        if target == int(Level.INVALID) or cur == int(Level.INVALID):
-            new = target                                   # say at once that we cannot judge, or can again
-        elif target > cur:
-            if self._pending != target:
-                self._pending, self._pending_t = target, 0.0
-            self._pending_t += dt_s
-            new = target if self._pending_t >= cfg.enter_s else cur
-        else:
-            self._pending, self._pending_t = 0, 0.0
+        above = self._above
+        debounced = 0                                      # highest level asked for, without a break, for enter_s
+        for lv in (1, 2, 3):
+            above[lv] = above[lv] + dt_s if (target != int(Level.INVALID) and target >= lv) else 0.0
+            if above[lv] >= cfg.enter_s:
+                debounced = lv
+        if target == int(Level.INVALID):
+            new = target                                   # say at once that we cannot judge
+        elif cur == int(Level.INVALID):
+            new = debounced                                # judge again: none at once, a warning debounced
+        elif debounced > cur:
+            new = debounced
+        elif target < cur:
             # step down only after the hold time and with hysteresis on LTR
             hyst_ok = a < self._ltr_floor(cur) - cfg.ltr_hysteresis
             new = target if (self._since >= cfg.hold_s and hyst_ok) else cur
+        else:
+            new = cur
         if new != cur:
             self._level = new
             self._since = 0.0
-            self._pending, self._pending_t = 0, 0.0
             r.entries[Level(new).name.lower()] += 1
         r.level = self._level
         return r
@@ -243,8 +306,8 @@ class StabilityMonitor:
         if self._level != int(Level.INVALID):
             self._level = int(Level.INVALID)
             self._since = 0.0
-            self._pending, self._pending_t = 0, 0.0
             r.entries["invalid"] += 1
+        self._above[1] = self._above[2] = self._above[3] = 0.0
         r.level = self._level
         for i in range(4):
             self._traction_t[i] = 0.0
