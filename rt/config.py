@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from .estimation import GpcEkfConfig, hfltm_config
-from .stability.mapping import FEATURES, MappingConfig
+from .stability.mapping import CHASSIS_KEYS, FEATURES, Chassis, MappingConfig
 from .stability.warnings import StabilityConfig
 
 CORNERS = ("fl", "fr", "rl", "rr")
@@ -41,6 +41,13 @@ class VehicleConfig:
     wheelbase_m: float = 2.794          # Defender 110 (the simulator's default vehicle)
     track_m: float = 1.486
     unsprung_mass_kg: tuple[float, float, float, float] = (125.0, 125.0, 125.0, 125.0)
+    #: the suspension's description for the normal-force mapping: [vehicle] keys of
+    #: rt.stability.mapping.CHASSIS_KEYS (units, defaults, how to measure in docs/VEHICLE.md)
+    chassis: Chassis = field(default_factory=Chassis)
+
+    def mapping(self) -> MappingConfig:
+        """The uncalibrated mapping that follows from this description."""
+        return MappingConfig.physical(self.chassis, self.wheelbase_m, self.track_m, self.unsprung_mass_kg)
 
     def validate(self, where: str = "vehicle") -> "VehicleConfig":
         _range(f"{where}.wheelbase_m", self.wheelbase_m, 1.0, 6.0)
@@ -184,7 +191,7 @@ class ControllerConfig:
 
     def __post_init__(self) -> None:
         if not self.mapping.coef:
-            object.__setattr__(self, "mapping", MappingConfig.dissertation(self.vehicle.unsprung_mass_kg))
+            object.__setattr__(self, "mapping", self.vehicle.mapping())
         self.mapping.validate()
         self.stability.validate()
         self.bus.validate()
@@ -220,9 +227,13 @@ def _vehicle_from(table: dict[str, Any], where: str, strict: bool = True) -> Veh
     the controller does not read."""
     if not isinstance(table, dict):
         raise ConfigError(f"{where}: must be a table")
-    known = {f.name for f in dataclasses.fields(VehicleConfig)}
+    known = {f.name for f in dataclasses.fields(VehicleConfig)} - {"chassis"} | set(CHASSIS_KEYS)
     kw: dict[str, Any] = {}
+    chassis: list[tuple[str, Any]] = []
     for k, v in table.items():
+        if k in CHASSIS_KEYS:
+            chassis.append((k, _chassis_value(f"{where}.{k}", k, v)))
+            continue
         if k == "track_front_m" or k == "track_rear_m":
             kw.setdefault("track_m", 0.0)
             continue
@@ -253,7 +264,24 @@ def _vehicle_from(table: dict[str, Any], where: str, strict: bool = True) -> Veh
         _range(f"{where}.track_front_m", tf, 0.8, 3.0)
         _range(f"{where}.track_rear_m", tr, 0.8, 3.0)
         kw["track_m"] = 0.5 * (float(tf) + float(tr))   # the HFLTM has one track width
-    return VehicleConfig(**kw).validate(where)
+    return VehicleConfig(**kw, chassis=Chassis(tuple(chassis))).validate(where)
+
+
+#: allowed range of each numeric description key, by unit
+_CHASSIS_RANGE = {"": (-1.0, 1.0), "m": (-1.0, 3.0), "N/m": (0.0, 1e7), "kg m^2": (0.0, 1e5), "N": (0.0, 1e4)}
+
+
+def _chassis_value(key: str, name: str, v: Any) -> Any:
+    unit = CHASSIS_KEYS[name][0]
+    if name.startswith("suspension_"):
+        if v not in ("beam", "independent"):
+            raise ConfigError(f"{key} = {v!r}: must be 'beam' or 'independent'")
+        return v
+    lo, hi = _CHASSIS_RANGE[unit]
+    if name.startswith(("spring_track", "wheel_radius")):
+        lo = 0.1
+    _range(key, v, lo, hi)
+    return float(v)
 
 
 def _estimator_from(table: dict[str, Any], where: str) -> GpcEkfConfig:
@@ -361,6 +389,11 @@ def _dataclass_from(cls, table: dict[str, Any], where: str):
     for k, v in table.items():
         if k not in known:
             raise _unknown(where, k, known)
+        if isinstance(getattr(cls, k, None), str):       # a choice (stability.ttl_model): validate() names them
+            if not isinstance(v, str):
+                raise ConfigError(f"{where}.{k} = {v!r}: must be a string")
+            kw[k] = v
+            continue
         _range(f"{where}.{k}", v, -1e9, 1e9)
         kw[k] = float(v)
     try:
@@ -371,8 +404,8 @@ def _dataclass_from(cls, table: dict[str, Any], where: str):
 
 def _mapping_from(table: dict[str, Any] | None, veh: VehicleConfig, where: str) -> MappingConfig:
     if not table:
-        return MappingConfig.dissertation(veh.unsprung_mass_kg)
-    top = set(CORNERS) | {"h_s_m", "source"}
+        return veh.mapping()
+    top = set(CORNERS) | {"h_s_m", "source", "validated"}
     for k in table:
         if k not in top:
             raise _unknown(where, k, top)
@@ -394,4 +427,8 @@ def _mapping_from(table: dict[str, Any] | None, veh: VehicleConfig, where: str) 
         rows.append(tuple(vals))
     h_s = table.get("h_s_m", 0.21)
     _range(f"{where}.h_s_m", h_s, 0.01, 2.0)
-    return MappingConfig(coef=tuple(rows), h_s_m=float(h_s), source=str(table.get("source", where)))
+    validated = table.get("validated", False)
+    if not isinstance(validated, bool):
+        raise ConfigError(f"{where}.validated = {validated!r}: must be true or false (rt calibrate writes it)")
+    return MappingConfig(coef=tuple(rows), h_s_m=float(h_s), source=str(table.get("source", where)),
+                         calibrated=validated)

@@ -28,7 +28,7 @@ def calibrated(tmp_path_factory):
     train = _log("dynamic-lap", seed=1)
     cfg = ControllerConfig(vehicle=vehicle_from_sidecar(train.sidecar))
     X, Y, S, _, pipe = collect(train, cfg)
-    coef = fit(X, Y)
+    coef = fit(X, Y, np.asarray(cfg.mapping.coef)).coef
     path = tmp_path_factory.mktemp("cal") / "vehicle.toml"
     write_toml(path, cfg, coef, pipe, train.path.name)
     return load_config(path)

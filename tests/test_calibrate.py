@@ -6,28 +6,76 @@ import pytest
 
 from rt.cli import main
 from rt.config import load_config
-from rt.tools.calibrate.calibrate import fit
+from rt.stability.mapping import FEATURES
+from rt.tools.calibrate.calibrate import fit, not_excited
 
 DATA = pathlib.Path(__file__).parent / "data"
 
 
 def test_least_squares_fit_recovers_known_coefficients():
     rng = np.random.default_rng(0)
-    X = rng.normal(size=(500, 4, 12))
-    true = rng.normal(size=(4, 12))
+    X = rng.normal(size=(500, 4, len(FEATURES)))
+    true = rng.normal(size=(4, len(FEATURES)))
     Y = np.einsum("kif,if->ki", X, true)
-    np.testing.assert_allclose(fit(X, Y), true, atol=1e-10)
+    np.testing.assert_allclose(fit(X, Y).coef, true, atol=1e-10)
+
+
+def test_the_fit_keeps_unexcited_features_at_the_prior_and_has_no_free_constant():
+    """A feature that never varies stays at its described value; the constant is never fitted,
+    so an offset in the data cannot be carried by it (it would break with payload)."""
+    rng = np.random.default_rng(1)
+    n, F = 4000, len(FEATURES)
+    X = rng.normal(size=(n, 4, F)) * 1000.0
+    X[:, :, FEATURES.index("pitch")] = 0.0            # no braking in these data
+    X[:, :, FEATURES.index("const")] = 1.0
+    prior = rng.normal(size=(4, F))
+    true = prior + 0.01 * rng.normal(size=(4, F))
+    Y = np.einsum("kif,if->ki", X, true)
+    f = fit(X, Y, prior)
+    jp, jc = FEATURES.index("pitch"), FEATURES.index("const")
+    assert not f.excited[:, jp].any() and not f.excited[:, jc].any()
+    np.testing.assert_array_equal(f.coef[:, jp], prior[:, jp])
+    np.testing.assert_array_equal(f.coef[:, jc], prior[:, jc])
+    j = FEATURES.index("sf_own")
+    assert f.excited[:, j].all()
+    np.testing.assert_allclose(f.coef[:, j], true[:, j], atol=2e-3)
+    assert "pitch" in not_excited(f)
+
+
+def test_a_steady_cornering_calibration_is_refused_with_the_reason(tmp_path, capsys):
+    """Issue 12: a constant-radius run fits its own data and misses every other drive: refused,
+    nothing written, the unexcited features named; --force writes it marked validated = false."""
+    from rt.logio import write_log
+    from rt.tools.sim.maneuvers import MANEUVERS
+    from rt.tools.sim.simulator import simulate
+    from rt.tools.sim.vehicle import load_vehicle
+
+    v = load_vehicle("van")
+    paths = []
+    for name, man in (("cr", MANEUVERS["constant-radius-0.6g"](seed=3, duration_s=60.0)),
+                      ("sweep", MANEUVERS["sine-sweep"](seed=4, duration_s=40.0))):
+        res = simulate(v, man, seed=3)
+        paths.append(str(write_log(tmp_path / f"{name}.csv.gz", res.columns, res.sidecar)))
+    out = tmp_path / "cal.toml"
+    assert main(["calibrate", paths[0], "--validate", paths[1], "-o", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "refused" in err and "do not identify" in err and "pitch" in err and not out.exists()
+    assert main(["calibrate", paths[0], "-o", str(out)]) == 2          # validation is required
+    assert "--validate" in capsys.readouterr().err and not out.exists()
+    assert main(["calibrate", paths[0], "--validate", paths[1], "-o", str(out), "--force"]) == 0
+    cfg = load_config(out)
+    assert not cfg.mapping.calibrated
 
 
 def test_cli_writes_a_config_that_analyze_uses(tmp_path, capsys):
     out = tmp_path / "vehicle.toml"
     assert main(["calibrate", str(DATA / "lap_30s.csv.gz"), "--validate", str(DATA / "urban_20s_200hz.csv.gz"),
-                 "-o", str(out)]) == 0
+                 "-o", str(out), "--force"]) == 0
     text = capsys.readouterr().out
     assert "training: lap_30s.csv.gz" in text and "validation: urban_20s_200hz.csv.gz" in text
     cfg = load_config(out)
     assert cfg.mapping.source == "lap_30s.csv.gz"
-    assert np.asarray(cfg.mapping.coef).shape == (4, 12)
+    assert np.asarray(cfg.mapping.coef).shape == (4, len(FEATURES))
     assert main(["analyze", str(DATA / "fishhook.csv.gz"), "--config", str(out), "--no-plots", "--no-progress",
                  "-o", str(tmp_path / "a")]) == 0
 
@@ -38,7 +86,7 @@ def test_cli_errors(tmp_path, capsys):
     log = read_log(DATA / "fishhook.csv.gz")
     cols = {k: v for k, v in log.columns.items() if not k.startswith("true_tire_fz")}
     p = write_log(tmp_path / "nofz.csv.gz", cols, log.sidecar)
-    assert main(["calibrate", str(p), "-o", str(tmp_path / "v.toml")]) == 2
+    assert main(["calibrate", str(p), "--validate", str(p), "-o", str(tmp_path / "v.toml")]) == 2
     assert "true_tire_fz_fl_N" in capsys.readouterr().err
     bad = tmp_path / "bad.toml"
     bad.write_text("[calibration.fl]\nsf_own = 1.0\n")

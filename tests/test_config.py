@@ -39,7 +39,7 @@ def test_a_misspelt_section_or_coefficient_names_the_nearest(tmp_path):
     p.write_text("[diagnostic]\nenabled = true\n")
     with pytest.raises(ConfigError, match=r"unknown section \[diagnostic\] \(did you mean \[diagnostics\]\?"):
         load_config(p)
-    text = example_config("defender110").read_text().replace("sf_own = 0.99082067", "sf_onw = 0.99082067")
+    text = example_config("defender110").read_text().replace("\nsf_own = ", "\nsf_onw = ", 1)
     p.write_text(text)
     with pytest.raises(ConfigError, match=r"calibration.fl: unknown coefficient\(s\) sf_onw \(did you mean 'sf_own'\?\)"):
         load_config(p)

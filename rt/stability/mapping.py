@@ -14,21 +14,41 @@ the configured unsprung masses).
 
 We fit it as a linear map with one coefficient vector per wheel, of features
 
-    [SF_i, SF_k (the other strut of the axle), A_zu,i, A_zu,k, roll term, pitch term,
-     roll term x sign(ay) sum(D)/h_s, roll term x sign(ay) (D_rl - D_rr)/B, 1]
+    sf_own, sf_partner         strut force of this corner and of the other corner of its axle (N)
+    az_unsprung(_partner)      unsprung vertical specific force, this corner and its partner (m/s^2)
+    roll                       s_y share/(L B) m_s ay: the sprung mass's lateral force on this axle / B (N/m)
+    pitch                      s_x share/(L B) m_s ax: the same for the longitudinal force (N/m)
+    eta_height, eta_roll       roll x sign(ay) sum(D)/h_s and roll x sign(ay) (D_rl - D_rr)/B [149]
+    friction                   tanh(v / 0.02 m/s) of the strut compression velocity
+    yaw_acc                    yaw acceleration (rad/s^2)
+    body_roll                  s_y share/(L B) m_s g phi: the gravity share of the measured ay
+    arb                        D_i - D_partner, the anti-roll bar's twist at this axle (m)
+    unsprung_lat               s_y (m_u,i + m_u,partner) ay / B: the unsprung masses' lateral force / B (N/m)
+    const                      1 (N)
 
-The dissertation's form is the special case ``[1, 0, m_u,i, 0, h_rc, h_pc, 0, 0, 0]``;
-the axle partner's strut force and wheel acceleration are there because on a beam
-axle whose springs sit inside the wheels the tyre sees ``(1 + s/B)/2`` of its own
-strut and ``(1 - s/B)/2`` of the other, and the axle's roll inertia couples the two
-wheels; the two ``eta`` features are the first-order terms of eta1's relative
-suspension height and rear roll corrections [149] (their printed form is garbled;
-coefficient 0 means eta = 1, the default); ``friction`` is ``tanh(v / 0.02 m/s)`` of
-the strut velocity (low-passed difference of the displacement), for the Coulomb
-friction that the pressure transducer cannot see, the dissertation's main error
-source.  Without calibration the coefficients
-are the dissertation's Table 9.1 values (``h_rc`` 0.57, ``h_pc`` 0.96, ``h_s``
-0.21 m) with the configured unsprung masses.
+**Physics first.** Every coefficient is a quantity of the vehicle: without a
+calibration they come from the ``[vehicle]`` description (:class:`Chassis`, each key
+with units, default and how to measure it) through :func:`physical_coefficients`:
+
+* a beam axle whose springs sit at ``s`` inside the track ``B`` passes ``(1 + s/B)/2`` of
+  its own strut to the tyre and ``(1 - s/B)/2`` of the other; its roll inertia ``I``
+  couples the wheels' accelerations: ``m_ax/4 + I/B^2`` own, ``m_ax/4 - I/B^2`` partner;
+  an independent wheel passes its own strut (1) and its own unsprung mass;
+* the lateral force that the links carry to the body at the roll centre transfers
+  ``F_y h_rc / B`` between the tyres without passing the springs: ``roll`` = ``h_rc``
+  of the axle (m), ``body_roll`` = ``-h_rc``; ``pitch`` = the axle's pitch-centre
+  (anti-dive / anti-squat) height; ``yaw_acc`` = ``-+h_rc I_z/(L B)`` from the yaw
+  inertia's share of the axle forces; a beam axle's own mass adds ``unsprung_lat`` =
+  wheel-centre height;
+* the anti-roll bar acts beside the strut, where its load cell cannot see it: ``arb`` =
+  the bar's rate at the wheel (times ``s/B`` on a beam axle);
+* the strut's Coulomb friction, which a pressure transducer does not see: ``friction``.
+
+``rt calibrate`` fits the same coefficients, pulled toward these values
+(tools/calibrate), so the static load always goes through the strut and unsprung
+terms and a calibration made empty still holds loaded.  The dissertation's Table 9.1
+form (``h_rc`` 0.57, ``h_pc`` 0.96 for the Defender) is :meth:`MappingConfig.dissertation`,
+kept for comparison only.
 
 Pure numpy; ``map`` allocates nothing.
 """
@@ -36,18 +56,123 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from ..estimation.models import G_MPS2
 
-N_FEATURES = 12
 FEATURES = ("sf_own", "sf_partner", "az_unsprung", "az_unsprung_partner", "roll", "pitch", "eta_height",
-            "eta_roll", "friction", "yaw_acc", "body_roll", "const")
+            "eta_roll", "friction", "yaw_acc", "body_roll", "arb", "unsprung_lat", "const")
+N_FEATURES = len(FEATURES)
 FRICTION_VEL_MPS = 0.02          # tanh scale of the strut-velocity friction feature
 PARTNER = (1, 0, 3, 2)
 SIGN_Y = np.array([-1.0, 1.0, -1.0, 1.0])
 SIGN_X = np.array([-1.0, -1.0, 1.0, 1.0])
+
+
+#: The ``[vehicle]`` keys of the mapping's physics: name -> (unit, default, how to find it).
+#: A key left out takes its default, is listed in the mapping's ``defaulted`` and keeps
+#: the output marked uncalibrated (it is so until ``rt calibrate`` has validated a fit).
+CHASSIS_KEYS: dict[str, tuple[str, Any, str]] = {
+    "suspension_front": ("", "independent", "'beam' (a rigid axle) or 'independent'"),
+    "suspension_rear": ("", "independent", "'beam' (a rigid axle) or 'independent'"),
+    "spring_track_front_m": ("m", None, "lateral distance between the strut axes at the axle (beam axles; "
+                             "default the track: tape measure between the strut mounts)"),
+    "spring_track_rear_m": ("m", None, "as spring_track_front_m"),
+    "roll_centre_front_m": ("m", 0.10, "roll-centre height above ground: the manufacturer's kinematics sheet, or "
+                            "the Panhard rod / Watt link / A-frame joint height on a beam axle"),
+    "roll_centre_rear_m": ("m", 0.10, "as roll_centre_front_m"),
+    "pitch_centre_front_m": ("m", 0.0, "anti-dive: h for which braking moves m_s a_x h / L onto the front tyres "
+                             "past the springs; L tan(anti-dive angle) x brake share x m / m_s"),
+    "pitch_centre_rear_m": ("m", 0.0, "anti-lift/anti-squat, as pitch_centre_front_m for the rear axle"),
+    "anti_roll_bar_front_Npm": ("N/m", 0.0, "bar rate at the wheel: force per metre of left-right travel "
+                                "difference (bar torsion rate / motion ratio^2 / half lever^2); 0 = no bar"),
+    "anti_roll_bar_rear_Npm": ("N/m", 0.0, "as anti_roll_bar_front_Npm"),
+    "axle_roll_inertia_front_kgm2": ("kg m^2", None, "beam axle's roll inertia about its centre (default "
+                                     "0.55 m_axle (B/2)^2: wheels and hubs near the ends)"),
+    "axle_roll_inertia_rear_kgm2": ("kg m^2", None, "as axle_roll_inertia_front_kgm2"),
+    "panhard_slope_front": ("", 0.0, "beam axle located by a Panhard rod: rise of the rod toward its body end "
+                            "over its length (tan of its inclination); 0 for a Watt link, A-frame or none"),
+    "panhard_slope_rear": ("", 0.0, "as panhard_slope_front"),
+    "panhard_axle_end_front_m": ("m", 0.0, "lateral position of the rod's axle end from the axle centre, + left"),
+    "panhard_axle_end_rear_m": ("m", 0.0, "as panhard_axle_end_front_m"),
+    "wheel_radius_m": ("m", 0.35, "loaded tyre radius: height of the wheel centre"),
+    "strut_friction_front_N": ("N", 0.0, "Coulomb friction of one strut that its load cell does not see "
+                               "(seal and bushing): half the force hysteresis of a slow cycle on a test rig"),
+    "strut_friction_rear_N": ("N", 0.0, "as strut_friction_front_N"),
+    "yaw_inertia_kgm2": ("kg m^2", 0.0, "sprung body's yaw inertia about its CG (roughly 0.3 m_s (L^2 + B^2) / 2); "
+                         "0 leaves the yaw-acceleration term out"),
+}
+
+
+@dataclass(frozen=True)
+class Chassis:
+    """The vehicle description the physical mapping needs; ``given`` names the keys set."""
+
+    values: tuple[tuple[str, Any], ...] = ()
+
+    def get(self, key: str) -> Any:
+        return dict(self.values).get(key, CHASSIS_KEYS[key][1])
+
+    @property
+    def given(self) -> frozenset[str]:
+        return frozenset(k for k, _ in self.values)
+
+    @property
+    def defaulted(self) -> tuple[str, ...]:
+        return tuple(k for k in CHASSIS_KEYS if k not in self.given and not self._irrelevant(k))
+
+    def _irrelevant(self, key: str) -> bool:
+        # spring track and axle inertia describe beam axles only
+        for axle in ("front", "rear"):
+            if key in (f"spring_track_{axle}_m", f"axle_roll_inertia_{axle}_kgm2", f"panhard_slope_{axle}",
+                       f"panhard_axle_end_{axle}_m"):
+                return self.get(f"suspension_{axle}") != "beam"
+        return False
+
+
+def physical_coefficients(chassis: Chassis, wheelbase_m: float, track_m: float,
+                          unsprung_mass_kg: tuple[float, float, float, float]) -> tuple[tuple[float, ...], ...]:
+    """The mapping coefficients (4 x N_FEATURES) that follow from the vehicle description."""
+    L, B = wheelbase_m, track_m
+    fi = {f: i for i, f in enumerate(FEATURES)}
+    iz = float(chassis.get("yaw_inertia_kgm2"))
+    rows = []
+    for i in range(4):
+        axle = "front" if i < 2 else "rear"
+        c = [0.0] * N_FEATURES
+        m_i, m_j = unsprung_mass_kg[i], unsprung_mass_kg[PARTNER[i]]
+        h_rc = float(chassis.get(f"roll_centre_{axle}_m"))
+        arb = float(chassis.get(f"anti_roll_bar_{axle}_Npm"))
+        fric = float(chassis.get(f"strut_friction_{axle}_N"))
+        if chassis.get(f"suspension_{axle}") == "beam":
+            s_tr = chassis.get(f"spring_track_{axle}_m")
+            s_tr = B if s_tr is None else float(s_tr)
+            m_ax = m_i + m_j
+            inertia = chassis.get(f"axle_roll_inertia_{axle}_kgm2")
+            inertia = 0.55 * m_ax * (B / 2) ** 2 if inertia is None else float(inertia)
+            c[fi["sf_own"]], c[fi["sf_partner"]] = (1 + s_tr / B) / 2, (1 - s_tr / B) / 2
+            c[fi["az_unsprung"]] = m_ax / 4 + inertia / B ** 2
+            c[fi["az_unsprung_partner"]] = m_ax / 4 - inertia / B ** 2
+            c[fi["arb"]] = arb * s_tr / B
+            c[fi["friction"]] = fric * (1 + s_tr / B) / 2
+            c[fi["unsprung_lat"]] = float(chassis.get("wheel_radius_m"))
+            # an inclined Panhard rod's vertical force on the axle, tan F_y, lands mostly on the
+            # wheel near its axle end: (1/2 + side y/B) of it, a per-wheel change of the roll term
+            tan_p, y_p = float(chassis.get(f"panhard_slope_{axle}")), float(chassis.get(f"panhard_axle_end_{axle}_m"))
+            c[fi["roll"]] += tan_p * (SIGN_Y[i] * B / 2 - y_p)
+        else:
+            c[fi["sf_own"]] = 1.0
+            c[fi["az_unsprung"]] = m_i
+            c[fi["arb"]] = arb
+            c[fi["friction"]] = fric
+        c[fi["roll"]] += h_rc
+        c[fi["body_roll"]] = -h_rc
+        c[fi["pitch"]] = float(chassis.get(f"pitch_centre_{axle}_m"))
+        c[fi["yaw_acc"]] = -SIGN_Y[i] * SIGN_X[i] * h_rc * iz / (L * B)
+        rows.append(tuple(float(v) for v in c))
+    return tuple(rows)
 
 
 @dataclass(frozen=True)
@@ -56,14 +181,25 @@ class MappingConfig:
 
     coef: tuple[tuple[float, ...], ...] = ()
     h_s_m: float = 0.21                    # Table 9.1: suspension height for eta
-    source: str = "Table 9.1 defaults (uncalibrated)"
+    source: str = "vehicle description (uncalibrated)"
+    calibrated: bool = False               # a validated rt calibrate fit; False sets MAP_UNCALIBRATED
+    defaulted: tuple[str, ...] = ()        # [vehicle] keys of the description left at their defaults
+
+    @staticmethod
+    def physical(chassis: Chassis, wheelbase_m: float, track_m: float,
+                 unsprung_mass_kg: tuple[float, float, float, float]) -> "MappingConfig":
+        missing = chassis.defaulted
+        src = "vehicle description (uncalibrated" + (f"; defaulted: {', '.join(missing)})" if missing else ")")
+        return MappingConfig(coef=physical_coefficients(chassis, wheelbase_m, track_m, unsprung_mass_kg),
+                             source=src, defaulted=missing)
 
     @staticmethod
     def dissertation(unsprung_mass_kg: tuple[float, float, float, float], h_rc_m: float = 0.57,
                      h_pc_m: float = 0.96, h_s_m: float = 0.21) -> "MappingConfig":
-        rows = tuple((1.0, 0.0, float(m_u), 0.0, h_rc_m, h_pc_m, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        """Table 9.1's coefficients, fitted to the Defender: for comparison, never a default."""
+        rows = tuple((1.0, 0.0, float(m_u), 0.0, h_rc_m, h_pc_m) + (0.0,) * (N_FEATURES - 6)
                      for m_u in unsprung_mass_kg)
-        return MappingConfig(coef=rows, h_s_m=h_s_m)
+        return MappingConfig(coef=rows, h_s_m=h_s_m, source="dissertation Table 9.1 (another vehicle's fit)")
 
     def validate(self) -> "MappingConfig":
         arr = np.asarray(self.coef, dtype=float)
@@ -76,13 +212,14 @@ class MappingConfig:
 
 
 def features(sf_N: np.ndarray, az_unsprung_mps2: np.ndarray, disp_m: np.ndarray, ax_mps2: float,
-             ay_mps2: float, total_mass_kg: float, a_m: float, l_m: float, wheelbase_m: float,
+             ay_mps2: float, sprung_mass_kg: float, a_m: float, l_m: float, wheelbase_m: float,
              track_m: float, h_s_m: float, out: np.ndarray, strut_vel_mps: np.ndarray | None = None,
-             yaw_acc_radps2: float = 0.0) -> np.ndarray:
+             yaw_acc_radps2: float = 0.0,
+             unsprung_mass_kg: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)) -> np.ndarray:
     """Feature matrix (4 x N_FEATURES) for the current sample, written into ``out``."""
     L, B = wheelbase_m, track_m
     b, r = L - a_m, B - l_m
-    m = total_mass_kg
+    m = sprung_mass_kg
     roll_share = (b, b, a_m, a_m)
     pitch_share = (r, l_m, r, l_m)
     sgn = 1.0 if ay_mps2 > 0 else (-1.0 if ay_mps2 < 0 else 0.0)
@@ -109,7 +246,9 @@ def features(sf_N: np.ndarray, az_unsprung_mps2: np.ndarray, disp_m: np.ndarray,
         # body roll from the displacements: the share of the measured ay that is gravity
         # (g sin phi) rather than lateral acceleration
         row[10] = SIGN_Y[i] * roll_share[i] / (L * B) * m * G_MPS2 * phi_d
-        row[11] = 1.0
+        row[11] = float(disp_m[i] - disp_m[PARTNER[i]]) if disp_m is not None else 0.0
+        row[12] = SIGN_Y[i] * (unsprung_mass_kg[i] + unsprung_mass_kg[PARTNER[i]]) * ay_mps2 / B
+        row[13] = 1.0
     return out
 
 
@@ -128,7 +267,9 @@ class NormalForceMapping:
         self.config = config.validate()
         self.coef = np.asarray(config.coef, dtype=float)
         self.L, self.B = wheelbase_m, track_m
-        self.m_u = float(sum(unsprung_mass_kg))
+        self.unsprung = tuple(float(m) for m in unsprung_mass_kg)
+        # the unsprung_lat feature's s_y (m_u,i + m_u,partner) / B
+        self._ulat = tuple(SIGN_Y[i] * (self.unsprung[i] + self.unsprung[PARTNER[i]]) / track_m for i in range(4))
         self._phi = np.zeros((4, N_FEATURES))
         self.result = MappingResult()
         self._tmp = np.zeros((4, N_FEATURES))
@@ -207,7 +348,7 @@ class NormalForceMapping:
         sf = sf_N.tolist()
         azu = az_unsprung_mps2.tolist()
         L, B = self.L, self.B
-        m = sprung_mass_kg + self.m_u
+        m = sprung_mass_kg
         b, r = L - a_m, B - l_m
         k = m / (L * B)
         share = (-b * k, b * k, -a_m * k, a_m * k)
@@ -221,18 +362,21 @@ class NormalForceMapping:
             v = vel.tolist()
             fr = [math.tanh(x / FRICTION_VEL_MPS) for x in v]
             phi_g = G_MPS2 * (d[1] + d[3] - d[0] - d[2]) / (2.0 * B)
+            tw = (d[0] - d[1], d[1] - d[0], d[2] - d[3], d[3] - d[2])
         else:
             eh = er = phi_g = 0.0
             fr = [0.0, 0.0, 0.0, 0.0]
+            tw = (0.0, 0.0, 0.0, 0.0)
         out = self.result.force_N
         C = self._coef_rows
+        ul = self._ulat
         for i in range(4):
             c = C[i]
             j = PARTNER[i]
             ro = roll[i]
             out[i] = (c[0] * sf[i] + c[1] * sf[j] + c[2] * azu[i] + c[3] * azu[j] + c[4] * ro
                       + c[5] * pitch[i] + c[6] * ro * eh + c[7] * ro * er + c[8] * fr[i] + c[9] * racc
-                      + c[10] * share[i] * phi_g + c[11])
+                      + c[10] * share[i] * phi_g + c[11] * tw[i] + c[12] * ul[i] * ay_mps2 + c[13])
         return out
 
     def band(self, sf_N, az_unsprung_mps2, disp_m, ax_mps2, ay_mps2, sprung_kg: np.ndarray,
@@ -243,7 +387,7 @@ class NormalForceMapping:
         sample is the current force plus those terms' change, vectorised over samples.
         """
         L, B = self.L, self.B
-        m = sprung_kg + self.m_u
+        m = sprung_kg
         k = m / (L * B)
         b, r = L - a_m, B - l_m
         share = np.column_stack([-b, b, -a_m, a_m]) * k[:, None]

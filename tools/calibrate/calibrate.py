@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -51,8 +52,8 @@ def collect(log, config: ControllerConfig, every: int = 5):
         if (k - first) % every or t[k] - t[first] < WARMUP_S or not np.isfinite(truth[k]).all():
             continue
         features(row[0:4], row[10:14], row[14:18], float(row[8]), float(row[9]),
-                 res.sprung_mass_kg + sum(veh.unsprung_mass_kg), res.a_m, res.l_m, veh.wheelbase_m,
-                 veh.track_m, h_s, phi, pipe.mapping._vel, pipe.mapping._racc)
+                 res.sprung_mass_kg, res.a_m, res.l_m, veh.wheelbase_m,
+                 veh.track_m, h_s, phi, pipe.mapping._vel, pipe.mapping._racc, veh.unsprung_mass_kg)
         X.append(phi.copy())
         Y.append(truth[k])
         S.append(res.static_N.copy())
@@ -62,11 +63,95 @@ def collect(log, config: ControllerConfig, every: int = 5):
     return np.array(X), np.array(Y), np.array(S), np.array(tt), pipe
 
 
-def fit(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
-    coef = np.zeros((4, N_FEATURES))
+#: How far a calibration may move each coefficient from the vehicle description, as
+#: (relative to the described value, absolute floor): the prior's standard deviation.
+#: ``const`` has none: a free constant would carry the static load and break with payload.
+PRIOR_STD = {"sf_own": (0.0, 0.05), "sf_partner": (0.0, 0.05), "az_unsprung": (0.3, 10.0),
+             "az_unsprung_partner": (0.3, 10.0), "roll": (0.0, 0.15), "pitch": (0.0, 0.15),
+             "eta_height": (0.0, 0.3), "eta_roll": (0.0, 0.3), "friction": (0.5, 60.0), "yaw_acc": (0.5, 100.0),
+             "body_roll": (0.0, 0.15), "arb": (0.3, 4000.0), "unsprung_lat": (0.0, 0.15), "const": (0.0, 0.0)}
+#: What drive excites each feature: said when the training drives leave one at its prior.
+EXCITE_HINT = {"sf_own": "load moving through the struts (cornering both ways, braking)",
+               "sf_partner": "cornering both ways", "az_unsprung": "road input (a rough road, speed bumps)",
+               "az_unsprung_partner": "road input on one side (a rough road)",
+               "roll": "cornering in both directions (a sine sweep, lane changes)",
+               "pitch": "braking and accelerating (stops, a brake test)", "eta_height": "hard cornering",
+               "eta_roll": "hard cornering", "friction": "strut motion (a rough road)",
+               "yaw_acc": "quick steering reversals (a slalom, lane changes)",
+               "body_roll": "cornering in both directions", "arb": "cornering in both directions",
+               "unsprung_lat": "cornering in both directions", "const": ""}
+#: Without these identified on every wheel a calibration is refused: the rest may stay at the prior.
+REQUIRED = ("sf_own", "roll", "pitch")
+NOISE_N = 30.0           # strut-force sensor noise the residual is weighed with
+CORR_SAMPLES = 20        # neighbouring samples (at --every 5, 0.1 s) that carry one sample's information
+EXCITED_BELOW = 0.5      # a feature is identified when the data shrink its prior std below this share
+
+
+def prior_std(c0: np.ndarray) -> np.ndarray:
+    rel = np.array([PRIOR_STD[f][0] for f in FEATURES])
+    floor = np.array([PRIOR_STD[f][1] for f in FEATURES])
+    return np.maximum(rel * np.abs(c0), floor)
+
+
+@dataclass
+class Fit:
+    coef: np.ndarray                 # (4, F)
+    excited: np.ndarray              # (4, F) bool: identified by the data (else held at the prior)
+    shrink: np.ndarray               # (4, F) posterior std / prior std
+    vif: np.ndarray                  # (4, F) variance inflation of each feature among the others
+    cond: np.ndarray                 # (4,) condition number of the scaled design
+
+
+def fit(X: np.ndarray, Y: np.ndarray, prior: np.ndarray | None = None) -> Fit:
+    """Regularised least squares toward the physical ``prior`` (Bayesian, Gaussian prior).
+
+    Per wheel: ``(X'X / s^2 + T^-1) d = X' (y - X c0) / s^2`` for ``d = c - c0``, with
+    ``s^2 = NOISE_N^2 CORR_SAMPLES`` (the samples are correlated) and ``T`` the prior's
+    variances; a feature the data do not shrink below ``EXCITED_BELOW`` of its prior
+    std stays at the prior.  Without a prior: plain least squares (all features free).
+    """
+    n, _, F = X.shape
+    if prior is None:
+        coef = np.zeros((4, F))
+        for i in range(4):
+            coef[i], *_ = np.linalg.lstsq(X[:, i, :], Y[:, i], rcond=None)
+        return Fit(coef, np.ones((4, F), bool), np.zeros((4, F)), np.ones((4, F)), np.ones(4))
+    s2 = NOISE_N ** 2 * CORR_SAMPLES
+    coef = prior.copy()
+    excited = np.zeros((4, F), bool)
+    shrink = np.ones((4, F))
+    vif = np.full((4, F), np.inf)
+    cond = np.full(4, np.inf)
     for i in range(4):
-        coef[i], *_ = np.linalg.lstsq(X[:, i, :], Y[:, i], rcond=None)
-    return coef
+        tau = prior_std(prior[i])
+        free = tau > 0
+        A = X[:, i, free]
+        r = Y[:, i] - X[:, i, :] @ prior[i]
+        # excitation: the posterior std of each free coefficient against its prior std
+        H = A.T @ A / s2 + np.diag(1.0 / tau[free] ** 2)
+        post = np.sqrt(np.diag(np.linalg.inv(H)))
+        shrink[i, free] = post / tau[free]
+        # collinearity, reported: VIF from the correlation of the centred columns, and the condition
+        # number of the design scaled by the prior std (the units the fit moves in)
+        Ac = A - A.mean(axis=0)
+        sd = Ac.std(axis=0)
+        live = sd > 0
+        if live.sum() >= 2:
+            R = np.corrcoef(Ac[:, live], rowvar=False)
+            v = np.full(live.size, np.inf)
+            v[live] = np.diag(np.linalg.pinv(R))
+            vif[i, np.flatnonzero(free)] = v
+        else:
+            vif[i, np.flatnonzero(free)[live]] = 1.0
+        cond[i] = np.linalg.cond(A * tau[free])
+        ex = np.zeros(F, bool)
+        ex[np.flatnonzero(free)] = shrink[i, free] < EXCITED_BELOW
+        excited[i] = ex
+        if ex.any():
+            B = X[:, i, ex]
+            Hx = B.T @ B / s2 + np.diag(1.0 / tau[ex] ** 2)
+            coef[i, ex] = prior[i, ex] + np.linalg.solve(Hx, B.T @ r / s2)
+    return Fit(coef, excited, shrink, vif, cond)
 
 
 def errors(X: np.ndarray, Y: np.ndarray, S: np.ndarray, coef: np.ndarray) -> dict:
@@ -77,6 +162,26 @@ def errors(X: np.ndarray, Y: np.ndarray, S: np.ndarray, coef: np.ndarray) -> dic
     return {"rms_N": rms, "peak_N": np.max(np.abs(e), axis=0), "rms_pct_static": 100 * rms / static}
 
 
+def excitation_table(f: Fit) -> str:
+    lines = ["excitation (posterior/prior std, * = not excited: held at the vehicle description; VIF)",
+             f"  {'feature':20s} " + " ".join(f"{c:>13s}" for c in CORNERS)]
+    for j, name in enumerate(FEATURES):
+        if name == "const":
+            continue
+        cells = []
+        for i in range(4):
+            vif = f.vif[i, j]
+            v = "inf" if not np.isfinite(vif) else (f"{vif:.0f}" if vif < 1e4 else f"{vif:.0e}")
+            cells.append(f"{f.shrink[i, j]:.2f}{' ' if f.excited[i, j] else '*'} {v:>6s}")
+        lines.append(f"  {name:20s} " + " ".join(f"{c:>13s}" for c in cells))
+    lines.append("  condition number (prior-scaled): " + ", ".join(f"{c} {v:.0f}" for c, v in zip(CORNERS, f.cond)))
+    return "\n".join(lines)
+
+
+def not_excited(f: Fit, names=FEATURES) -> list[str]:
+    return [n for j, n in enumerate(FEATURES) if n in names and n != "const" and not f.excited[:, j].all()]
+
+
 def _table(name: str, err: dict) -> str:
     lines = [f"{name}"]
     lines.append(f"  {'wheel':6s} {'RMS (N)':>9s} {'peak (N)':>9s} {'RMS % static':>13s}")
@@ -85,7 +190,8 @@ def _table(name: str, err: dict) -> str:
     return "\n".join(lines)
 
 
-def write_toml(path: Path, cfg: ControllerConfig, coef: np.ndarray, pipe: Pipeline, source: str) -> None:
+def write_toml(path: Path, cfg: ControllerConfig, coef: np.ndarray, pipe: Pipeline, source: str,
+               validated: bool = True) -> None:
     veh = cfg.vehicle
     est = pipe.estimator.result
     lines = [
@@ -94,6 +200,10 @@ def write_toml(path: Path, cfg: ControllerConfig, coef: np.ndarray, pipe: Pipeli
         f"wheelbase_m = {veh.wheelbase_m!r}",
         f"track_m = {veh.track_m!r}",
         "unsprung_mass_kg = { " + ", ".join(f"{c} = {m!r}" for c, m in zip(CORNERS, veh.unsprung_mass_kg)) + " }",
+    ]
+    for k, v in veh.chassis.values:                 # the description the prior came from
+        lines.append(f"{k} = {v!r}" if not isinstance(v, str) else f'{k} = "{v}"')
+    lines += [
         "",
         "[estimator]",
         f"mode = {cfg.estimator.mode!r}",
@@ -103,6 +213,7 @@ def write_toml(path: Path, cfg: ControllerConfig, coef: np.ndarray, pipe: Pipeli
         "",
         "[calibration]",
         f'source = "{source}"',
+        f"validated = {'true' if validated else 'false'}",
         f"h_s_m = {cfg.mapping.h_s_m!r}",
     ]
     for i, c in enumerate(CORNERS):
@@ -114,34 +225,86 @@ def write_toml(path: Path, cfg: ControllerConfig, coef: np.ndarray, pipe: Pipeli
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        "calibrate", description="Fit the per-wheel normal-force mapping coefficients by least squares from a drive "
-                    "log with true_tire_fz_* columns, report training/validation errors per wheel and write "
-                    "a controller TOML with the calibration.",
-        epilog="Example: rt calibrate lap1.csv.gz --validate lap2.csv.gz -o vehicle.toml")
-    p.add_argument("train", help="training log with true_tire_fz_{fl,fr,rl,rr}_N")
-    p.add_argument("--validate", action="append", default=[], metavar="LOG", help="validation log (repeatable)")
+        "calibrate", description="Fit the per-wheel normal-force mapping to drive logs with wheel-force truth "
+                    "(true_tire_fz_* columns), pulled toward the physical mapping of the vehicle description "
+                    "(regularised least squares; features the drives do not excite stay at the description), "
+                    "validate it on other drives and write a controller TOML. Refused (exit 1, nothing "
+                    "written) when the drives do not identify the map or validation fails.",
+        epilog="Example: rt calibrate lap1.csv.gz --validate lap2.csv.gz -o vehicle.toml.  "
+               "Refusal rules: a wheel's validation RMS above --max-error %% of its static load; validation "
+               "more than 3x training (and above 1 %%); validation worse than the uncalibrated description; "
+               "sf_own, roll or pitch not excited on every wheel.  --force writes anyway, marked "
+               "validated = false (the output stays flagged uncalibrated).")
+    p.add_argument("train", nargs="+", help="training log(s) with true_tire_fz_{fl,fr,rl,rr}_N")
+    p.add_argument("--validate", action="append", default=[], metavar="LOG",
+                   help="validation log, not used for training (repeatable; at least one)")
     p.add_argument("-o", "--output", required=True, help="controller TOML to write")
-    p.add_argument("--config", help="start from this controller TOML (default: the sidecar's vehicle)")
+    p.add_argument("--config", help="start from this controller TOML (default: the first log's sidecar vehicle)")
     p.add_argument("--every", type=int, default=5, help="use every N-th row (default 5)")
+    p.add_argument("--max-error", type=float, default=3.0, metavar="PCT",
+                   help="largest validation RMS allowed, %% of the static load (default 3)")
+    p.add_argument("--force", action="store_true", help="write even when refused (marked validated = false)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     try:
-        log = read_log(args.train)
+        if not args.validate:
+            raise ValueError("give at least one --validate LOG: a drive not used for training (a calibration "
+                             "checked only on its own data can be worse than none)")
+        if not 0 < args.max_error <= 100 or args.every < 1:
+            raise ValueError("--max-error must be in (0, 100] %% and --every >= 1")
+        logs = [read_log(t) for t in args.train]
         cfg = load_config(args.config) if args.config else ControllerConfig(
-            vehicle=vehicle_from_sidecar(log.sidecar) or ControllerConfig().vehicle)
-        X, Y, S, _, pipe = collect(log, cfg, args.every)
-        coef = fit(X, Y)
-        print(_table(f"training: {log.path.name} ({X.shape[0]} samples)", errors(X, Y, S, coef)))
+            vehicle=vehicle_from_sidecar(logs[0].sidecar) or ControllerConfig().vehicle)
+        prior = np.asarray(cfg.vehicle.mapping().coef)
+        parts = [collect(log, cfg, args.every) for log in logs]
+        X = np.concatenate([p[0] for p in parts])
+        Y = np.concatenate([p[1] for p in parts])
+        S = np.concatenate([p[2] for p in parts])
+        pipe = parts[-1][4]
+        f = fit(X, Y, prior)
+        names = ", ".join(log.path.name for log in logs)
+        train_err = errors(X, Y, S, f.coef)
+        print(_table(f"training: {names} ({X.shape[0]} samples)", train_err))
+        print(excitation_table(f))
+        reasons = []
+        missing = not_excited(f, REQUIRED)
+        if missing:
+            reasons.append("the training drives do not identify " + "; ".join(
+                f"{n} (needs {EXCITE_HINT[n]})" for n in missing))
+        held = [n for n in not_excited(f) if n not in missing]
+        if held:
+            print("held at the vehicle description (not excited): " + "; ".join(
+                f"{n} (needs {EXCITE_HINT[n]})" for n in held))
         for v in args.validate:
             vlog = read_log(v)
             Xv, Yv, Sv, _, _ = collect(vlog, cfg, args.every)
-            print(_table(f"validation: {vlog.path.name}", errors(Xv, Yv, Sv, coef)))
+            ev = errors(Xv, Yv, Sv, f.coef)
+            e0 = errors(Xv, Yv, Sv, prior)
+            print(_table(f"validation: {vlog.path.name}", ev))
+            print("  uncalibrated (vehicle description): RMS % static "
+                  + ", ".join(f"{c} {x:.2f}" for c, x in zip(CORNERS, e0["rms_pct_static"])))
+            for i, c in enumerate(CORNERS):
+                pv, pt, p0 = ev["rms_pct_static"][i], train_err["rms_pct_static"][i], e0["rms_pct_static"][i]
+                if pv > args.max_error:
+                    reasons.append(f"{vlog.path.name}: {c} validation RMS {pv:.2f} % of static > {args.max_error:g} %")
+                elif pv > 3.0 * pt and pv > 1.0:
+                    reasons.append(f"{vlog.path.name}: {c} validation RMS {pv:.2f} % is {pv / pt:.1f}x training "
+                                   f"({pt:.2f} %): the fit does not carry over")
+                if pv > p0 * 1.05 and pv > 1.0:
+                    reasons.append(f"{vlog.path.name}: {c} validation RMS {pv:.2f} % is worse than the uncalibrated "
+                                   f"description's {p0:.2f} %")
         out = Path(args.output)
-        write_toml(out, cfg, coef, pipe, log.path.name)
+        if reasons:
+            print("rt calibrate: refused:\n  " + "\n  ".join(reasons), file=sys.stderr)
+            if not args.force:
+                print(f"rt calibrate: nothing written to {out} (--force writes it marked validated = false)",
+                      file=sys.stderr)
+                return 1
+        write_toml(out, cfg, f.coef, pipe, names, validated=not reasons)
         load_config(out)                       # what we wrote must load
-        print(f"wrote {out}")
+        print(f"wrote {out}" + (" (validated = false: refused, written because of --force)" if reasons else ""))
     except (LogError, ConfigError, ValueError) as e:
         print(f"rt calibrate: {e}", file=sys.stderr)
         return 2

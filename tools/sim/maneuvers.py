@@ -114,6 +114,29 @@ def constant_radius(seed: int, direction: str = "ccw", radius_m: float = 30.0,
     )
 
 
+def constant_radius_to(seed: int, ay_g: float = 0.6, radius_m: float = 40.0,
+                       duration_s: float | None = None) -> Maneuver:
+    """Constant radius, speed rising 0.1 m/s^2 until the path needs ``ay_g``, then held: no lift."""
+    v_max = math.sqrt(ay_g * 9.80665 * radius_m)
+    dur = duration_s or (5.0 + (v_max - 4.0) / 0.1 + 15.0)
+    return Maneuver(
+        name=f"constant-radius-{ay_g:g}g", duration_s=dur,
+        speed_ref=lambda t, s: min(4.0 + 0.1 * max(0.0, t - 5.0), v_max),
+        curvature=lambda s: 1.0 / radius_m, initial_speed_mps=4.0,
+        notes=f"R = {radius_m} m, speed rising 0.1 m/s^2 to {v_max:.1f} m/s ({ay_g:g} g), held 15 s")
+
+
+def ramp_to_lift(seed: int, duration_s: float | None = None, speed_mps: float = 22.0,
+                 rate_rad_s: float = math.radians(0.5)) -> Maneuver:
+    """Slowly increasing steer (0.5 deg/s road-wheel) at 80 km/h until a wheel lifts (or 40 s)."""
+    def steer(t: float, s: float) -> float:
+        return 0.0 if t < 3.0 else rate_rad_s * (t - 3.0)
+
+    return Maneuver(name="ramp-to-lift", duration_s=duration_s or 43.0, speed_ref=lambda t, s: speed_mps,
+                    steer=steer, initial_speed_mps=speed_mps, stop_after_lift_s=1.0,
+                    notes=f"{speed_mps * 3.6:.0f} km/h, road-wheel steer ramp {math.degrees(rate_rad_s):g} deg/s")
+
+
 def sine_sweep(seed: int, duration_s: float | None = None) -> Maneuver:
     dur = duration_s or 60.0
     f0, f1, amp = 0.2, 2.0, math.radians(2.5)
@@ -129,7 +152,7 @@ def sine_sweep(seed: int, duration_s: float | None = None) -> Maneuver:
                     initial_speed_mps=16.7, notes="60 km/h, 2.5 deg road-wheel, 0.2 -> 2 Hz")
 
 
-def double_lane_change(seed: int, duration_s: float | None = None) -> Maneuver:
+def double_lane_change(seed: int, duration_s: float | None = None, speed_mps: float = 16.7) -> Maneuver:
     # ISO 3888-1 layout: 15 m entry, 30 m offset 3.5 m, 25 m, 30 m back, exit
     s0, L1, L2, L3, off = 60.0, 30.0, 25.0, 30.0, 3.5
 
@@ -143,9 +166,10 @@ def double_lane_change(seed: int, duration_s: float | None = None) -> Maneuver:
         h = 0.5
         return (offset(s + h) - 2 * offset(s) + offset(s - h)) / (h * h)
 
-    return Maneuver(name="double-lane-change", duration_s=duration_s or 14.0,
-                    speed_ref=lambda t, s: 16.7, curvature=curvature, initial_speed_mps=16.7,
-                    notes="ISO 3888-1 geometry at 60 km/h", meta={"offset": offset})
+    kmh = round(speed_mps * 3.6)
+    return Maneuver(name="double-lane-change" + ("" if kmh == 60 else f"-{kmh}"), duration_s=duration_s or 14.0,
+                    speed_ref=lambda t, s: speed_mps, curvature=curvature, initial_speed_mps=speed_mps,
+                    notes=f"ISO 3888-1 geometry at {kmh} km/h", meta={"offset": offset})
 
 
 def fishhook(seed: int, duration_s: float | None = None, amplitude_rad: float = math.radians(7.0)) -> Maneuver:
@@ -269,7 +293,11 @@ MANEUVERS: dict[str, Callable[..., Maneuver]] = {
     "constant-radius-ccw": lambda seed, duration_s=None: constant_radius(seed, "ccw", duration_s=duration_s),
     "constant-radius-cw": lambda seed, duration_s=None: constant_radius(seed, "cw", duration_s=duration_s),
     "sine-sweep": sine_sweep,
+    "constant-radius-0.6g": constant_radius_to,
+    "ramp-to-lift": ramp_to_lift,
     "double-lane-change": double_lane_change,
+    "double-lane-change-70": lambda seed, duration_s=None: double_lane_change(seed, duration_s, 70 / 3.6),
+    "double-lane-change-80": lambda seed, duration_s=None: double_lane_change(seed, duration_s, 80 / 3.6),
     "fishhook": fishhook,
     "j-turn": j_turn,
     "dynamic-lap": dynamic_lap,

@@ -10,14 +10,20 @@ Model (ISO 8855 axes, SI units, small body angles):
   model per wheel (``mu Fz sin(C atan(B alpha))``, cornering stiffness proportional
   to load) and a friction-ellipse cap on drive/brake forces;
 * sprung body: heave, roll, pitch;
-* two beam axles (front and rear), each with heave and roll, carrying the wheels;
-  tyres with vertical stiffness and damping that can lift (``Fz >= 0``);
+* per axle either a beam axle (heave and roll, carrying both wheels) or independent
+  wheels (each wheel carrier its own vertical degree of freedom); tyres with
+  vertical stiffness and damping that can lift (``Fz >= 0``);
 * per corner a strut (spring, damper, Coulomb friction with a compression/rebound
-  asymmetry, bump stop) between body and axle at the spring track;
-* linkages: lateral forces reach the body through a Panhard rod (front, inclined,
-  so that the transfer differs between left and right turns) and an A-frame
-  (rear) at their roll-centre heights; longitudinal forces through arms at the
-  pitch-centre heights, inclined for anti-dive and anti-squat;
+  asymmetry, bump stop) between body and axle at the spring track (at the wheel for
+  independent wheels); an anti-roll bar per axle acting on the left-right travel
+  difference beside the struts;
+* linkages: lateral forces reach the body through a Panhard rod (front beam axle,
+  inclined, so that the transfer differs between left and right turns), an A-frame
+  (rear beam axle) or, for independent wheels, links whose lines of action pass
+  through the roll centre (each carries half the axle's lateral force and pushes
+  its wheel down or up by ``F h_rc / (B/2)``; the links carry the wheel carrier's
+  own lateral inertia); longitudinal forces through arms at the pitch-centre
+  heights, inclined for anti-dive and anti-squat;
 * aerodynamic drag at its own height, rolling resistance, road grade and bank, and
   road roughness under each wheel track.
 
@@ -60,21 +66,28 @@ def simulate(vehicle: Vehicle, maneuver: Maneuver, seed: int = 0, dt_s: float = 
     M = v.total_mass_kg
     hcg, hw = v.cg_height_m, v.wheel_radius_m
     y_cg = B / 2.0 - v.l_m                        # CG left of the centreline (ISO y)
+    indep = (v.front_independent, v.rear_independent)
+    k_arb = (v.arb_front_Npm, v.arb_rear_Npm)
+    s_ax = tuple(B if indep[j] else s_tr for j in range(2))   # strut spacing per axle
     # strut positions relative to the sprung CG (x forward, y left)
     xs = (a, a, -b, -b)
-    ys = (s_tr / 2 - y_cg, -s_tr / 2 - y_cg, s_tr / 2 - y_cg, -s_tr / 2 - y_cg)
+    ys = (s_ax[0] / 2 - y_cg, -s_ax[0] / 2 - y_cg, s_ax[1] / 2 - y_cg, -s_ax[1] / 2 - y_cg)
     side = (1.0, -1.0, 1.0, -1.0)                 # left +, right - on the axle
     ax_of = (0, 0, 1, 1)
     k_spring = (sp.spring_front_Npm,) * 2 + (sp.spring_rear_Npm,) * 2
     c_damp = (sp.damper_front_Nspm,) * 2 + (sp.damper_rear_Nspm,) * 2
     # static strut loads (preloads at static ride height) and tyre loads
-    share_l = (s_tr / 2 + y_cg) / s_tr
-    F0 = [ms * G * b / L * share_l, ms * G * b / L * (1 - share_l),
-          ms * G * a / L * share_l, ms * G * a / L * (1 - share_l)]
     Ft0 = [0.0] * 4
+    share_l = [(s_ax[j] / 2 + y_cg) / s_ax[j] for j in range(2)]
+    F0 = [ms * G * b / L * share_l[0], ms * G * b / L * (1 - share_l[0]),
+          ms * G * a / L * share_l[1], ms * G * a / L * (1 - share_l[1])]
     for j, (il, ir) in enumerate(((0, 1), (2, 3))):
+        if indep[j]:
+            Ft0[il] = F0[il] + v.unsprung_mass_kg[il] * G
+            Ft0[ir] = F0[ir] + v.unsprung_mass_kg[ir] * G
+            continue
         tot = F0[il] + F0[ir] + mu_ax[j] * G
-        diff = (s_tr / B) * (F0[il] - F0[ir])
+        diff = (s_ax[j] / B) * (F0[il] - F0[ir])
         Ft0[il], Ft0[ir] = (tot + diff) / 2, (tot - diff) / 2
     # tyre model
     C = v.tyre_shape_c
@@ -118,6 +131,10 @@ def simulate(vehicle: Vehicle, maneuver: Maneuver, seed: int = 0, dt_s: float = 
     zad = [0.0, 0.0]
     pa = [0.0, 0.0]
     pad = [0.0, 0.0]
+    zu = [0.0] * 4                                # independent wheel carriers: vertical position, rate
+    zud = [0.0] * 4
+    zudd = [0.0] * 4
+    Fj = [0.0] * 4                                # link (jacking) force on the body, independent wheels
     prev_road = [0.0] * 4
     lift = {c: None for c in CORNERS}
     first_lift_t = None
@@ -166,8 +183,11 @@ def simulate(vehicle: Vehicle, maneuver: Maneuver, seed: int = 0, dt_s: float = 
             j = ax_of[i]
             zb = z + ys[i] * phi - xs[i] * th
             zbd = zd + ys[i] * phid - xs[i] * thd
-            zs_ax = za[j] + side[i] * (s_tr / 2) * pa[j]
-            zs_axd = zad[j] + side[i] * (s_tr / 2) * pad[j]
+            if indep[j]:
+                zs_ax, zs_axd = zu[i], zud[i]
+            else:
+                zs_ax = za[j] + side[i] * (s_tr / 2) * pa[j]
+                zs_axd = zad[j] + side[i] * (s_tr / 2) * pad[j]
             c_ = zs_ax - zb
             cd = zs_axd - zbd
             comp[i] = c_
@@ -184,10 +204,19 @@ def simulate(vehicle: Vehicle, maneuver: Maneuver, seed: int = 0, dt_s: float = 
             hr = road.height(sw, side[i] > 0) if road is not None else 0.0
             hrd = (hr - prev_road[i]) / dt_s if k > 0 else 0.0
             prev_road[i] = hr
-            zw = za[j] + side[i] * (B / 2) * pa[j]
-            zwd = zad[j] + side[i] * (B / 2) * pad[j]
+            if indep[j]:
+                zw, zwd = zu[i], zud[i]
+            else:
+                zw = za[j] + side[i] * (B / 2) * pa[j]
+                zwd = zad[j] + side[i] * (B / 2) * pad[j]
             ft = Ft0[i] + v.tyre_rate_Npm * (hr - zw) + v.tyre_damping_Nspm * (hrd - zwd)
             Ft[i] = ft if ft > 0.0 else 0.0
+        # anti-roll bars: beside the struts (the load cells do not see them)
+        for j, (il, ir) in enumerate(((0, 1), (2, 3))):
+            if k_arb[j]:
+                f_bar = k_arb[j] * (comp[il] - comp[ir])
+                Fs[il] += f_bar
+                Fs[ir] -= f_bar
         # --- tyre horizontal forces ----------------------------------------------------
         vxe = vx if vx > 1.0 else 1.0
         alpha_f = delta - math.atan((vy + a * r) / vxe)
@@ -220,16 +249,21 @@ def simulate(vehicle: Vehicle, maneuver: Maneuver, seed: int = 0, dt_s: float = 
         FY_ax = (FYw[0] + FYw[1], FYw[2] + FYw[3])
         FX_ax = (FXw[0] + FXw[1], FXw[2] + FXw[3])
         F_lon = (FX_ax[0] - mu_ax[0] * axb - 0.5 * f_rr, FX_ax[1] - mu_ax[1] * axb - 0.5 * f_rr)
-        V_pan = F_lat[0] * tan_pan                               # rod's vertical component on the body
+        V_pan = 0.0 if indep[0] else F_lat[0] * tan_pan          # rod's vertical component on the body
         V_f = -F_lon[0] * tan_ad                                  # anti-dive
         V_r = F_lon[1] * tan_as                                   # anti-squat
+        # independent wheels: links through the roll centre push the body down on the inside
+        for j, (il, ir) in enumerate(((0, 1), (2, 3))):
+            if indep[j]:
+                jack = 0.5 * F_lat[j] * hrc[j] / (B / 2)
+                Fj[il], Fj[ir] = -jack, jack
         # --- body ----------------------------------------------------------------------
-        Fz_body = sum(Fs) + V_pan + V_f + V_r - ms_now * gn
-        Mx = (sum(ys[i] * Fs[i] for i in range(4)) + y_pan_body * V_pan
+        Fz_body = sum(Fs) + V_pan + V_f + V_r - ms_now * gn + Fj[0] + Fj[1] + Fj[2] + Fj[3]
+        Mx = (sum(ys[i] * Fs[i] for i in range(4)) + y_pan_body * V_pan - y_cg * (Fj[0] + Fj[1] + Fj[2] + Fj[3])
               + (hcg - hrc[0]) * F_lat[0] + (hcg - hrc[1]) * F_lat[1] + ms_now * gn * (hcg - h_ra) * phi)
         My = (-sum(xs[i] * Fs[i] for i in range(4)) - a * V_f + b * V_r - a * V_pan
               + (hpc[0] - hcg) * F_lon[0] + (hpc[1] - hcg) * F_lon[1] + (v.aero_height_m - hcg) * (-f_aero)
-              + ms_now * gn * hcg * 0.3 * th)
+              + ms_now * gn * hcg * 0.3 * th - a * (Fj[0] + Fj[1]) + b * (Fj[2] + Fj[3]))
         if ms_now != ms:                                          # payload weight at its position
             xp, yp, _ = v.payload_pos_m
             Mx += -yp * v.payload_kg * gn
@@ -242,6 +276,10 @@ def simulate(vehicle: Vehicle, maneuver: Maneuver, seed: int = 0, dt_s: float = 
         padd = [0.0, 0.0]
         for j, (il, ir) in enumerate(((0, 1), (2, 3))):
             Vj = (V_pan + V_f) if j == 0 else V_r
+            if indep[j]:
+                for i in (il, ir):
+                    zudd[i] = (Ft[i] - Fs[i] - Fj[i] - 0.5 * Vj - v.unsprung_mass_kg[i] * gn) / v.unsprung_mass_kg[i]
+                continue
             fz_a = Ft[il] + Ft[ir] - Fs[il] - Fs[ir] - Vj - mu_ax[j] * gn
             mx_a = ((B / 2) * (Ft[il] - Ft[ir]) - (s_tr / 2) * (Fs[il] - Fs[ir])
                     + (hrc[j] - hw) * F_lat[j] + hw * FY_ax[j])
@@ -257,7 +295,8 @@ def simulate(vehicle: Vehicle, maneuver: Maneuver, seed: int = 0, dt_s: float = 
                 out[f"strut_force_{c}_N"][k] = Fmeas[i]
                 out[f"strut_disp_{c}_m"][k] = comp[i]
                 out[f"az_body_{c}_mps2"][k] = gn * math.cos(phi) * math.cos(th) + zdd + ys[i] * phidd - xs[i] * thdd + bias_body[i]
-                out[f"az_unsprung_{c}_mps2"][k] = gn + zadd[j] + side[i] * (B / 2) * padd[j] + bias_unspr[i]
+                acc_u = zudd[i] if indep[j] else zadd[j] + side[i] * (B / 2) * padd[j]
+                out[f"az_unsprung_{c}_mps2"][k] = gn + acc_u + bias_unspr[i]
                 out[f"true_tire_fz_{c}_N"][k] = Ft[i]
             fz_road = gn + zdd
             out["ax_mps2"][k] = axb * math.cos(th) - fz_road * math.sin(th) - r * r * rx - rdot * ry + thdd * rz + bias_imu[0]
@@ -310,6 +349,10 @@ def simulate(vehicle: Vehicle, maneuver: Maneuver, seed: int = 0, dt_s: float = 
             za[j] += zad[j] * dt_s
             pad[j] += padd[j] * dt_s
             pa[j] += pad[j] * dt_s
+        for i in range(4):
+            if indep[ax_of[i]]:
+                zud[i] += zudd[i] * dt_s
+                zu[i] += zud[i] * dt_s
     # sensors sample every `every` integration steps; the rows of the log are those samples
     cols = {k_: arr[:n_done:every].copy() for k_, arr in out.items()}
     _add_sensor_noise(cols, v, rng)

@@ -102,6 +102,10 @@ class Vehicle:
     payload_kg: float = 0.0             # added at payload_time_s at payload_pos_m
     payload_time_s: float = math.inf
     payload_pos_m: tuple[float, float, float] = (-0.6, 0.0, 1.0)   # from the sprung CG, x y z
+    front_independent: bool = False     # False: a beam axle (the Defender's); True: each wheel on its own links
+    rear_independent: bool = False
+    arb_front_Npm: float = 0.0          # anti-roll bar, as a rate at the wheel (N/m of left-right difference)
+    arb_rear_Npm: float = 0.0
 
     @property
     def b_m(self) -> float:
@@ -114,6 +118,27 @@ class Vehicle:
     @property
     def total_mass_kg(self) -> float:
         return self.sprung_mass_kg + sum(self.unsprung_mass_kg)
+
+    def description(self) -> dict[str, Any]:
+        """The controller's ``[vehicle]`` description keys for this vehicle (see :func:`_description`)."""
+        return _description(self)
+
+    def loaded(self, payload_kg: float, pos_m: tuple[float, float, float] = (-1.0, 0.0, 0.15)) -> "Vehicle":
+        """The same vehicle carrying ``payload_kg`` from the start, at ``pos_m`` from the sprung CG
+        (x forward, y left, z up): mass, CG and inertias moved as a point mass moves them."""
+        if payload_kg <= 0:
+            return self
+        m0, m = self.sprung_mass_kg, self.sprung_mass_kg + payload_kg
+        xp, yp, zp = pos_m
+        dx, dy, dz = payload_kg * xp / m, payload_kg * yp / m, payload_kg * zp / m
+        # parallel-axis: the original body about the new CG plus the payload about it
+        roll = self.roll_inertia_kgm2 + m0 * (dy ** 2 + dz ** 2) + payload_kg * ((yp - dy) ** 2 + (zp - dz) ** 2)
+        pitch = self.pitch_inertia_kgm2 + m0 * (dx ** 2 + dz ** 2) + payload_kg * ((xp - dx) ** 2 + (zp - dz) ** 2)
+        yaw = self.yaw_inertia_kgm2 + payload_kg * (xp ** 2 + yp ** 2)
+        return dataclasses.replace(
+            self, name=f"{self.name} +{payload_kg:g} kg", sprung_mass_kg=m, a_m=self.a_m - dx, l_m=self.l_m - dy,
+            cg_height_m=self.cg_height_m + dz, roll_inertia_kgm2=roll, pitch_inertia_kgm2=pitch,
+            yaw_inertia_kgm2=yaw)
 
     def with_suspension(self, setting: str) -> "Vehicle":
         if setting not in ("soft", "hard"):
@@ -150,6 +175,7 @@ class Vehicle:
                 "wheelbase_m": self.wheelbase_m, "track_m": self.track_m,
                 "unsprung_mass_kg": dict(zip(("fl", "fr", "rl", "rr"), self.unsprung_mass_kg)),
                 "suspension_spring_track_m": self.suspension.spring_track_m,
+                **self.description(),
             },
             "truth": {
                 "sprung_mass_kg": self.sprung_mass_kg, "a_m": self.a_m, "l_m": self.l_m,
@@ -159,6 +185,32 @@ class Vehicle:
                 "payload_time_s": None if math.isinf(self.payload_time_s) else self.payload_time_s,
             },
         }
+
+
+def _description(v: Vehicle) -> dict[str, Any]:
+    """The controller's [vehicle] description of this vehicle (rt.stability.mapping.CHASSIS_KEYS):
+    what an engineer would read off its drawings, in the terms the mapping uses."""
+    sp = v.suspension
+    M, ms = v.total_mass_kg, v.sprung_mass_kg
+    d: dict[str, Any] = {"wheel_radius_m": v.wheel_radius_m,
+                         "yaw_inertia_kgm2": v.yaw_inertia_kgm2 * ms / M}     # the sprung body's share
+    for axle, indep, hrc, arb, tan_pc, share in (
+            ("front", v.front_independent, v.roll_centre_front_m, v.arb_front_Npm, math.tan(v.anti_dive_rad),
+             v.brake_front_share),
+            ("rear", v.rear_independent, v.roll_centre_rear_m, v.arb_rear_Npm, math.tan(v.anti_squat_rad),
+             1.0 - v.brake_front_share)):
+        d[f"suspension_{axle}"] = "independent" if indep else "beam"
+        if not indep:
+            d[f"spring_track_{axle}_m"] = sp.spring_track_m
+            d[f"axle_roll_inertia_{axle}_kgm2"] = v.axle_roll_inertia_kgm2
+            # the simulator locates a front beam axle by a Panhard rod (axle end 0.45 m left), a rear one by an A-frame
+            d[f"panhard_slope_{axle}"] = math.tan(v.panhard_angle_rad) if axle == "front" else 0.0
+            d[f"panhard_axle_end_{axle}_m"] = 0.45 if axle == "front" else 0.0
+        d[f"roll_centre_{axle}_m"] = hrc
+        d[f"pitch_centre_{axle}_m"] = v.wheelbase_m * tan_pc * share * M / ms      # anti-dive / anti-lift, braking
+        d[f"anti_roll_bar_{axle}_Npm"] = arb
+        d[f"strut_friction_{axle}_N"] = sp.friction_N * (1.0 + sp.friction_asym / 2)
+    return d
 
 
 def _merge(dc: Any, table: dict[str, Any], where: str) -> Any:
@@ -176,6 +228,10 @@ def _merge(dc: Any, table: dict[str, Any], where: str) -> Any:
             if not isinstance(val, (list, tuple)) or len(val) != len(cur):
                 raise ValueError(f"{where}.{key} = {val!r}: expected {len(cur)} numbers")
             changes[key] = tuple(float(v) for v in val)
+        elif isinstance(cur, bool):
+            if not isinstance(val, bool):
+                raise ValueError(f"{where}.{key} = {val!r}: expected true or false")
+            changes[key] = val
         elif isinstance(cur, str):
             changes[key] = str(val)
         else:
@@ -185,9 +241,46 @@ def _merge(dc: Any, table: dict[str, Any], where: str) -> Any:
     return dataclasses.replace(dc, **changes)
 
 
+#: Vehicles unlike the Defender (the default), for transfer tests of the mapping and warnings.
+#: Typical published-class figures, our choice, stated so that a reader can change them.
+PRESETS: dict[str, Vehicle] = {
+    "defender": Vehicle(),
+    # D-segment saloon: MacPherson front, multi-link rear, both with anti-roll bars, roll axis
+    # near the ground; SSF 1.4, so on a flat road it slides before it lifts a wheel
+    "saloon": Vehicle(
+        name="saloon (independent, anti-roll bars)", wheelbase_m=2.85, track_m=1.58, sprung_mass_kg=1420.0,
+        unsprung_mass_kg=(45.0, 45.0, 40.0, 40.0), a_m=1.25, l_m=0.79, cg_height_m=0.56,
+        roll_inertia_kgm2=520.0, pitch_inertia_kgm2=2300.0, yaw_inertia_kgm2=2600.0, axle_roll_inertia_kgm2=0.0,
+        wheel_radius_m=0.32, tyre_rate_Npm=230000.0, tyre_mu=1.0, tyre_cornering_per_rad=9.0,
+        roll_centre_front_m=0.06, roll_centre_rear_m=0.11, pitch_centre_front_m=0.10, pitch_centre_rear_m=0.15,
+        anti_dive_rad=math.radians(4.0), anti_squat_rad=math.radians(3.0), brake_front_share=0.7,
+        drive_front_share=1.0, aero_cda_m2=0.65, aero_height_m=0.55, steer_ratio=15.0,
+        front_independent=True, rear_independent=True, arb_front_Npm=26000.0, arb_rear_Npm=11000.0,
+        suspension=Suspension(spring_front_Npm=29000.0, spring_rear_Npm=26000.0, damper_front_Nspm=2300.0,
+                              damper_rear_Nspm=2100.0, friction_N=60.0, friction_asym=0.3,
+                              spring_track_m=1.58, bump_travel_m=0.08)),
+    # high-roof panel van: MacPherson front with a bar, leaf-sprung beam rear axle; high CG
+    "van": Vehicle(
+        name="van (independent front, beam rear, high CG)", wheelbase_m=3.66, track_m=1.72, sprung_mass_kg=2350.0,
+        unsprung_mass_kg=(55.0, 55.0, 110.0, 110.0), a_m=1.70, l_m=0.86, cg_height_m=1.02,
+        roll_inertia_kgm2=1500.0, pitch_inertia_kgm2=6400.0, yaw_inertia_kgm2=7600.0, axle_roll_inertia_kgm2=55.0,
+        wheel_radius_m=0.36, tyre_rate_Npm=300000.0, tyre_mu=0.95, tyre_cornering_per_rad=7.5,
+        roll_centre_front_m=0.09, roll_centre_rear_m=0.48, pitch_centre_front_m=0.12, pitch_centre_rear_m=0.30,
+        anti_dive_rad=math.radians(5.0), anti_squat_rad=math.radians(3.0), brake_front_share=0.68,
+        drive_front_share=1.0, aero_cda_m2=1.9, aero_height_m=1.2, steer_ratio=17.0,
+        front_independent=True, rear_independent=False, arb_front_Npm=30000.0, arb_rear_Npm=0.0,
+        suspension=Suspension(spring_front_Npm=36000.0, spring_rear_Npm=52000.0, damper_front_Nspm=2800.0,
+                              damper_rear_Nspm=3200.0, friction_N=110.0, friction_asym=0.3,
+                              spring_track_m=1.10, bump_travel_m=0.10)),
+}
+
+
 def load_vehicle(path: str | Path | None = None, suspension: str | None = None) -> Vehicle:
-    """The default vehicle, overridden by a TOML file's ``[vehicle]`` table (and sub-tables)."""
+    """The default vehicle, a preset (``defender``, ``saloon``, ``van``) or a TOML file's
+    ``[vehicle]`` table (and sub-tables) over the default."""
     v = Vehicle()
+    if path is not None and str(path) in PRESETS:
+        v, path = PRESETS[str(path)], None
     if path is not None:
         try:
             data = tomllib.loads(Path(path).read_text())
