@@ -274,6 +274,8 @@ class Diagnostics:
         st = c.stats
         return {"schema": "rt.diag.status/1", "version": __version__, "vehicle_id": self.cfg.vehicle_id,
                 "config_digest": self.digest, "config_source": c.config.source, "uptime_s": round(c.uptime_s, 3),
+                "mapping": {"source": c.config.mapping.source, "calibrated": c.config.mapping.calibrated,
+                            "defaulted": list(c.config.mapping.defaulted)},
                 "rate_hz": c.config.loop.rate_hz, "time_scale": c.config.loop.time_scale,
                 "counters": {"ticks": st.ticks, "overruns": st.overruns, "estimator_steps": st.estimator_steps,
                              "frozen_ticks": st.frozen_ticks, "unknown_ids": st.unknown_ids,

@@ -198,8 +198,10 @@ class Controller:
         fi = {f: i for i, f in enumerate(FEATURES)}
         coef = self.pipe.mapping.config.coef
         partner = (1, 0, 3, 2)
-        self._needs = tuple((c, partner[c]) if (coef[c][fi["sf_partner"]] or coef[c][fi["az_unsprung_partner"]])
-                            else (c,) for c in range(4))
+        self._needs = tuple((c, partner[c]) if (coef[c][fi["sf_partner"]] or coef[c][fi["az_unsprung_partner"]]
+                                                or coef[c][fi["arb"]]) else (c,) for c in range(4))
+        #: CONTROLLER_STATUS.MAP_UNCALIBRATED
+        self._uncalibrated = 0 if self.pipe.mapping.config.calibrated else 1
         self.outputs = {n: _Output(self.codec[n], self.codec[n].cycle_s, ph) for n, ph in OUTPUT_PHASE_S.items()}
         self._fill = {"STABILITY": self._fill_stability, "NORMAL_FORCES": self._fill_forces,
                       "ESTIMATES_MASS": self._fill_mass, "ESTIMATES_GEOMETRY": self._fill_geometry,
@@ -402,7 +404,8 @@ class Controller:
         v[0] = min(int(self.uptime_s), 1048575)
         v[1] = min(st.overruns, 65535)
         v[2] = self.stale_mask
-        v[3] = min(self.pipe.result.estimate.resets, 255)
+        v[3] = self._uncalibrated
+        v[4] = min(self.pipe.result.estimate.resets, 255)
 
     # --- the loop ---------------------------------------------------------------------
     def idle_window(self, timeout_s: float = 0.05) -> bool:

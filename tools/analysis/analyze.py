@@ -529,6 +529,8 @@ def summary_json(a: Analysis) -> dict[str, Any]:
         "estimator": main,
         "config": a.config.source,
         "backend": getattr(a.runs[main], "backend", "numpy"),
+        "mapping": {"source": a.config.mapping.source, "calibrated": a.config.mapping.calibrated,
+                    "defaulted": list(a.config.mapping.defaulted)},
     }
     out.update(s)
     if len(a.runs) > 1:
@@ -536,11 +538,14 @@ def summary_json(a: Analysis) -> dict[str, Any]:
     return out
 
 
-def print_report(a: Analysis, file=sys.stdout) -> None:
+def print_report(a: Analysis, file=None) -> None:
+    file = sys.stdout if file is None else file          # at call time: a captured stdout may be replaced
     names = list(a.runs)
     sc = a.scores
     print(f"\n{a.log.path.name}: {a.log.duration_s:.1f} s, {a.rows_used} rows, vehicle L = "
           f"{a.config.vehicle.wheelbase_m} m, B = {a.config.vehicle.track_m} m", file=file)
+    mp = a.config.mapping
+    print(f"normal-force mapping: {'calibrated' if mp.calibrated else 'UNCALIBRATED'} ({mp.source})", file=file)
     w = max(14, *(len(n) for n in names))
     print(f"{'':28s}" + "".join(f"{n:>{w}s}" for n in names), file=file)
 
