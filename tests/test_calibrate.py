@@ -62,6 +62,8 @@ def test_a_steady_cornering_calibration_is_refused_with_the_reason(tmp_path, cap
     assert "refused" in err and "do not identify" in err and "pitch" in err and not out.exists()
     assert main(["calibrate", paths[0], "-o", str(out)]) == 2          # validation is required
     assert "--validate" in capsys.readouterr().err and not out.exists()
+    assert main(["calibrate", paths[0], "--validate", paths[0], "-o", str(out)]) == 2   # ... on another drive
+    assert "used for training and validation" in capsys.readouterr().err and not out.exists()
     assert main(["calibrate", paths[0], "--validate", paths[1], "-o", str(out), "--force"]) == 0
     cfg = load_config(out)
     assert not cfg.mapping.calibrated
@@ -86,7 +88,7 @@ def test_cli_errors(tmp_path, capsys):
     log = read_log(DATA / "fishhook.csv.gz")
     cols = {k: v for k, v in log.columns.items() if not k.startswith("true_tire_fz")}
     p = write_log(tmp_path / "nofz.csv.gz", cols, log.sidecar)
-    assert main(["calibrate", str(p), "--validate", str(p), "-o", str(tmp_path / "v.toml")]) == 2
+    assert main(["calibrate", str(p), "--validate", str(DATA / "urban_20s_200hz.csv.gz"), "-o", str(tmp_path / "v.toml")]) == 2
     assert "true_tire_fz_fl_N" in capsys.readouterr().err
     bad = tmp_path / "bad.toml"
     bad.write_text("[calibration.fl]\nsf_own = 1.0\n")

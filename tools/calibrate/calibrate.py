@@ -1,12 +1,14 @@
-"""``rt calibrate TRAIN_LOG [--validate LOG ...] -o vehicle.toml``: fit the normal-force mapping.
+"""``rt calibrate TRAIN_LOG ... --validate LOG ... -o vehicle.toml``: fit the normal-force mapping.
 
-Runs the real-time pipeline over a log that has wheel-force-transducer truth
+Runs the real-time pipeline over logs that have wheel-force-transducer truth
 (``true_tire_fz_{c}_N``), builds the mapping features of :mod:`rt.stability.mapping`
 from the live sensors and the estimator's mass and CG at every ``--every``-th row, and
-fits the coefficients of each wheel by least squares [9.1.1].  Reports training and
-validation RMS and peak error per wheel, in N and as a share of the static load (the
-form of Tables 9.2-9.9), and writes the calibration, with the vehicle and the final
-estimates as the estimator's starting point, into a controller TOML.
+fits the coefficients of each wheel by least squares pulled toward the vehicle
+description's physical coefficients (:func:`fit`); features the drives do not excite
+stay at the description.  Reports training and validation RMS and peak error per wheel,
+in N and as a share of the static load (the form of Tables 9.2-9.9), the excitation of
+each feature, and writes the calibration, with the vehicle and the final estimates as
+the estimator's starting point, into a controller TOML -- or refuses (:func:`run`).
 """
 from __future__ import annotations
 
@@ -252,8 +254,12 @@ def run(args: argparse.Namespace) -> int:
         if not args.validate:
             raise ValueError("give at least one --validate LOG: a drive not used for training (a calibration "
                              "checked only on its own data can be worse than none)")
+        same = sorted({str(Path(v).resolve()) for v in args.validate} & {str(Path(t).resolve()) for t in args.train})
+        if same:
+            raise ValueError(f"{', '.join(same)}: used for training and validation; validate on a drive the fit "
+                             "has not seen")
         if not 0 < args.max_error <= 100 or args.every < 1:
-            raise ValueError("--max-error must be in (0, 100] %% and --every >= 1")
+            raise ValueError("--max-error must be in (0, 100] % and --every >= 1")
         logs = [read_log(t) for t in args.train]
         cfg = load_config(args.config) if args.config else ControllerConfig(
             vehicle=vehicle_from_sidecar(logs[0].sidecar) or ControllerConfig().vehicle)

@@ -74,7 +74,7 @@ def score_drive(log, cfg) -> dict:
                           veh.unsprung_mass_kg)
     e = run.normal_force_N[ok] - T[ok]
     pct = 100 * np.sqrt(np.mean(e ** 2, axis=0)) / static
-    w = s["stability"]["warnings"] if "stability" in s else s["warnings"]
+    w = s["warnings"]
     out = {"nf_rms_pct": [round(float(x), 2) for x in pct], "peak_ltr_true": round(_true_peak_ltr(log), 3),
            "lift_s": min(lifts) if lifts else None, "first_caution_s": w["first_caution_s"],
            "first_warning_s": w["first_warning_s"], "first_critical_s": w["first_critical_s"],
@@ -101,7 +101,9 @@ def _vehicle(vehicle: str, out_dir: pathlib.Path, ttl_model: str) -> dict:
     Xv, Yv, Sv, _, _ = cal.collect(val, desc)
     ev = cal.errors(Xv, Yv, Sv, f.coef)
     path = out_dir / f"{vehicle}.toml"
-    cal.write_toml(path, desc, f.coef, pipe, train.path.name)
+    # the refusal rules of rt calibrate that need no second fit: identified, and within 3 % on validation
+    validated = not cal.not_excited(f, cal.REQUIRED) and bool(np.all(ev["rms_pct_static"] <= 3.0))
+    cal.write_toml(path, desc, f.coef, pipe, train.path.name, validated=validated)
     calibrated = dataclasses.replace(load_config(path), stability=stab)
     rows = []
     for maneuver, seed in DRIVES:
@@ -111,7 +113,7 @@ def _vehicle(vehicle: str, out_dir: pathlib.Path, ttl_model: str) -> dict:
                          "calibrated": score_drive(log, calibrated), "uncalibrated": score_drive(log, desc)})
             print(f"{vehicle:9s} {rows[-1]['drive']:32s} cal {rows[-1]['calibrated']['nf_rms_pct']} "
                   f"uncal {rows[-1]['uncalibrated']['nf_rms_pct']}", file=sys.stderr, flush=True)
-    return {"vehicle": vehicle, "train": train.path.name, "validation_pct": [round(float(x), 2) for x in ev["rms_pct_static"]],
+    return {"vehicle": vehicle, "train": train.path.name, "validated": validated, "validation_pct": [round(float(x), 2) for x in ev["rms_pct_static"]],
             "not_excited": cal.not_excited(f), "rows": rows}
 
 

@@ -17,7 +17,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("maneuver", choices=sorted(MANEUVERS), metavar="MANEUVER",
                    help="one of: " + ", ".join(MANEUVERS))
     p.add_argument("-o", "--output", required=True, help="output log (.csv or .csv.gz); the sidecar .json goes beside it")
-    p.add_argument("--vehicle", help="vehicle TOML overriding the default ([vehicle] table)")
+    p.add_argument("--vehicle", help="a preset (defender, saloon, van) or a vehicle TOML overriding the default "
+                                     "([vehicle] table)")
+    p.add_argument("--load", type=float, default=0.0, metavar="KG",
+                   help="payload carried from the start, 1 m behind the sprung CG and 0.15 m above it")
     p.add_argument("--suspension", choices=("soft", "hard"), help="suspension setting (default soft)")
     p.add_argument("--seed", type=int, default=1, help="seed for road, traffic and sensor noise (default 1)")
     p.add_argument("--duration", type=float, help="seconds (default: the maneuver's own)")
@@ -38,6 +41,10 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         veh = load_vehicle(args.vehicle, args.suspension)
+        if args.load:
+            if not 0 < args.load <= 0.5 * veh.sprung_mass_kg:
+                raise ValueError(f"--load {args.load:g}: must be in (0, {0.5 * veh.sprung_mass_kg:g}] kg")
+            veh = veh.loaded(args.load)
         if args.payload:
             if args.payload_time is None:
                 raise ValueError("--payload needs --payload-time (when to add it)")
