@@ -57,15 +57,30 @@ def test_dry_run_prints_candump_lines_with_filters_window_and_loops(capsys):
     assert ids and not ids & {"100", "101", "102", "103"}            # 0x10x rejected
 
 
-def test_can_log_replays_with_its_own_timing_and_channel_mapping(tmp_path, capsys):
+def test_can_log_replays_with_its_own_timing_and_canplayer_assignments(tmp_path, capsys):
     p = tmp_path / "raw.log"
     p.write_text("(1000.000000) can1 123#0102030405060708\n"
                  "(1000.010000) can2 124#AA\n"
                  "(1000.020000) can1 12345678#DEADBEEF\n")
-    assert main(["replay", str(p), "--dry-run", "--map", "can1=vcan0"]) == 0
-    out = capsys.readouterr().out.splitlines()
-    assert out == ["(1000.000000) vcan0 123#0102030405060708", "(1000.010000) can2 124#AA",
-                   "(1000.020000) vcan0 12345678#DEADBEEF"]
+    # no assignment: every frame on its own log interface, timestamps as candump -L writes them
+    assert main(["replay", str(p), "--dry-run"]) == 0
+    assert capsys.readouterr().out.splitlines() == [
+        "(0000001000.000000) can1 123#0102030405060708", "(0000001000.010000) can2 124#AA",
+        "(0000001000.020000) can1 12345678#DEADBEEF"]
+    # canplayer's write-if=log-if: can1's frames go to vcan0, and can2 (not assigned) is not sent
+    for args in (["vcan0=can1"], ["--map", "vcan0=can1"]):
+        assert main(["replay", str(p), "--dry-run", *args]) == 0
+        cap = capsys.readouterr()
+        assert cap.out.splitlines() == ["(0000001000.000000) vcan0 123#0102030405060708",
+                                        "(0000001000.020000) vcan0 12345678#DEADBEEF"]
+        assert "1 frame(s) on log interfaces without an assignment not sent" in cap.err
+    # two assignments, one to stdout-named output; --channel sends everything to one channel
+    assert main(["replay", str(p), "--dry-run", "vcan0=can1", "vcan1=can2"]) == 0
+    assert [ln.split()[1] for ln in capsys.readouterr().out.splitlines()] == ["vcan0", "vcan1", "vcan0"]
+    assert main(["replay", str(p), "--dry-run", "--channel", "vcan9"]) == 0
+    assert {ln.split()[1] for ln in capsys.readouterr().out.splitlines()} == {"vcan9"}
+    assert main(["replay", str(p), "--dry-run", "vcan0=can1", "vcan1=can1"]) == 2
+    assert "assigned twice" in capsys.readouterr().err
 
 
 def test_play_on_a_virtual_bus_sends_every_frame_in_order_never_early(tmp_path):
@@ -137,8 +152,9 @@ def test_stall_policy_reanchors_instead_of_bursting_the_backlog(policy):
 
 
 @pytest.mark.parametrize("content, match", [
-    ("(1000.0) can0 12G#00\n", "cannot read CAN log"),
-    ("", "no data frames"),
+    ("(1000.0) can0 123#00\n(1000.1) can0 12G#00\n", "bad.log:2: not a candump -L line"),
+    ("(1000.0) can0 123#0\n", "bad.log:1: data '0' is not whole hex bytes"),
+    ("", "empty file"),
 ])
 def test_bad_can_log_is_a_clear_error(tmp_path, capsys, content, match):
     p = tmp_path / "bad.log"

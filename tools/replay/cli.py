@@ -12,8 +12,10 @@ from __future__ import annotations
 
 import argparse
 import gzip
+import math
 import re
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,6 +36,16 @@ class Source:
     t0_abs: float            # absolute time of the first frame (for the recorded candump timestamps)
     kind: str
     notes: list[str]
+    msgs: list | None = None  # CAN logs: every frame as read (flags: FD, BRS, ESI, remote, error; channel)
+
+    def message(self, i: int):
+        """Frame ``i`` as a ``can.Message`` with every flag (a drive log's: classic data frames)."""
+        import can
+
+        m = self.msgs[i] if self.msgs is not None else None
+        if m is None:
+            return can.Message(arbitration_id=int(self.ids[i]), data=self.payloads[i], is_extended_id=self.extended[i])
+        return m
 
 
 def parse_filter(spec: str) -> tuple[int, int, bool]:
@@ -55,6 +67,8 @@ def _passes(fid: int, filters: list[tuple[int, int, bool]]) -> bool:
 
 
 def _is_drive_log(path: Path) -> bool:
+    if str(path) == "-" or path.is_dir():
+        return False
     name = path.name.lower()
     if not (name.endswith(".csv") or name.endswith(".csv.gz")):
         return False
@@ -65,11 +79,14 @@ def _is_drive_log(path: Path) -> bool:
 
 
 def load_source(path: str | Path, dbc: str | None = None, start_s: float | None = None, end_s: float | None = None,
-                filters: list[tuple[int, int, bool]] | None = None) -> Source:
+                filters: list[tuple[int, int, bool]] | None = None, allow_truncated: bool = False) -> Source:
+    from .frames import log_if
+
     p = Path(path)
-    if not p.exists():
+    if str(path) != "-" and not p.exists():
         raise ValueError(f"{p}: no such file")
     notes: list[str] = []
+    msgs = None
     if _is_drive_log(p):
         from rt.drivers.codec import DEFAULT_DBC, Codec
         from rt.drivers.logmap import SIGNAL_COLUMNS
@@ -93,42 +110,25 @@ def load_source(path: str | Path, dbc: str | None = None, start_s: float | None 
         ext = [False] * len(ft)
         t0 = float(log.t_s[0])
         kind = "drive log"
+        msgs = [None] * len(t)
     else:
-        import can
+        from .frames import read_messages
 
-        if p.suffix.lower() not in RAW_SUFFIXES + (".csv",):
-            raise ValueError(f"{p}: unknown log type (drive log .csv/.csv.gz, or CAN log {', '.join(RAW_SUFFIXES)}, "
-                             f".csv)")
-        ts, idl, payloads, chans, ext = [], [], [], [], []
-        skipped = 0
-        try:
-            for m in can.LogReader(str(p)):
-                if m.is_error_frame or m.is_remote_frame:
-                    skipped += 1
-                    continue
-                ts.append(m.timestamp)
-                idl.append(m.arbitration_id)
-                payloads.append(bytes(m.data))
-                chans.append(None if m.channel is None else str(m.channel))
-                ext.append(bool(m.is_extended_id))
-        except Exception as e:  # the readers raise ValueError, struct.error, ... on a malformed line
-            raise ValueError(f"{p}: cannot read CAN log after {len(ts)} frame(s): {type(e).__name__}: {e}") from None
-        if not ts:
-            raise ValueError(f"{p}: no data frames in the log")
-        if skipped:
-            notes.append(f"{skipped} error/remote frame(s) not replayed")
-        t = np.asarray(ts, dtype=float)
-        order = np.argsort(t, kind="stable")
-        if (order != np.arange(t.size)).any():
+        msgs, more = read_messages(p, allow_truncated)
+        notes += more
+        if not msgs:
+            raise ValueError(f"{p}: no frames in the log")
+        ts = np.asarray([m.timestamp for m in msgs], dtype=float)
+        order = np.argsort(ts, kind="stable")
+        if (order != np.arange(ts.size)).any():
             notes.append("frames were not in time order: sorted")
-        t = t[order]
-        idl = [idl[i] for i in order]
-        payloads = [payloads[i] for i in order]
-        chans = [chans[i] for i in order]
-        ext = [ext[i] for i in order]
-        t0 = float(t[0])
-        t = t - t0
-        ids = np.asarray(idl, dtype=np.int64)
+            msgs = [msgs[i] for i in order]
+        t0 = float(ts[order[0]])
+        t = ts[order] - t0
+        ids = np.asarray([m.arbitration_id for m in msgs], dtype=np.int64)
+        payloads = [bytes(m.data or b"") for m in msgs]
+        chans = [None if m.channel is None else log_if(m.channel, "") for m in msgs]
+        ext = [bool(m.is_extended_id) for m in msgs]
         kind = "CAN log"
     keep = np.ones(len(t), dtype=bool)
     if start_s is not None:
@@ -145,7 +145,8 @@ def load_source(path: str | Path, dbc: str | None = None, start_s: float | None 
         payloads = [payloads[i] for i in idx]
         chans = [chans[i] for i in idx]
         ext = [ext[i] for i in idx]
-    return Source(np.asarray(t, dtype=float), np.asarray(ids), payloads, chans, ext, t0, kind, notes)
+        msgs = [msgs[i] for i in idx]
+    return Source(np.asarray(t, dtype=float), np.asarray(ids), payloads, chans, ext, t0, kind, notes, msgs)
 
 
 # ---------------------------------------------------------------------------------------
@@ -154,50 +155,94 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     s = p.add_subparsers(dest="replay_command", metavar="{play,convert,decode}")
     pl = s.add_parser("play", help="send a log onto a bus (the default: 'rt replay LOG' means 'rt replay play LOG')",
                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    pl.add_argument("log", help="drive log (.csv/.csv.gz) or CAN log (.log candump -L, .asc, .blf, .trc, .csv)")
-    pl.add_argument("--interface", default="virtual", choices=("socketcan", "virtual", "udp_multicast"))
-    pl.add_argument("--channel", help="target channel: vcan0 / can0 (socketcan, default vcan0), a virtual channel or a "
-                                      "multicast group (default 'rt': python-can's default group)")
-    pl.add_argument("--map", action="append", default=[], metavar="SRC=DST",
-                    help="CAN logs: send frames recorded on SRC to channel DST (repeatable), as canplayer's vcan0=can0")
+    pl.add_argument("args", nargs="*", metavar="LOG [WRITE-IF=LOG-IF ...]",
+                    help="the log (drive log .csv/.csv.gz, or CAN log: candump -L .log, .asc, .blf, .trc, python-can "
+                         ".csv; .gz for the text ones), then canplayer's interface assignments: vcan0=can1 sends "
+                         "what the log recorded on can1 to vcan0; once any is given only the assigned log interfaces "
+                         "are sent; stdout=can1 prints them")
+    pl.add_argument("-I", "--infile", metavar="FILE", help="the log, as canplayer's -I ('-' = candump -L on stdin)")
+    pl.add_argument("--interface", default="virtual", metavar="NAME",
+                    help="any python-can interface: socketcan, virtual, udp_multicast, pcan, kvaser, vector, "
+                         "slcan, ... (python-can's list)")
+    pl.add_argument("--channel", help="send every frame to this channel, whatever the log recorded it on (default: "
+                                      "each frame to its own log interface; a frame without one to vcan0 on "
+                                      "socketcan, 'rt' on virtual)")
+    pl.add_argument("--bus-kwarg", action="append", default=[], metavar="KEY=VALUE",
+                    help="passed to can.Bus (repeatable), e.g. bitrate=500000")
+    pl.add_argument("--fd", action="store_true", help="open the bus in CAN FD mode (FD frames are not sent without it)")
+    pl.add_argument("--data-bitrate", type=int, help="CAN FD data-phase bitrate, for interfaces that take one")
+    pl.add_argument("--error-frames", action="store_true",
+                    help="send the log's error frames too (only some interfaces can; counted when refused)")
+    pl.add_argument("--map", action="append", default=[], metavar="WRITE-IF=LOG-IF",
+                    help="an interface assignment as canplayer's (repeatable), the same as a positional one")
     pl.add_argument("--filter", action="append", default=[], metavar="ID:MASK",
                     help="hex id:mask to accept, id~mask to reject (repeatable)")
-    pl.add_argument("--loop", type=int, default=1, help="play the log this many times (0 = forever)")
+    pl.add_argument("-l", "--loop", default="1", metavar="N|i",
+                    help="play the log N times; 'i' (or 0) loops forever, as canplayer's -l")
+    pl.add_argument("-n", "--count", type=int, help="send only the first COUNT frames (canplayer's -n)")
+    pl.add_argument("-t", "--ignore-timestamps", action="store_true",
+                    help="ignore the log's timestamps: one frame every --gap ms (canplayer's -t)")
+    pl.add_argument("-g", "--gap", type=float, default=1.0, metavar="MS", help="the gap with -t, in ms")
+    pl.add_argument("-s", "--skip-gaps", type=float, metavar="S",
+                    help="a pause in the log longer than S seconds is skipped (canplayer's -s)")
+    pl.add_argument("-x", "--no-loopback", action="store_true",
+                    help="socketcan: disable local loopback of the sent frames (canplayer's -x)")
+    pl.add_argument("-v", "--verbose", action="store_true", help="print every sent frame (candump -L) on stdout")
     pl.add_argument("--start", type=float, help="first second of the log to play (from the log's start)")
     pl.add_argument("--end", type=float, help="last second of the log to play")
     pl.add_argument("--speed", type=float, default=1.0, help="time factor: 2 plays twice as fast, 0.05 twenty times slower")
     pl.add_argument("--stall-policy", choices=("reanchor", "burst"), default="reanchor",
                     help="after a stall longer than --stall-ms: re-anchor the schedule, or burst the backlog")
     pl.add_argument("--stall-ms", type=float, default=10.0)
+    pl.add_argument("--allow-truncated", action="store_true",
+                    help="replay what a truncated BLF holds (and say how much was lost) instead of refusing it")
     pl.add_argument("--dbc", help="DBC for drive logs (default: the shipped dbc/rt.dbc)")
     pl.add_argument("--drop", action="append", default=[], metavar="ID@FROM[-TO]",
                     help="fault injection: do not send hex ID from FROM s (to TO s), e.g. 102@5-8")
-    pl.add_argument("--record", help="capture everything on the bus (replayed frames and the controller's outputs) "
-                                     "to this candump -L log")
+    pl.add_argument("--record", help="capture everything on the sent-to buses (replayed frames and the controller's "
+                                     "outputs) to this log (.log candump -L, or any format convert writes)")
     pl.add_argument("--dry-run", action="store_true", help="print candump -L lines to stdout instead of sending")
     pl.add_argument("--report-json", help="write the timing report to this file")
     pl.add_argument("--no-progress", action="store_true")
     pl.set_defaults(func=_play)
-    cv = s.add_parser("convert", help="drive log -> CAN log (.log candump -L, .asc, .blf, .csv, .trc)")
+    cv = s.add_parser("convert", help="drive log or CAN log -> CAN log (.log candump -L, .asc, .blf, .csv, .trc; "
+                                      ".gz for the text ones), every frame kind, FD and channel kept")
     cv.add_argument("src")
     cv.add_argument("dst")
     cv.add_argument("--dbc")
-    cv.add_argument("--channel", default="vcan0", help="channel name written into the CAN log")
+    cv.add_argument("--channel", default="vcan0", help="channel for frames that have none (a drive log's)")
+    cv.add_argument("--allow-truncated", action="store_true", help="convert what a truncated BLF holds")
     cv.set_defaults(func=_convert)
     dc = s.add_parser("decode", help="CAN log -> drive log (LOG_FORMAT.md)")
     dc.add_argument("src")
     dc.add_argument("-o", "--output", required=True, help="drive log to write (.csv or .csv.gz; sidecar .json beside it)")
     dc.add_argument("--dbc")
+    dc.add_argument("--allow-truncated", action="store_true", help="decode what a truncated BLF holds")
     dc.add_argument("--rate-hz", type=float, default=1000.0,
                     help="row rate of the drive log: each row holds the last sample of each signal in its period")
     dc.set_defaults(func=_decode)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
 
 
+_TAKES_VALUE = {"-I", "--infile", "--interface", "--channel", "--bus-kwarg", "--data-bitrate", "--map", "--filter",
+                "-l", "--loop", "-n", "--count", "-g", "--gap", "-s", "--skip-gaps", "--start", "--end", "--speed",
+                "--stall-policy", "--stall-ms", "--dbc", "--drop", "--record", "--report-json"}
+
+
 def fix_argv(argv: list[str]) -> list[str]:
-    """``rt replay LOG ...`` is ``rt replay play LOG ...``."""
+    """``rt replay LOG ...`` is ``rt replay play LOG ...``; canplayer's interface assignments
+    may come anywhere after the options (as canplayer takes them): they become ``--map``."""
     if len(argv) >= 2 and argv[0] == "replay" and argv[1] not in ("play", "convert", "decode", "-h", "--help"):
-        return ["replay", "play"] + argv[1:]
+        argv = ["replay", "play"] + argv[1:]
+    if len(argv) >= 2 and argv[:2] == ["replay", "play"]:
+        out, prev = argv[:2], ""
+        for tok in argv[2:]:
+            if "=" in tok and not tok.startswith("-") and prev not in _TAKES_VALUE:
+                out += ["--map", tok]
+            else:
+                out.append(tok)
+            prev = tok
+        return out
     return argv
 
 
@@ -208,89 +253,198 @@ def _parse_drop(spec: str) -> tuple[int, float, float]:
     return int(m.group(1), 16), float(m.group(2)), float(m.group(3)) if m.group(3) else float("inf")
 
 
+def _bus_kwargs(specs: list[str]) -> dict:
+    out = {}
+    for spec in specs:
+        if "=" not in spec:
+            raise ValueError(f"--bus-kwarg {spec!r}: expected KEY=VALUE, e.g. bitrate=500000")
+        k, v = spec.split("=", 1)
+        low = v.lower()
+        if low in ("true", "false"):
+            out[k] = low == "true"
+        else:
+            try:
+                out[k] = int(v, 0)
+            except ValueError:
+                try:
+                    out[k] = float(v)
+                except ValueError:
+                    out[k] = v
+    return out
+
+
+def _args(a: argparse.Namespace) -> tuple[str, dict[str, str]]:
+    """The log and canplayer's interface assignments ``write-if=log-if`` -> {log-if: write-if}."""
+    logs = [x for x in a.args if "=" not in x]
+    specs = [x for x in a.args if "=" in x] + list(a.map)
+    if a.infile is not None:
+        logs = [a.infile] + logs
+    if len(logs) != 1:
+        raise ValueError("give one log (LOG or -I FILE)" if not logs else f"one log at a time, got {logs}")
+    assign: dict[str, str] = {}
+    for spec in specs:
+        w, _, lg = spec.partition("=")
+        if not w or not lg:
+            raise ValueError(f"assignment {spec!r}: expected WRITE-IF=LOG-IF as canplayer's, e.g. vcan0=can1")
+        if lg in assign:
+            raise ValueError(f"assignment {spec!r}: log interface {lg} is assigned twice")
+        assign[lg] = w
+    return logs[0], assign
+
+
+def _speed(v: float) -> float:
+    if not (math.isfinite(v) and 1e-6 <= v <= 1e6):
+        raise ValueError(f"--speed {v}: must be a number in [1e-6, 1e6] (2 plays twice as fast)")
+    return v
+
+
 def _play(a: argparse.Namespace) -> int:
     import can
 
-    from .player import play
+    from .frames import candump_line
+    from .player import RecordWriter, play
 
-    if a.channel is None:
-        a.channel = "vcan0" if a.interface == "socketcan" or a.dry_run else "rt"
     try:
+        log, assign = _args(a)
         filters = [parse_filter(f) for f in a.filter]
         drops = [_parse_drop(d) for d in a.drop]
-        mapping = {}
-        for spec in a.map:
-            if "=" not in spec:
-                raise ValueError(f"--map {spec!r}: expected SRC=DST, e.g. vcan0=can0")
-            src, dst = spec.split("=", 1)
-            mapping[src] = dst
-        if a.speed <= 0:
-            raise ValueError(f"--speed {a.speed}: must be positive")
-        if a.loop < 0:
-            raise ValueError(f"--loop {a.loop}: must be >= 0")
-        src = load_source(a.log, a.dbc, a.start, a.end, filters)
+        _speed(a.speed)
+        loops = 0 if a.loop in ("i", "0") else int(a.loop) if a.loop.isdigit() else -1
+        if loops < 0:
+            raise ValueError(f"--loop {a.loop}: a count >= 1, or i for forever")
+        if a.count is not None and a.count < 1:
+            raise ValueError(f"-n {a.count}: must be >= 1")
+        if not (0 <= a.gap <= 60_000):
+            raise ValueError(f"--gap {a.gap}: milliseconds in [0, 60000]")
+        if a.skip_gaps is not None and not (a.skip_gaps > 0 and math.isfinite(a.skip_gaps)):
+            raise ValueError(f"--skip-gaps {a.skip_gaps}: seconds > 0")
+        if a.interface not in can.interfaces.VALID_INTERFACES:
+            raise ValueError(f"--interface {a.interface!r}: not a python-can interface; one of "
+                             f"{', '.join(sorted(can.interfaces.VALID_INTERFACES))}")
+        kwargs = _bus_kwargs(a.bus_kwarg)
+        src = _stdin_source(a, filters) if log == "-" else load_source(log, a.dbc, a.start, a.end, filters,
+                                                                        allow_truncated=a.allow_truncated)
     except ValueError as e:
         print(f"rt replay: {e}", file=sys.stderr)
         return 2
     for n in src.notes:
         print(f"rt replay: note: {n}", file=sys.stderr)
+    default = a.channel or ("vcan0" if a.interface == "socketcan" or a.dry_run else "rt")
     keep = np.ones(len(src.t_s), dtype=bool)
     for fid, t0, t1 in drops:
         keep &= ~((src.ids == fid) & (src.t_s >= t0) & (src.t_s < t1))
-    idx = np.nonzero(keep)[0]
-    t = src.t_s[idx]
-    ids = src.ids[idx]
-    payloads = [src.payloads[i] for i in idx]
-    chans = [src.channels[i] for i in idx]
-    ext = [src.extended[i] for i in idx]
+    # where each frame goes: canplayer's assignments, else --channel, else its own log interface
+    dest: list[str | None] = []
+    for i in range(len(src.t_s)):
+        lg = src.channels[i] or default
+        if assign:
+            dest.append(assign.get(lg))
+        else:
+            dest.append(a.channel or lg)
+    unassigned = sum(1 for i in range(len(dest)) if keep[i] and dest[i] is None)
+    idx = [i for i in range(len(dest)) if keep[i] and dest[i] is not None]
+    msgs = [src.message(i) for i in idx]
+    dest = [dest[i] for i in idx]
+    t = np.asarray([float(src.t_s[i]) for i in idx])
+    if a.ignore_timestamps:
+        t = np.arange(len(idx)) * a.gap / 1000.0
+    elif a.skip_gaps is not None and len(t) > 1:
+        d = np.diff(t)
+        d[d > a.skip_gaps] = 0.0
+        t = np.concatenate([[0.0], np.cumsum(d)])
+    if unassigned:
+        print(f"rt replay: note: {unassigned} frame(s) on log interfaces without an assignment not sent "
+              f"(assigned: {', '.join(f'{w}={lg}' for lg, w in assign.items())})", file=sys.stderr)
+    if not idx:
+        print("rt replay: no frames to send", file=sys.stderr)
+        return 2
+    out = sys.stdout
     if a.dry_run:
-        out = sys.stdout
         try:
-            for k in range(max(a.loop, 1)):
-                span = (float(t[-1]) + 1e-3) * k
-                for i in range(len(t)):
-                    ch = mapping.get(chans[i], chans[i]) if chans[i] else a.channel
-                    fid = f"{ids[i]:08X}" if ext[i] else f"{ids[i]:03X}"
-                    out.write(f"({src.t0_abs + span + t[i]:.6f}) {ch} {fid}#{payloads[i].hex().upper()}\n")
+            k = written = 0
+            span = float(t[-1]) + 1e-3
+            while (loops == 0 or k < loops) and (a.count is None or written < a.count):
+                for i, m in enumerate(msgs):
+                    if a.count is not None and written >= a.count:
+                        break
+                    m2 = _at(m, src.t0_abs + span * k + float(t[i]))
+                    out.write(candump_line(m2, dest[i]) + "\n")
+                    written += 1
+                k += 1
             out.flush()
         except BrokenPipeError:          # e.g. piped into head: stop quietly
             sys.stderr.close()
         return 0
-    targets = sorted({mapping.get(c, c) if c else a.channel for c in chans} or {a.channel})
-    if len(targets) > 1 and a.interface != "virtual" and a.interface != "socketcan":
-        print("rt replay: --map to several channels needs socketcan or virtual", file=sys.stderr)
+    # kinds the bus cannot carry: said up front, counted, not sent
+    n_fd = sum(1 for m in msgs if m.is_fd)
+    n_err = sum(1 for m in msgs if m.is_error_frame)
+    skip = {"fd_without_--fd": n_fd if not a.fd else 0, "error_frames": n_err if not a.error_frames else 0}
+    if skip["fd_without_--fd"]:
+        print(f"rt replay: note: {n_fd} CAN FD frame(s) not sent: the bus is classic (give --fd)", file=sys.stderr)
+    if skip["error_frames"]:
+        print(f"rt replay: note: {n_err} error frame(s) not sent (give --error-frames where the interface can "
+              "send them)", file=sys.stderr)
+    sel = [i for i, m in enumerate(msgs) if not ((m.is_fd and not a.fd) or (m.is_error_frame and not a.error_frames))]
+    if not sel:
+        print("rt replay: nothing the bus can carry", file=sys.stderr)
+        return 2
+    # sent without the log's channel: socketcan would otherwise sendto() the log's interface name
+    msgs = [_at(msgs[i], msgs[i].timestamp, channel=None) for i in sel]
+    dest = [dest[i] for i in sel]
+    t = t[sel]
+    targets = sorted({d for d in dest if d != "stdout"})
+    if a.interface == "socketcan":
+        kwargs.setdefault("local_loopback", not a.no_loopback)
+    if a.fd:
+        kwargs.setdefault("fd", True)
+    if a.data_bitrate:
+        kwargs.setdefault("data_bitrate", a.data_bitrate)
+    buses: dict[str, can.BusABC] = {}
+    rec_buses: list = []
+    rec_writer = None
     try:
-        buses = {ch: can.Bus(interface=a.interface, channel=_group(a.interface, ch), receive_own_messages=False)
-                 for ch in targets}
-        rec_bus = rec_writer = None
+        for ch in targets:
+            buses[ch] = can.Bus(interface=a.interface, channel=_group(a.interface, ch), receive_own_messages=False,
+                                **kwargs)
         if a.record:
-            rec_bus = can.Bus(interface=a.interface, channel=_group(a.interface, targets[0]), receive_own_messages=False)
-            from .player import RecordWriter
+            from .frames import open_writer
 
-            rec_writer = RecordWriter(can.CanutilsLogWriter(a.record, channel=targets[0]))
-    except Exception as e:  # CanInitializationError, OSError: say which interface failed
-        print(f"rt replay: cannot open {a.interface} {targets}: {type(e).__name__}: {e}", file=sys.stderr)
+            for ch in targets:
+                rb = can.Bus(interface=a.interface, channel=_group(a.interface, ch), receive_own_messages=False,
+                             **kwargs)
+                rb.rt_channel = ch
+                rec_buses.append(rb)
+            rec_writer = RecordWriter(open_writer(a.record, targets[0] if targets else "vcan0"))
+    except Exception as e:  # noqa: BLE001 - CanInitializationError, OSError, TypeError (a bad kwarg): say which
+        for b in list(buses.values()) + rec_buses:
+            b.shutdown()
+        print(f"rt replay: cannot open {a.interface} {', '.join(targets)}: {type(e).__name__}: {e}"
+              + (" (the log names its interfaces; assign them, e.g. vcan0=" + targets[0] + ")"
+                 if a.interface == "socketcan" and targets and targets[0].startswith("can") and not assign else ""),
+              file=sys.stderr)
         return 3
+    verbose = out if a.verbose else None
+    sink = _Fan(msgs, dest, buses, out, verbose)
     bar = None
     if not a.no_progress and sys.stderr.isatty():
         from tqdm import tqdm
-        bar = tqdm(total=len(t) * max(a.loop, 1), unit="frame", desc="replay", file=sys.stderr)
+        bar = tqdm(total=len(t) * max(loops, 1), unit="frame", desc="replay", file=sys.stderr)
     reports = []
     try:
         k = 0
-        while a.loop == 0 or k < a.loop:
-            if len(targets) == 1:
-                bus = buses[targets[0]]
-                done = [0]
+        left = a.count if a.count is not None else -1          # -n: frames in all, over the loops
+        while (loops == 0 or k < loops) and left != 0:
+            n_now = len(t) if left < 0 else min(left, len(t))
+            left = -1 if left < 0 else left - n_now
+            done = [0]
 
-                def prog(i, done=done):
-                    if bar is not None:
-                        bar.update(i - done[0])
-                        done[0] = i
-                st = play(t, ids, payloads, bus, a.speed, a.stall_policy, a.stall_ms / 1000.0,
-                          record_bus=rec_bus, record_writer=rec_writer, progress=prog, extended=ext)
-            else:
-                st = _play_multi(t, ids, payloads, chans, ext, buses, mapping, a)
+            def prog(i, done=done):
+                if bar is not None:
+                    bar.update(i - done[0])
+                    done[0] = i
+            sink.i = 0
+            st = play(t[:n_now], None, None, sink, a.speed, a.stall_policy, a.stall_ms / 1000.0,
+                      record_bus=rec_buses or None, record_writer=rec_writer, progress=prog, messages=msgs[:n_now])
             reports.append(st.report())
             k += 1
     except KeyboardInterrupt:
@@ -298,15 +452,17 @@ def _play(a: argparse.Namespace) -> int:
     finally:
         if bar is not None:
             bar.close()
-        for b in buses.values():
+        for b in list(buses.values()) + rec_buses:
             b.shutdown()
-        if rec_bus is not None:
-            rec_bus.shutdown()
+        if rec_writer is not None:
             rec_writer.stop()
     rep = reports[-1] if reports else {}
     if len(reports) > 1:
         rep = dict(rep, loops=len(reports), sent=sum(r["sent"] for r in reports),
                    dropped=sum(r["dropped"] for r in reports))
+    rep.update({f"not_sent_{k}": v for k, v in skip.items() if v})
+    if unassigned:
+        rep["not_assigned"] = unassigned
     record_failed = rec_writer is not None and rec_writer.error
     if record_failed:
         rep = dict(rep, record_error=rec_writer.error, record_lost=rec_writer.lost)
@@ -322,22 +478,50 @@ def _play(a: argparse.Namespace) -> int:
     return 0 if rep.get("dropped", 0) == 0 and not record_failed else 1
 
 
-def _play_multi(t, ids, payloads, chans, ext, buses, mapping, a):
-    """Several target channels: one schedule, each frame to its mapped bus."""
-    from .player import PlayStats, play
+_KEEP = object()
 
-    class _Fan:
-        def __init__(self):
-            self.i = 0
 
-        def send(self, msg, timeout=None):
-            c = chans[self.i]
-            buses[mapping.get(c, c) if c else a.channel].send(msg, timeout=timeout)
-            self.i += 1
+def _at(m, t: float, channel=_KEEP):
+    import copy
+    m2 = copy.copy(m)
+    m2.timestamp = t
+    if channel is not _KEEP:
+        m2.channel = channel
+    return m2
 
-    fan = _Fan()
-    st: PlayStats = play(t, ids, payloads, fan, a.speed, a.stall_policy, a.stall_ms / 1000.0, extended=ext, retries=0)
-    return st
+
+def _stdin_source(a, filters) -> Source:
+    """``-I -``: candump -L lines on standard input."""
+    import tempfile
+
+    data = sys.stdin.read()
+    with tempfile.NamedTemporaryFile("w", suffix=".log", delete=False) as f:
+        f.write(data)
+    try:
+        src = load_source(f.name, None, a.start, a.end, filters)
+    finally:
+        Path(f.name).unlink()
+    return src
+
+
+class _Fan:
+    """One schedule, each frame to its bus (or printed, for ``stdout=`` and ``-v``)."""
+
+    def __init__(self, msgs, dest, buses, out, verbose) -> None:
+        self.dest = {id(m): d for m, d in zip(msgs, dest)}      # by identity: a retried send keeps its bus
+        self.buses, self.out, self.verbose = buses, out, verbose
+        self.i = 0
+
+    def send(self, msg, timeout=None):
+        from .frames import candump_line
+
+        d = self.dest[id(msg)]
+        if d == "stdout":
+            self.out.write(candump_line(_at(msg, time.time()), "stdout") + "\n")
+        else:
+            self.buses[d].send(msg, timeout=timeout)
+            if self.verbose is not None:
+                self.verbose.write(candump_line(_at(msg, time.time()), d) + "\n")
 
 
 def _group(interface: str, ch: str) -> str:
@@ -348,27 +532,45 @@ def _group(interface: str, ch: str) -> str:
 
 
 def _convert(a: argparse.Namespace) -> int:
-    import can
+    from .frames import file_kind_ok, write_messages
 
     try:
-        src = load_source(a.src, a.dbc)
+        src = load_source(a.src, a.dbc, allow_truncated=a.allow_truncated)
     except ValueError as e:
         print(f"rt replay convert: {e}", file=sys.stderr)
         return 2
-    if src.kind != "drive log":
-        print(f"rt replay convert: {a.src} is already a CAN log", file=sys.stderr)
-        return 2
     dst = Path(a.dst)
-    if dst.suffix.lower() not in (".log", ".asc", ".blf", ".csv", ".trc"):
-        print(f"rt replay convert: {dst}: choose .log (candump -L), .asc, .blf, .csv or .trc", file=sys.stderr)
+    if not file_kind_ok(dst):
+        print(f"rt replay convert: {dst}: choose .log (candump -L), .asc, .blf, .csv or .trc (.gz for the text ones)",
+              file=sys.stderr)
         return 2
     for n in src.notes:
         print(f"rt replay convert: note: {n}", file=sys.stderr)
-    with can.Logger(str(dst)) as w:
-        for i in range(len(src.t_s)):
-            w.on_message_received(can.Message(timestamp=src.t0_abs + float(src.t_s[i]), arbitration_id=int(src.ids[i]),
-                                              is_extended_id=False, data=src.payloads[i], channel=a.channel))
-    print(f"wrote {dst} ({len(src.t_s)} frames, {float(src.t_s[-1]):.1f} s)", file=sys.stderr)
+    msgs = []
+    for i in range(len(src.t_s)):
+        m = _at(src.message(i), src.t0_abs + float(src.t_s[i]))
+        if src.kind == "drive log" or m.channel is None:
+            m.channel = a.channel
+        msgs.append(m)
+    # python-can's writers of these formats drop or flatten some kinds: refuse rather than lose them
+    base = dst.name.lower().removesuffix(".gz")
+    cannot = {".trc": ("is_fd", "is_remote_frame", "is_error_frame"), ".csv": ("is_fd",)}.get(Path(base).suffix, ())
+    lost = {k: sum(bool(getattr(m, k)) for m in msgs) for k in cannot}
+    lost = {k: v for k, v in lost.items() if v}
+    if lost:
+        what = ", ".join(f"{v} {k[3:].replace('_frame', '').replace('fd', 'FD')}" for k, v in lost.items())
+        print(f"rt replay convert: {dst}: python-can's {Path(base).suffix} writer cannot hold {what} frame(s) of "
+              f"{a.src}; choose .log (candump -L), .asc or .blf", file=sys.stderr)
+        return 2
+    try:
+        k = write_messages(dst, msgs, a.channel)
+    except (OSError, ValueError) as e:
+        print(f"rt replay convert: {dst}: {type(e).__name__}: {e}", file=sys.stderr)
+        return 2
+    kinds = {"FD": sum(m.is_fd for m in msgs), "remote": sum(m.is_remote_frame for m in msgs),
+             "error": sum(m.is_error_frame for m in msgs)}
+    extra = ", ".join(f"{v} {k}" for k, v in kinds.items() if v)
+    print(f"wrote {dst} ({k} frames{', ' + extra if extra else ''}, {float(src.t_s[-1]):.1f} s)", file=sys.stderr)
     return 0
 
 
@@ -379,15 +581,16 @@ def _decode(a: argparse.Namespace) -> int:
     from rt.drivers.logmap import SIGNAL_COLUMNS
     from rt.logio import write_log
 
+    from .frames import read_messages
+
     try:
         codec = Codec(a.dbc or DEFAULT_DBC)
-        reader = list(can.LogReader(a.src))
+        reader, notes = read_messages(a.src, a.allow_truncated)
     except (ValueError, OSError) as e:
         print(f"rt replay decode: {e}", file=sys.stderr)
         return 2
-    except Exception as e:  # malformed CAN log line
-        print(f"rt replay decode: {a.src}: cannot read: {type(e).__name__}: {e}", file=sys.stderr)
-        return 2
+    for n in notes:
+        print(f"rt replay decode: note: {n}", file=sys.stderr)
     frames = [m for m in reader if not (m.is_error_frame or m.is_remote_frame)]
     if not frames:
         print(f"rt replay decode: {a.src}: no data frames", file=sys.stderr)

@@ -56,8 +56,9 @@ class PlayStats:
 def play(times_s, ids, payloads, bus: can.BusABC, speed: float = 1.0, stall_policy: str = "reanchor",
          stall_s: float = 0.01, spin_us: float = 300.0, record_bus: can.BusABC | None = None,
          record_writer=None, progress: Callable[[int], None] | None = None, stop: Callable[[], bool] | None = None,
-         extended: list[bool] | None = None, retries: int = 3) -> PlayStats:
-    """Send ``payloads[i]`` with ``ids[i]`` at ``times_s[i] / speed`` after the start."""
+         extended: list[bool] | None = None, retries: int = 3, messages: list | None = None) -> PlayStats:
+    """Send ``payloads[i]`` with ``ids[i]`` (or ``messages[i]``, flags and all) at ``times_s[i] / speed``
+    after the start.  ``record_bus`` may be one bus or a list of them (several channels)."""
     if speed <= 0 or not math.isfinite(speed):
         raise ValueError(f"speed = {speed}: must be a positive number")
     if stall_policy not in ("reanchor", "burst"):
@@ -65,8 +66,10 @@ def play(times_s, ids, payloads, bus: can.BusABC, speed: float = 1.0, stall_poli
     n = len(times_s)
     st = PlayStats(frames=n, lateness_us=np.zeros(n))
     t_rel = [float(t) - float(times_s[0]) for t in times_s] if n else []
-    msgs = [can.Message(arbitration_id=int(ids[i]), data=payloads[i],
-                        is_extended_id=bool(extended[i]) if extended else int(ids[i]) > 0x7FF) for i in range(n)]
+    msgs = list(messages) if messages is not None else [
+        can.Message(arbitration_id=int(ids[i]), data=payloads[i],
+                    is_extended_id=bool(extended[i]) if extended else int(ids[i]) > 0x7FF) for i in range(n)]
+    rec = [] if record_bus is None else (list(record_bus) if isinstance(record_bus, (list, tuple)) else [record_bus])
     # the message list is large: a full collection over it mid-replay stalls the schedule
     # by tens of ms, so collect once and freeze it out of the collector (as the loop does)
     gc.collect()
@@ -82,8 +85,9 @@ def play(times_s, ids, payloads, bus: can.BusABC, speed: float = 1.0, stall_poli
         if stop is not None and (i & 1023) == 0 and stop():
             break
         due = anchor + (t_rel[i] - base) * inv
-        if record_bus is not None and due - mono() > spin:
-            st.recorded += _drain(record_bus, record_writer)
+        if rec and due - mono() > spin:
+            for rb in rec:
+                st.recorded += _drain(rb, record_writer)
         now = wait_until(due, spin, mono, sleep)
         late = now - due
         if late > stall_s:
@@ -109,10 +113,11 @@ def play(times_s, ids, payloads, bus: can.BusABC, speed: float = 1.0, stall_poli
             st.dropped += 1
         if progress is not None and (i & 4095) == 4095:
             progress(i + 1)
-    if record_bus is not None:
+    if rec:
         t_end = mono() + 0.05
         while mono() < t_end:
-            st.recorded += _drain(record_bus, record_writer)
+            for rb in rec:
+                st.recorded += _drain(rb, record_writer)
             sleep(0.002)
     st.wall_s = mono() - t_start
     if progress is not None:
@@ -153,6 +158,9 @@ def _drain(bus: can.BusABC, writer) -> int:
         m = bus.recv(0.0)
         if m is None:
             return k
+        name = getattr(bus, "rt_channel", None)          # set by rt replay: the interface name it opened
+        if name is not None:
+            m.channel = name
         if writer is not None:
             writer.on_message_received(m)
         k += 1
