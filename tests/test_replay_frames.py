@@ -69,20 +69,22 @@ def test_candump_lines_are_can_utils_form_and_read_back_by_us_and_by_python_can(
     assert len(theirs) == len(lines) and all(_same(a, b) for a, b in zip(_kinds(), theirs))
 
 
-@pytest.mark.parametrize("fmt", [".log", ".log.gz", ".asc", ".asc.gz", ".blf"])
+@pytest.mark.parametrize("fmt", [".log", ".log.gz", ".asc", ".asc.gz", ".blf", ".mf4"])
 def test_convert_keeps_every_kind_and_equals_python_cans_reading(tmp_path, fmt, capsys):
+    kinds = [m for m in _kinds() if not (fmt.startswith(".asc") and m.is_error_frame)]   # ASC: no error class
+    n = len(kinds)
     src = tmp_path / "src.log"
-    write_messages(src, _kinds())
+    write_messages(src, kinds)
     dst = tmp_path / f"dst{fmt}"
     assert main(["replay", "convert", str(src), str(dst)]) == 0
-    assert "7 frames" in capsys.readouterr().err
+    assert f"{n} frames" in capsys.readouterr().err
     ours, _ = read_messages(dst)
     theirs = list(can.LogReader(str(dst)))
-    assert len(ours) == len(theirs) == 7
-    t0 = (_kinds()[0].timestamp - ours[0].timestamp) if fmt.startswith(".asc") else 0.0   # ASC: relative times
+    assert len(ours) == len(theirs) == n
+    t0 = (kinds[0].timestamp - ours[0].timestamp) if fmt.startswith(".asc") else 0.0   # ASC: relative times
     shift = [can.Message(**{**{k: getattr(m, k) for k in ("arbitration_id", "is_extended_id", "is_fd", "bitrate_switch",
              "error_state_indicator", "is_remote_frame", "is_error_frame", "dlc", "data", "channel")},
-             "timestamp": m.timestamp - t0}) for m in _kinds()]
+             "timestamp": m.timestamp - t0}) for m in kinds]
     # candump logs keep interface names; ASC and BLF keep them as channel numbers (can1 -> 1)
     names = fmt.startswith(".log")
     for a, b, c in zip(shift, ours, theirs):
@@ -95,13 +97,17 @@ def test_convert_keeps_every_kind_and_equals_python_cans_reading(tmp_path, fmt, 
         assert back.read_text() == src.read_text()
 
 
-@pytest.mark.parametrize("fmt, what", [(".trc", "2 FD, 2 remote, 1 error"), (".csv", "2 FD")])
+@pytest.mark.parametrize("fmt, what", [(".trc", "fd frames not written (0 of 2 read back): 2"), (".csv", "kind of fd frames: 2"),
+                                       (".asc", "error class of error frames: 1")])
 def test_convert_refuses_a_format_that_would_lose_frames(tmp_path, fmt, what, capsys):
+    """Written, read back with python-can and compared: a writer that drops or flattens a frame
+    leaves nothing behind (not even its partial file) and says what it lost."""
     src = tmp_path / "src.log"
     write_messages(src, _kinds())
     assert main(["replay", "convert", str(src), str(tmp_path / f"dst{fmt}")]) == 2
     err = capsys.readouterr().err
-    assert f"cannot hold {what} frame(s)" in err and not (tmp_path / f"dst{fmt}").exists()
+    assert what in err and "nothing written" in err and "Traceback" not in err, err
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["src.log"]
 
 
 def test_dry_run_prints_fd_remote_and_error_frames_as_they_were(tmp_path, capsys):

@@ -1,12 +1,12 @@
 """``rt replay``: drive logs and raw CAN logs onto any python-can bus, plus conversions.
 
     rt replay LOG [--interface virtual --channel vcan0] [--speed 1] [--record out.log] ...
-    rt replay convert drive.csv.gz drive.log            (.log candump -L, .asc, .blf, .csv, .trc)
+    rt replay convert drive.csv.gz drive.log            (.log candump -L, .asc, .blf, .csv, .trc, .mf4)
     rt replay decode drive.log [--dbc dbc/rt.dbc] -o drive.csv.gz
 
 LOG is a drive log (LOG_FORMAT.md, ``.csv``/``.csv.gz``: encoded with the DBC, every
 message on its own cycle with counters and CRCs) or a raw CAN log (candump ``-L``
-``.log``, ``.asc``, ``.blf``, ``.trc``, python-can ``.csv``: replayed with its own timing).
+``.log``, ``.asc``, ``.blf``, ``.trc``, ``.mf4``, python-can ``.csv``: replayed with its own timing).
 """
 from __future__ import annotations
 
@@ -22,9 +22,6 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["add_parser", "load_source", "parse_filter", "Source"]
-
-RAW_SUFFIXES = (".log", ".asc", ".blf", ".trc")
-
 
 @dataclass
 class Source:
@@ -156,7 +153,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     pl = s.add_parser("play", help="send a log onto a bus (the default: 'rt replay LOG' means 'rt replay play LOG')",
                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     pl.add_argument("args", nargs="*", metavar="LOG [WRITE-IF=LOG-IF ...]",
-                    help="the log (drive log .csv/.csv.gz, or CAN log: candump -L .log, .asc, .blf, .trc, python-can "
+                    help="the log (drive log .csv/.csv.gz, or CAN log: candump -L .log, .asc, .blf, .trc, .mf4, python-can "
                          ".csv; .gz for the text ones), then canplayer's interface assignments: vcan0=can1 sends "
                          "what the log recorded on can1 to vcan0; once any is given only the assigned log interfaces "
                          "are sent; stdout=can1 prints them")
@@ -205,8 +202,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     pl.add_argument("--report-json", help="write the timing report to this file")
     pl.add_argument("--no-progress", action="store_true")
     pl.set_defaults(func=_play)
-    cv = s.add_parser("convert", help="drive log or CAN log -> CAN log (.log candump -L, .asc, .blf, .csv, .trc; "
-                                      ".gz for the text ones), every frame kind, FD and channel kept")
+    cv = s.add_parser("convert", help="drive log or CAN log -> CAN log (.log candump -L, .asc, .blf, .csv, .trc, "
+                                      ".mf4; .gz for the text ones), read back and compared frame for frame: "
+                                      "refused (nothing written) when the format cannot hold every frame")
     cv.add_argument("src")
     cv.add_argument("dst")
     cv.add_argument("--dbc")
@@ -322,8 +320,7 @@ def _play(a: argparse.Namespace) -> int:
             raise ValueError(f"--interface {a.interface!r}: not a python-can interface; one of "
                              f"{', '.join(sorted(can.interfaces.VALID_INTERFACES))}")
         kwargs = _bus_kwargs(a.bus_kwarg)
-        src = _stdin_source(a, filters) if log == "-" else load_source(log, a.dbc, a.start, a.end, filters,
-                                                                        allow_truncated=a.allow_truncated)
+        src = load_source(log, a.dbc, a.start, a.end, filters, allow_truncated=a.allow_truncated)
     except ValueError as e:
         print(f"rt replay: {e}", file=sys.stderr)
         return 2
@@ -490,20 +487,6 @@ def _at(m, t: float, channel=_KEEP):
     return m2
 
 
-def _stdin_source(a, filters) -> Source:
-    """``-I -``: candump -L lines on standard input."""
-    import tempfile
-
-    data = sys.stdin.read()
-    with tempfile.NamedTemporaryFile("w", suffix=".log", delete=False) as f:
-        f.write(data)
-    try:
-        src = load_source(f.name, None, a.start, a.end, filters)
-    finally:
-        Path(f.name).unlink()
-    return src
-
-
 class _Fan:
     """One schedule, each frame to its bus (or printed, for ``stdout=`` and ``-v``)."""
 
@@ -531,8 +514,20 @@ def _group(interface: str, ch: str) -> str:
     return ch
 
 
+# formats that keep a channel number, not a name: vcan0 is written as channel 0 (read back as can0)
+_NUMBERED = (".asc", ".blf", ".mf4", ".trc")
+
+
 def _convert(a: argparse.Namespace) -> int:
-    from .frames import file_kind_ok, write_messages
+    """Write, read back with python-can, compare frame for frame (:func:`frames.wire`); the
+    file is put in place only when every frame survived (python-can's writers of some formats
+    drop or flatten kinds: TRC has no FD, remote or error frames, CSV no FD or channel, ASC no
+    error class)."""
+    import os
+    from collections import Counter
+
+    from .frames import MEASUREMENT_CLOCK_BEFORE_S, LogError, file_kind_ok, read_messages, wire, wire_diff, \
+        write_messages
 
     try:
         src = load_source(a.src, a.dbc, allow_truncated=a.allow_truncated)
@@ -541,8 +536,8 @@ def _convert(a: argparse.Namespace) -> int:
         return 2
     dst = Path(a.dst)
     if not file_kind_ok(dst):
-        print(f"rt replay convert: {dst}: choose .log (candump -L), .asc, .blf, .csv or .trc (.gz for the text ones)",
-              file=sys.stderr)
+        print(f"rt replay convert: {dst}: choose .log (candump -L), .asc, .blf, .csv, .trc or .mf4 (.gz for .log, "
+              ".asc, .csv, .trc)", file=sys.stderr)
         return 2
     for n in src.notes:
         print(f"rt replay convert: note: {n}", file=sys.stderr)
@@ -552,31 +547,90 @@ def _convert(a: argparse.Namespace) -> int:
         if src.kind == "drive log" or m.channel is None:
             m.channel = a.channel
         msgs.append(m)
-    # python-can's writers of these formats drop or flatten some kinds: refuse rather than lose them
-    base = dst.name.lower().removesuffix(".gz")
-    cannot = {".trc": ("is_fd", "is_remote_frame", "is_error_frame"), ".csv": ("is_fd",)}.get(Path(base).suffix, ())
-    lost = {k: sum(bool(getattr(m, k)) for m in msgs) for k in cannot}
-    lost = {k: v for k, v in lost.items() if v}
-    if lost:
-        what = ", ".join(f"{v} {k[3:].replace('_frame', '').replace('fd', 'FD')}" for k, v in lost.items())
-        print(f"rt replay convert: {dst}: python-can's {Path(base).suffix} writer cannot hold {what} frame(s) of "
-              f"{a.src}; choose .log (candump -L), .asc or .blf", file=sys.stderr)
-        return 2
+    fmt = dst.name.lower().removesuffix(".gz")
+    fmt = Path(fmt).suffix or ".log"
+    tmp = dst.with_name("rt-partial-" + dst.name)
     try:
-        k = write_messages(dst, msgs, a.channel)
-    except (OSError, ValueError) as e:
-        print(f"rt replay convert: {dst}: {type(e).__name__}: {e}", file=sys.stderr)
+        k = write_messages(tmp, msgs, a.channel)
+        back, _ = read_messages(tmp)
+    except (OSError, ValueError, OverflowError, LogError) as e:   # python-can's writers raise what they meet
+        tmp.unlink(missing_ok=True)
+        why = str(e).replace(str(tmp), str(dst))
+        if why.endswith("empty file"):
+            why = "it wrote no frame (it skips the kinds it cannot hold)"
+        print(f"rt replay convert: {dst}: python-can's {fmt} writer failed on {a.src}: {why}; nothing written",
+              file=sys.stderr)
         return 2
-    kinds = {"FD": sum(m.is_fd for m in msgs), "remote": sum(m.is_remote_frame for m in msgs),
-             "error": sum(m.is_error_frame for m in msgs)}
+    notes: list[str] = []
+    problems: dict[str, int] = {}
+    numbered = fmt in _NUMBERED
+    has_chan = any(m.channel is not None for m in back)
+    if not has_chan:
+        chans = {wire(m, a.channel)[1] for m in msgs}
+        if len(chans) > 1:
+            problems[f"channel ({len(chans)} channels, the format holds none)"] = len(msgs)
+        else:
+            notes.append(f"the {fmt} format holds no channel (all frames were on {chans.pop()})")
+    # ASC holds times from the start of measurement (the header has the start to the ms), and
+    # python-can reads them so: a log on the epoch clock compares from its first frame
+    rel = fmt == ".asc" and msgs and msgs[0].timestamp >= MEASUREMENT_CLOCK_BEFORE_S
+    o_a = msgs[0].timestamp if rel else 0.0
+    o_b = back[0].timestamp if rel and back else 0.0
+    if rel:
+        notes.append("ASC keeps times from the measurement start (python-can reads them so); the start is in "
+                     "its header to the ms")
+    first = ""
+    if len(back) != len(msgs):
+        kinds_in = Counter(wire(m, a.channel)[2] for m in msgs)
+        kinds_out = Counter(wire(m, a.channel)[2] for m in back)
+        for kind in kinds_in:
+            if kinds_in[kind] != kinds_out.get(kind, 0):
+                problems[f"{kind} frames not written ({kinds_out.get(kind, 0)} of {kinds_in[kind]} read back)"] = \
+                    kinds_in[kind] - kinds_out.get(kind, 0)
+        first = f"{len(back)} of {len(msgs)} frames read back"
+    # PEAK's buses count from 1; python-can writes channel n as bus n + 1 and reads bus n as n
+    shift = 1 if fmt == ".trc" else 0
+    if shift:
+        notes.append("TRC buses count from 1: python-can writes channel n (can<n>) as bus n+1 and reads bus n "
+                     "back as channel n")
+    for i, (x, y) in enumerate(zip(msgs, back) if len(back) == len(msgs) else ()):
+        wx = wire(x, a.channel, o_a, numbered, shift)
+        wy = wire(y, a.channel, o_b, numbered)
+        if not has_chan:
+            wx, wy = (wx[0], None) + wx[2:], (wy[0], None) + wy[2:]
+        d = wire_diff(wx, wy)
+        for f in d:
+            key = f"{f} of {wx[2]} frames"
+            problems[key] = problems.get(key, 0) + 1
+        if d and not first:
+            first = (f"frame {i + 1}: {candump_text(x, a.channel)[:90]} read back as "
+                     f"{candump_text(y, a.channel)[:90]}")
+    if problems:
+        tmp.unlink(missing_ok=True)
+        what = "; ".join(f"{k}: {v}" for k, v in problems.items())
+        print(f"rt replay convert: {dst}: python-can's {fmt} writer does not keep every frame of {a.src} ({what}; "
+              f"first: {first}); nothing written. Choose .log (candump -L), .blf or .mf4, which keep every kind", file=sys.stderr)
+        return 2
+    os.replace(tmp, dst)
+    if numbered and any(not str(m.channel).startswith("can") and not str(m.channel).isdigit() for m in msgs):
+        notes.append(f"{fmt} stores channel numbers: {', '.join(sorted({str(m.channel) for m in msgs}))} written "
+                     "by number (read back as can<n>)")
+    for n in notes:
+        print(f"rt replay convert: note: {n}", file=sys.stderr)
+    kinds = {"FD": sum(m.is_fd and not m.is_remote_frame and not m.is_error_frame for m in msgs),
+             "remote": sum(m.is_remote_frame for m in msgs), "error": sum(m.is_error_frame for m in msgs)}
     extra = ", ".join(f"{v} {k}" for k, v in kinds.items() if v)
-    print(f"wrote {dst} ({k} frames{', ' + extra if extra else ''}, {float(src.t_s[-1]):.1f} s)", file=sys.stderr)
+    print(f"wrote {dst} ({k} frames{', ' + extra if extra else ''}, {float(src.t_s[-1]):.1f} s; read back with "
+          f"python-can: every frame equal)", file=sys.stderr)
     return 0
 
 
-def _decode(a: argparse.Namespace) -> int:
-    import can
+def candump_text(m, default_if: str) -> str:
+    from .frames import candump_line, log_if
+    return candump_line(m, log_if(m.channel, default_if))
 
+
+def _decode(a: argparse.Namespace) -> int:
     from rt.drivers.codec import DEFAULT_DBC, Codec, RxStatus
     from rt.drivers.logmap import SIGNAL_COLUMNS
     from rt.logio import write_log
