@@ -134,21 +134,29 @@ class _StallingBus(can.BusABC):
         return None, False
 
 
-@pytest.mark.parametrize("policy", ["reanchor", "burst"])
-def test_stall_policy_reanchors_instead_of_bursting_the_backlog(policy):
-    t = np.arange(200) * 0.001                    # 1 kHz, 0.2 s
+@pytest.mark.parametrize("policy", ["catchup", "reanchor", "burst", "catchup-past-max-lag"])
+def test_after_a_stall_each_policy_does_what_it_says_against_the_logs_own_timing(policy):
+    """An 80 ms stall in a 1 kHz log.  catchup: the backlog goes out no closer than 100 us
+    apart and the replay ends on the log's timing; reanchor: every later frame keeps the
+    80 ms; burst: back on time, but the backlog went out back to back; a lag beyond
+    max_lag_s re-anchors even with catchup."""
+    t = np.arange(400) * 0.001                    # 1 kHz, 0.4 s
     bus = _StallingBus(stall_at=50, stall_s=0.08)
-    st = play(t, [0x100] * 200, [bytes(8)] * 200, bus, stall_policy=policy, stall_s=0.01)
+    pol = policy.split("-")[0]
+    st = play(t, [0x100] * 400, [bytes(8)] * 400, bus, stall_policy=pol, stall_s=0.01,
+              max_lag_s=0.05 if policy.endswith("max-lag") else 1.0)
     bus.shutdown()
-    late = st.lateness_us[:st.sent]
-    assert st.sent == 200 and st.stalls >= 1
-    if policy == "reanchor":
-        # after the stall the schedule moved: the frames that follow are on time, and the
-        # whole replay took the stall longer
-        assert np.median(late[60:]) < 5000 and st.wall_s > 0.2 + 0.07
-    else:
-        # the backlog goes out at once: the ~80 frames due during the stall are late
-        assert (late[50:120] > 10_000).sum() >= 50
+    r = st.report()
+    assert st.sent == 400 and st.stalls == 1 and st.early == 0, r
+    if policy == "catchup":
+        assert st.reanchors == 0 and st.min_gap_us >= 95.0, r           # a bounded burst
+        assert r["behind_log_last_us"] < 1000 and r["frames_over_1ms_behind_log"] < 150, r
+    elif policy == "burst":
+        assert st.reanchors == 0 and st.min_gap_us < 50.0, r            # back to back
+        assert r["behind_log_last_us"] < 1000, r
+    else:                                          # reanchor, and catchup past its max lag
+        assert st.reanchors == 1 and r["behind_log_last_us"] > 70_000, r
+        assert np.median(st.lateness_us[60:st.sent]) < 5000            # on time on the moved schedule
 
 
 @pytest.mark.parametrize("content, match", [

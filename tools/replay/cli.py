@@ -188,9 +188,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     pl.add_argument("--start", type=float, help="first second of the log to play (from the log's start)")
     pl.add_argument("--end", type=float, help="last second of the log to play")
     pl.add_argument("--speed", type=float, default=1.0, help="time factor: 2 plays twice as fast, 0.05 twenty times slower")
-    pl.add_argument("--stall-policy", choices=("reanchor", "burst"), default="reanchor",
-                    help="after a stall longer than --stall-ms: re-anchor the schedule, or burst the backlog")
-    pl.add_argument("--stall-ms", type=float, default=10.0)
+    pl.add_argument("--stall-policy", choices=("catchup", "reanchor", "burst"), default="catchup",
+                    help="after a send later than --stall-ms: catchup keeps the log's timing and sends the backlog "
+                         "no closer than --catchup-gap-us (re-anchoring past --max-lag-s); reanchor moves the "
+                         "schedule to now (every later frame keeps the delay); burst sends the backlog at once, as "
+                         "canplayer")
+    pl.add_argument("--stall-ms", type=float, default=10.0, help="a send this late is a stall")
+    pl.add_argument("--catchup-gap-us", type=float, default=100.0,
+                    help="catchup: the closest two backlog frames are sent (100 us = 10 000 frames/s)")
+    pl.add_argument("--max-lag-s", type=float, default=1.0, help="catchup: a lag beyond this re-anchors instead")
     pl.add_argument("--allow-truncated", action="store_true",
                     help="replay what a truncated BLF holds (and say how much was lost) instead of refusing it")
     pl.add_argument("--dbc", help="DBC for drive logs (default: the shipped dbc/rt.dbc)")
@@ -224,7 +230,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 _TAKES_VALUE = {"-I", "--infile", "--interface", "--channel", "--bus-kwarg", "--data-bitrate", "--map", "--filter",
                 "-l", "--loop", "-n", "--count", "-g", "--gap", "-s", "--skip-gaps", "--start", "--end", "--speed",
-                "--stall-policy", "--stall-ms", "--dbc", "--drop", "--record", "--report-json"}
+                "--stall-policy", "--stall-ms", "--catchup-gap-us", "--max-lag-s", "--dbc", "--drop", "--record", "--report-json"}
 
 
 def fix_argv(argv: list[str]) -> list[str]:
@@ -312,6 +318,12 @@ def _play(a: argparse.Namespace) -> int:
             raise ValueError(f"--loop {a.loop}: a count >= 1, or i for forever")
         if a.count is not None and a.count < 1:
             raise ValueError(f"-n {a.count}: must be >= 1")
+        if not (a.stall_ms > 0 and math.isfinite(a.stall_ms)):
+            raise ValueError(f"--stall-ms {a.stall_ms}: milliseconds > 0")
+        if not (0 <= a.catchup_gap_us <= 1e6):
+            raise ValueError(f"--catchup-gap-us {a.catchup_gap_us}: microseconds in [0, 1e6]")
+        if not (a.max_lag_s > 0 and math.isfinite(a.max_lag_s)):
+            raise ValueError(f"--max-lag-s {a.max_lag_s}: seconds > 0")
         if not (0 <= a.gap <= 60_000):
             raise ValueError(f"--gap {a.gap}: milliseconds in [0, 60000]")
         if a.skip_gaps is not None and not (a.skip_gaps > 0 and math.isfinite(a.skip_gaps)):
@@ -441,7 +453,8 @@ def _play(a: argparse.Namespace) -> int:
                     done[0] = i
             sink.i = 0
             st = play(t[:n_now], None, None, sink, a.speed, a.stall_policy, a.stall_ms / 1000.0,
-                      record_bus=rec_buses or None, record_writer=rec_writer, progress=prog, messages=msgs[:n_now])
+                      record_bus=rec_buses or None, record_writer=rec_writer, progress=prog, messages=msgs[:n_now],
+                      catchup_gap_s=a.catchup_gap_us * 1e-6, max_lag_s=a.max_lag_s)
             reports.append(st.report())
             k += 1
     except KeyboardInterrupt:
