@@ -103,7 +103,9 @@ def test_convert_refuses_a_format_that_would_lose_frames(tmp_path, fmt, what, ca
     """Written, read back with python-can and compared: a writer that drops or flattens a frame
     leaves nothing behind (not even its partial file) and says what it lost."""
     src = tmp_path / "src.log"
-    write_messages(src, _kinds())
+    # a controller-problem error frame (class 0x04): ASC has no class, it would read back a bus error
+    write_messages(src, _kinds() + [can.Message(timestamp=1700000000.007, arbitration_id=0x04, is_error_frame=True,
+                                                data=bytes(8), channel="can0")])
     assert main(["replay", "convert", str(src), str(tmp_path / f"dst{fmt}")]) == 2
     err = capsys.readouterr().err
     assert what in err and "nothing written" in err and "Traceback" not in err, err

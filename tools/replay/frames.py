@@ -8,7 +8,8 @@ Rules (can-utils ``lib.c`` ``snprintf_canframe`` and ``candump.c`` for ``-L``):
 * classic data ``ID#DATA``; a remote frame ``ID#R`` with its DLC as one hex digit when it
   is 1..8; an FD frame ``ID##F DATA`` with ``F`` the flags nibble (BRS 1, ESI 2);
 * an error frame carries ``CAN_ERR_FLAG`` (0x20000000) and its error class in the ID,
-  printed as 8 digits, then its data bytes.
+  printed as 8 digits, then its 8 data bytes (``CAN_ERR_DLC``); a frame from a log that
+  records no class is a bus error (0x80), as can-utils' ``asc2log`` writes it.
 
 The interface name (``log-if``) of a frame: its channel as the log has it, an integer
 channel ``n`` (python-can's BLF/ASC/TRC channels) as ``can<n>`` (python-can's own candump
@@ -53,6 +54,16 @@ def log_if(channel, default: str) -> str:
     return str(channel)
 
 
+CAN_ERR_BUSERROR = 0x80
+CAN_ERR_DLC = 8
+
+
+def error_class(msg: can.Message) -> int:
+    """An error frame's class bits as SocketCAN has them; a log that records none (ASC, and
+    python-can's writers) means a bus error, 0x80, as can-utils' asc2log and python-can write it."""
+    return (msg.arbitration_id & CAN_EFF_MASK) or CAN_ERR_BUSERROR
+
+
 def extended(msg: can.Message) -> bool:
     """An ID above 0x7FF is extended whatever the flag says (some BLF writers leave it unset)."""
     return bool(msg.is_extended_id) or msg.arbitration_id > 0x7FF
@@ -73,7 +84,7 @@ def wire(msg: can.Message, default_if: str = "vcan0", origin: float = 0.0, numbe
         ch = channel2int(ch)
         ch = None if ch is None else ch + shift
     if msg.is_error_frame:
-        return (t, ch, "error", msg.arbitration_id & CAN_EFF_MASK, bytes(msg.data or b""))
+        return (t, ch, "error", error_class(msg))
     if msg.is_remote_frame:
         return (t, ch, "remote", msg.arbitration_id, extended(msg), min(msg.dlc, 8))
     if msg.is_fd:
@@ -82,7 +93,7 @@ def wire(msg: can.Message, default_if: str = "vcan0", origin: float = 0.0, numbe
     return (t, ch, "data", msg.arbitration_id, extended(msg), bytes(msg.data))
 
 
-_WIRE_FIELDS = {"error": ("time", "channel", "kind", "error class", "data"),
+_WIRE_FIELDS = {"error": ("time", "channel", "kind", "error class"),
                 "remote": ("time", "channel", "kind", "ID", "extended", "DLC"),
                 "fd": ("time", "channel", "kind", "ID", "extended", "BRS", "ESI", "data"),
                 "data": ("time", "channel", "kind", "ID", "extended", "data")}
@@ -102,8 +113,9 @@ def _stamp(t: float) -> str:
 
 def candump_line(msg: can.Message, ifname: str) -> str:
     """One candump ``-L`` line (no newline)."""
-    if msg.is_error_frame:
-        frame = f"{CAN_ERR_FLAG | (msg.arbitration_id & CAN_EFF_MASK):08X}#{bytes(msg.data or b'').hex().upper()}"
+    if msg.is_error_frame:                     # always CAN_ERR_DLC bytes, as the kernel sends them
+        data = (bytes(msg.data or b"") + bytes(CAN_ERR_DLC))[:CAN_ERR_DLC]
+        frame = f"{CAN_ERR_FLAG | error_class(msg):08X}#{data.hex().upper()}"
     else:
         fid = f"{msg.arbitration_id:08X}" if extended(msg) else f"{msg.arbitration_id:03X}"
         if msg.is_remote_frame:
