@@ -44,10 +44,10 @@ def main(argv=None) -> int:
           f"stalls {r['stalls']}")
     n = len(src.t_s)
     zero = np.zeros(n)
-    st = play(zero, src.ids, src.payloads, bus)
+    st = play(zero, src.ids, src.payloads, bus, stall_policy="burst")    # as fast as it goes
     print(f"2. max rate, no receiver:  {st.sent / st.wall_s:9.0f} frames/s")
     rx = can.Bus(interface="virtual", channel="bench-replay")
-    st = play(zero, src.ids, src.payloads, bus)
+    st = play(zero, src.ids, src.payloads, bus, stall_policy="burst")    # as fast as it goes
     print(f"   max rate, one receiver: {st.sent / st.wall_s:9.0f} frames/s (real time needs 5000)")
     rx.shutdown()
     print("3. one 15 ms stall at 2 s, against the log's own timestamps:")
