@@ -218,17 +218,35 @@ def test_bad_options_are_one_line_and_exit_2(tmp_path, capsys, args, match):
     assert match in err and len(err.strip().splitlines()) == 1
 
 
+_ASC = (b"date Sat Sep 30 15:06:13.191 2017\nbase hex  timestamps absolute\ninternal events logged\n"
+        b"Begin Triggerblock Sat Sep 30 15:06:13.191 2017\n   0.000000 Start of measurement\n"
+        b"   1.000000 1  123             Rx   d 2 01 02\n")
+_TRC = (b";$FILEVERSION=1.1\n;$STARTTIME=44547.7259003588\n;   Message Number\n"
+        b"     1)         0.1  Rx         0100  8  00 11 22 33 44 55 66 77\n")
+
+
 @pytest.mark.parametrize("name, content, match", [
     ("empty.blf", b"", "empty.blf: empty file"),
     ("bad.log", b"(1.000000) can0 100#01\n(1.001000) can0 100#0\n", "bad.log:2: data '0' is not whole hex bytes"),
+    ("cut.log", b"(1.000000) can0 100#01\n(1.001000) can0 100#0102", "cut.log:2: truncated"),
     ("notalog.xyz", b"hello", "unknown CAN log type"),
+    ("x.blf.gz", b"\x1f\x8b", "unknown CAN log type"),
+    ("badid.asc", _ASC + b"   1.100000 1  1ZZ             Rx   d 2 01 02\n", "badid.asc:7: cannot read"),
+    ("cut.asc", _ASC + b"   1.100000 1  124             Rx   d 8 01 02\n", "cut.asc:7: a frame with 2 data byte(s) "
+                                                                          "where its DLC says 8"),
+    ("junk.asc", _ASC + b"junk here\n", "junk.asc:7: cannot read: not an ASC line"),
+    ("cut.trc", _TRC + b"     2)         0.2  Rx         0100  8  00 11 22\n", "cut.trc:5: cannot read"),
+    ("junk.mf4", b"MDF     4.10    " + bytes(200), "junk.mf4"),
 ])
 def test_bad_files_are_one_line_naming_the_file_no_traceback(tmp_path, name, content, match):
     p = tmp_path / name
     p.write_bytes(content)
-    for cmd in (["replay", str(p), "--dry-run"], ["replay", "decode", str(p), "-o", str(tmp_path / "o.csv")]):
+    for cmd in (["replay", str(p), "--dry-run"], ["replay", "decode", str(p), "-o", str(tmp_path / "o.csv")],
+                ["replay", "convert", str(p), str(tmp_path / "o.log")]):
         r = subprocess.run([sys.executable, "-m", "rt", *cmd], capture_output=True, text=True, timeout=60)
+        lines = [ln for ln in r.stderr.splitlines() if "note:" not in ln]
         assert r.returncode == 2 and "Traceback" not in r.stderr and match in r.stderr, (cmd, r.stderr)
+        assert len(lines) == 1, (cmd, r.stderr)
 
 
 def test_a_directory_and_a_gzipped_asc_play(tmp_path, capsys):
@@ -238,3 +256,30 @@ def test_a_directory_and_a_gzipped_asc_play(tmp_path, capsys):
     write_messages(p, _kinds()[:3])
     assert main(["replay", str(p), "--dry-run"]) == 0
     assert len(capsys.readouterr().out.splitlines()) == 3
+
+
+@pytest.mark.parametrize("rec", ["rec.mf4", "rec.blf", "rec.asc.gz", "rec.log.gz"])
+def test_record_writes_any_format_and_it_reads_back(tmp_path, rec, capsys):
+    src = tmp_path / "k.log"
+    kinds = [m for m in _kinds() if not (rec.startswith("rec.asc") and m.is_error_frame)]
+    write_messages(src, kinds)
+    out = tmp_path / rec
+    assert main(["replay", str(src), "--fd", "--error-frames", "--record", str(out), "--no-progress"]) == 0
+    capsys.readouterr()
+    got, _ = read_messages(out)
+    assert len(got) == len(kinds)
+    for a, b in zip(kinds, got):                   # a live recording: receive times, not the log's
+        b.timestamp = a.timestamp
+        assert _same(a, b, channel=False), (a, b)
+
+
+@pytest.mark.parametrize("fmt", [".trc.gz", ".csv.gz"])
+def test_gzipped_trc_and_csv_convert_and_play(tmp_path, fmt, capsys):
+    src = tmp_path / "k.log"
+    classic = [m for m in _kinds() if not (m.is_fd or m.is_remote_frame or m.is_error_frame) and m.channel == "can0"]
+    write_messages(src, classic)
+    dst = tmp_path / f"k{fmt}"
+    assert main(["replay", "convert", str(src), str(dst)]) == 0, capsys.readouterr().err
+    capsys.readouterr()
+    assert main(["replay", str(dst), "--dry-run"]) == 0
+    assert len(capsys.readouterr().out.splitlines()) == len(classic) >= 1

@@ -4,7 +4,7 @@ Given every sample log of tests/data/replay_samples (PROVENANCE.md) printed by
 ``rt replay --dry-run``, then can-utils' own ``canplayer`` accepts every line unchanged (it
 prints back the same frames through its ``stdout=`` hook), and ``canplayer`` and
 ``rt replay`` put the same frames, kind for kind (classic, FD with BRS/ESI, remote, error),
-on an FD-capable vcan, as can-utils' ``candump -L`` sees them.
+on vcan0 (in CAN FD mode, MTU 72, for this module), as can-utils' ``candump -L`` sees them.
 
 Needs can-utils (Debian package, .ci/run installs it) and SocketCAN: collected only in the VM.
 """
@@ -22,22 +22,26 @@ from rt.cli import main
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 SAMPLES = sorted(p for p in (ROOT / "tests" / "data" / "replay_samples").iterdir() if p.name != "PROVENANCE.md")
-IF = "rtfd0"
+IF = "vcan0"
 
 pytestmark = pytest.mark.skipif(shutil.which("canplayer") is None,
                                 reason="can-utils not installed (apt-get install can-utils; .ci/run does)")
 
 
+def _mtu(n: int) -> None:
+    for cmd in (["down"], ["mtu", str(n)], ["up"]):
+        subprocess.run(["ip", "link", "set", IF, *cmd], check=True)
+
+
 @pytest.fixture(scope="module")
 def fd_vcan():
-    subprocess.run(["ip", "link", "add", "dev", IF, "type", "vcan"], check=True)
-    subprocess.run(["ip", "link", "set", IF, "mtu", "72"], check=True)          # CAN FD
-    subprocess.run(["ip", "link", "set", IF, "up"], check=True)
+    """vcan0 (tools/hil/run_vm.sh made it) switched to CAN FD for this module, then back."""
+    _mtu(72)
     # candump under emulation falls behind for a moment now and then: a receive buffer that
     # holds a whole sample's frames, so that a slow observer drops nothing
     subprocess.run(["sysctl", "-q", "-w", "net.core.rmem_max=16777216"], check=True)
     yield IF
-    subprocess.run(["ip", "link", "del", IF], check=False)
+    _mtu(16)
 
 
 @pytest.fixture(scope="module")

@@ -271,6 +271,17 @@ def _check_text_frame(m: can.Message | None, lines: _Lines, suffix: str) -> str:
     return ""
 
 
+def _collect_quietly() -> None:
+    import gc
+    import sys
+
+    hook, sys.unraisablehook = sys.unraisablehook, lambda u: None
+    try:
+        gc.collect()
+    finally:
+        sys.unraisablehook = hook
+
+
 def _reader(p: Path, suffix: str):
     """python-can's reader for ``p`` and, for the text formats, the line counter it reads through."""
     from can.io import ASCReader, BLFReader, CSVReader, TRCReader
@@ -341,7 +352,12 @@ def read_messages(path: str | Path, allow_truncated: bool = False, stdin=None) -
         raise
     except Exception as e:  # noqa: BLE001 - the readers raise ValueError, struct.error, BLFParseError, ...
         where = f"{p}:{lines.n}" if lines is not None else f"{p}: object {len(msgs) + 1}"
-        raise LogError(f"{where}: cannot read: {type(e).__name__}: {e}") from None
+        failed = f"{where}: cannot read: {type(e).__name__}: {e}"
+    else:
+        failed = ""
+    if failed:
+        _collect_quietly()              # asammdf's half-built MDF object raises in __del__: not the user's news
+        raise LogError(failed)
     if catch.seen:
         n, text = catch.seen[0]
         raise LogError(f"{p}:{n}: cannot read: {text}")
