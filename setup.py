@@ -8,15 +8,17 @@ import pathlib
 
 from setuptools import Extension, setup
 
-# the source's hash goes into the build, so that rt/kernel.py can refuse a stale .so
-SRC = pathlib.Path(__file__).parent / "rt" / "_kernel.c"
-SHA = hashlib.sha256(SRC.read_bytes()).hexdigest()[:16]
+# the sources' hash goes into the build, so that rt/kernel.py can refuse a stale .so (the
+# layouts header is generated from rt/layout.py: tests/test_layout.py keeps it so)
+HERE = pathlib.Path(__file__).parent / "rt"
+SHA = hashlib.sha256(b"".join((HERE / f).read_bytes() for f in ("_kernel.c", "_layout.h"))).hexdigest()[:16]
 
 setup(
     ext_modules=[
         Extension(
             "rt._kernel",
             sources=["rt/_kernel.c"],
+            depends=["rt/_layout.h"],
             define_macros=[("RT_KERNEL_SRC_SHA", f'"{SHA}"')],
             # IEEE semantics kept (no -ffast-math): the kernel's NaN and inf guards rely on them
             extra_compile_args=["-O2", "-std=c99", "-Wall", "-Wno-unused-function"],

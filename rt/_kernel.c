@@ -28,32 +28,9 @@
 #define NF 14                 /* rt.stability.mapping.N_FEATURES (the map_coef buffer's size checks it) */
 #define MAXBUF 48
 
-/* EstimatorFlag bits (rt/estimation/gpc_ekf.py) */
-#define F_SKIPPED 1
-#define F_RESET_NONFINITE 2
-#define F_RESET_NOT_PD 4
-#define F_GATED 8
-#define F_BOUND_HIT 16
-#define F_FROZEN 32
-#define F_OUTLIER 64
-
-/* Level (rt/stability/warnings.py) */
-#define LV_NONE 0
-#define LV_CAUTION 1
-#define LV_WARNING 2
-#define LV_CRITICAL 3
-#define LV_INVALID 7
-
-/* scalar report layout, mirrored by rt/kernel.py SC_FIELDS */
-enum {
-    SC_NIS, SC_FLAGS, SC_STEPS, SC_SKIPPED, SC_RESETS, SC_OUTLIERS,
-    SC_MS, SC_A, SC_L, SC_SIG_M, SC_SIG_A, SC_SIG_L, SC_VALID,
-    SC_LEVEL, SC_LTR, SC_LTR_F, SC_LTR_R, SC_SSF, SC_THR, SC_THR_LOW, SC_MARGIN, SC_MIN_FRAC,
-    SC_LATCHED, SC_RACC, SC_MON_NONFINITE, SC_MAP_NONFINITE, SC_N
-};
-
-/* record row layout for run_rows, mirrored by rt/kernel.py REC_FIELDS */
-#define REC_W 53
+/* the scalar report (SC_*), the record row (REC_*), the step flags (F_*) and the levels
+   (LV_*): generated from rt/layout.py, the one definition Python reads them by */
+#include "_layout.h"
 
 /* HFLTM structure: per corner (axle pair, roll height, roll sign, side pair, pitch height, pitch sign) */
 static const int ROW_AXLE[4][2] = {{0, 1}, {0, 1}, {2, 3}, {2, 3}};
@@ -945,31 +922,31 @@ static void report(Kernel *k)
 {
     double *s = k->sc;
     s[SC_NIS] = k->nis;
-    s[SC_MON_NONFINITE] = (double)k->mon_nonfinite;
-    s[SC_MAP_NONFINITE] = (double)k->map_nonfinite;
+    s[SC_MONITOR_NONFINITE] = (double)k->mon_nonfinite;
+    s[SC_MAPPING_NONFINITE] = (double)k->map_nonfinite;
     s[SC_FLAGS] = k->flags;
     s[SC_STEPS] = (double)k->steps;
     s[SC_SKIPPED] = (double)k->skipped;
     s[SC_RESETS] = (double)k->resets;
     s[SC_OUTLIERS] = (double)k->outliers;
-    s[SC_MS] = k->ms;
-    s[SC_A] = k->a_m;
-    s[SC_L] = k->l_m;
-    s[SC_SIG_M] = k->sig_m;
-    s[SC_SIG_A] = k->sig_a;
-    s[SC_SIG_L] = k->sig_l;
+    s[SC_SPRUNG_MASS_KG] = k->ms;
+    s[SC_A_M] = k->a_m;
+    s[SC_L_M] = k->l_m;
+    s[SC_SIGMA_M_KG] = k->sig_m;
+    s[SC_SIGMA_A_M] = k->sig_a;
+    s[SC_SIGMA_L_M] = k->sig_l;
     s[SC_VALID] = k->valid;
     s[SC_LEVEL] = k->level;
     s[SC_LTR] = k->ltr;
-    s[SC_LTR_F] = k->ltr_f;
-    s[SC_LTR_R] = k->ltr_r;
+    s[SC_LTR_FRONT] = k->ltr_f;
+    s[SC_LTR_REAR] = k->ltr_r;
     s[SC_SSF] = k->ssf;
-    s[SC_THR] = k->thr;
-    s[SC_THR_LOW] = k->thr_low;
+    s[SC_THRESHOLD_G] = k->thr;
+    s[SC_THRESHOLD_LOW_G] = k->thr_low;
     s[SC_MARGIN] = k->margin;
-    s[SC_MIN_FRAC] = k->min_frac;
+    s[SC_MIN_LOAD_FRAC] = k->min_frac;
     s[SC_LATCHED] = k->latched;
-    s[SC_RACC] = k->racc;
+    s[SC_YAW_ACC] = k->racc;
 }
 
 /* ------------------------------------------------------------------ Python surface */
@@ -1173,7 +1150,7 @@ static int get_arr(PyObject *o, Arg *a, Py_ssize_t rows, Py_ssize_t cols, int it
 
 /* run_rows(U, Z, AZU|None, D|None, YR|None, DT, k0, k1, first, every, rec, pred, nforce, level, traction)
  * Steps rows k0..k1-1 (inputs always valid, as rt analyze runs them) and writes per-row outputs;
- * every `every`-th row from `first` goes into rec (REC_W columns). Returns the entries changes. */
+ * every `every`-th row from `first` goes into rec (REC_N columns). Returns the entries changes. */
 static PyObject *Kernel_run_rows(Kernel *k, PyObject *args)
 {
     PyObject *oU, *oZ, *oA, *oD, *oY, *oT, *oRec, *oPred, *oNf, *oLv, *oTr;
@@ -1191,7 +1168,7 @@ static PyObject *Kernel_run_rows(Kernel *k, PyObject *args)
     PyBuffer_Release(&probe);
     if (PyObject_GetBuffer(oRec, &probe, PyBUF_C_CONTIGUOUS) < 0)
         return NULL;
-    Py_ssize_t nrec = probe.len / (8 * REC_W);
+    Py_ssize_t nrec = probe.len / (8 * REC_N);
     PyBuffer_Release(&probe);
     if (every < 1 || k0 < 0 || k1 > T || k0 > k1 || first < 0) {
         PyErr_SetString(PyExc_ValueError, "run_rows: bad row range");
@@ -1200,7 +1177,7 @@ static PyObject *Kernel_run_rows(Kernel *k, PyObject *args)
     if (get_arr(oU, &aU, T, 6, 8, 0, 0, "U") || get_arr(oZ, &aZ, T, 4, 8, 0, 0, "Z") ||
         get_arr(oA, &aA, T, 4, 8, 0, 1, "AZU") || get_arr(oD, &aD, T, 4, 8, 0, 1, "D") ||
         get_arr(oY, &aY, T, 1, 8, 0, 1, "YR") || get_arr(oT, &aT, T, 1, 8, 0, 0, "DT") ||
-        get_arr(oRec, &aRec, nrec, REC_W, 8, 1, 0, "rec") || get_arr(oPred, &aPred, T, 4, 8, 1, 0, "pred") ||
+        get_arr(oRec, &aRec, nrec, REC_N, 8, 1, 0, "rec") || get_arr(oPred, &aPred, T, 4, 8, 1, 0, "pred") ||
         get_arr(oNf, &aNf, T, 4, 8, 1, 0, "nforce") || get_arr(oLv, &aLv, T, 1, 1, 1, 0, "level") ||
         get_arr(oTr, &aTr, T, 4, 1, 1, 0, "traction"))
         goto done;
@@ -1226,24 +1203,24 @@ static PyObject *Kernel_run_rows(Kernel *k, PyObject *args)
         if (r >= first && (r - first) % every == 0) {
             Py_ssize_t j = (r - first) / every;
             if (j < nrec) {
-                double *o = rec + j * REC_W;
+                double *o = rec + j * REC_N;
                 for (int d = 0; d < n; d++) {
-                    o[d] = k->coef[d];
-                    o[9 + d] = k->std[d];
-                    o[19 + d] = k->excited[d];
-                    o[28 + d] = k->converged[d];
+                    o[REC_MEAN + d] = k->coef[d];
+                    o[REC_STD + d] = k->std[d];
+                    o[REC_EXCITED + d] = k->excited[d];
+                    o[REC_CONVERGED + d] = k->converged[d];
                 }
-                o[18] = k->nis;
-                o[37] = k->ms; o[38] = k->a_m; o[39] = k->l_m;
-                o[40] = k->sig_m; o[41] = k->sig_a; o[42] = k->sig_l;
+                o[REC_NIS] = k->nis;
+                o[REC_SPRUNG_MASS_KG] = k->ms; o[REC_A_M] = k->a_m; o[REC_L_M] = k->l_m;
+                o[REC_SIGMA_M_KG] = k->sig_m; o[REC_SIGMA_A_M] = k->sig_a; o[REC_SIGMA_L_M] = k->sig_l;
                 for (int i = 0; i < 4; i++)
-                    o[43 + i] = k->band_std[i];
+                    o[REC_NF_STD + i] = k->band_std[i];
                 double mt = k->ttl[0];
                 for (int i = 1; i < 4; i++)
                     if (k->ttl[i] < mt)
                         mt = k->ttl[i];
-                o[47] = k->ltr; o[48] = k->ltr_f; o[49] = k->ltr_r; o[50] = k->margin; o[51] = k->thr_low;
-                o[52] = mt;
+                o[REC_LTR] = k->ltr; o[REC_LTR_FRONT] = k->ltr_f; o[REC_LTR_REAR] = k->ltr_r;
+                o[REC_MARGIN] = k->margin; o[REC_THRESHOLD_LOW_G] = k->thr_low; o[REC_MIN_TTL_S] = mt;
             }
         }
     }
@@ -1272,14 +1249,30 @@ static PyObject *Kernel_reset(Kernel *k, PyObject *unused)
     Py_RETURN_NONE;
 }
 
-/* state() -> the kernel's internal scalars and small vectors, for tests and tools */
+/* reset_estimator(): RegressionGpcEkf.reset() in compiled mode - the estimator to its prior
+   (counters kept), its gate window closed, the spread refreshed */
+static PyObject *Kernel_reset_estimator(Kernel *k, PyObject *unused)
+{
+    est_reset(k);
+    refresh_spread(k);
+    report(k);
+    Py_RETURN_NONE;
+}
+
+/* state() -> the kernel's own state (what lives only in C), by the names Pipeline.state() gives
+   for the numpy path too */
 static PyObject *Kernel_state(Kernel *k, PyObject *unused)
 {
-    return Py_BuildValue("{s:L,s:L,s:d,s:i,s:i,s:(dddd),s:d,s:i,s:d,s:d,s:d,s:d}", "k_est", k->k_est, "k_pipe",
-                         k->k_pipe, "jw", k->jw, "gates_open", k->gates_open, "bound_flag", k->bound_flag,
-                         "strut_vel", k->vel[0], k->vel[1], k->vel[2], k->vel[3], "yaw_acc", k->racc,
-                         "level", k->level, "since", k->since, "sigma_m", k->sig_m, "sigma_a", k->sig_a,
-                         "sigma_l", k->sig_l);
+    PyObject *gate = PyTuple_New(k->n);
+    if (!gate)
+        return NULL;
+    for (int d = 0; d < k->n; d++)
+        PyTuple_SET_ITEM(gate, d, PyFloat_FromDouble(k->gate[d]));
+    return Py_BuildValue("{s:L,s:d,s:O,s:N,s:i,s:(dddd),s:d,s:i,s:d,s:L,s:i}", "steps_since_start", k->k_est,
+                         "jw", k->jw, "gates_open", k->gates_open ? Py_True : Py_False, "gate", gate,
+                         "bound_flag", k->bound_flag, "strut_vel_mps", k->vel[0], k->vel[1], k->vel[2], k->vel[3],
+                         "yaw_acc", k->racc, "level", k->level, "since_s", k->since, "pipeline_steps", k->k_pipe,
+                         "latched", k->latched);
 }
 
 static PyMethodDef Kernel_methods[] = {
@@ -1287,7 +1280,8 @@ static PyMethodDef Kernel_methods[] = {
      "step(azu|None, disp|None, dt, inputs_valid, yaw, frozen) -> 1 if the warning level changed"},
     {"run_rows", (PyCFunction)Kernel_run_rows, METH_VARARGS, "step many log rows (rt analyze)"},
     {"reset", (PyCFunction)Kernel_reset, METH_NOARGS, "Pipeline.reset()"},
-    {"state", (PyCFunction)Kernel_state, METH_NOARGS, "internal scalars (tests)"},
+    {"reset_estimator", (PyCFunction)Kernel_reset_estimator, METH_NOARGS, "RegressionGpcEkf.reset()"},
+    {"state", (PyCFunction)Kernel_state, METH_NOARGS, "the kernel's own state (Pipeline.state())"},
     {NULL, NULL, 0, NULL}};
 
 static PyTypeObject KernelType = {
@@ -1318,7 +1312,9 @@ PyMODINIT_FUNC PyInit__kernel(void)
         return NULL;
     }
     PyModule_AddIntConstant(mod, "SC_N", SC_N);
-    PyModule_AddIntConstant(mod, "REC_W", REC_W);
+    PyModule_AddIntConstant(mod, "REC_N", REC_N);
+    PyModule_AddStringConstant(mod, "SC_NAMES", SC_NAMES);
+    PyModule_AddStringConstant(mod, "REC_NAMES", REC_NAMES);
     PyModule_AddIntConstant(mod, "ABI", 1);
 #ifndef RT_KERNEL_SRC_SHA
 #define RT_KERNEL_SRC_SHA ""

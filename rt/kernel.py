@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from .layout import REC, SC
 from .stability.warnings import TTL_MODELS
 
 if TYPE_CHECKING:                               # pragma: no cover
@@ -40,31 +41,27 @@ except ImportError as exc:                      # not built (no compiler at inst
 
 BACKENDS = ("auto", "compiled", "numpy")
 
-# the kernel's scalar report (rt/_kernel.c, enum SC_*)
-SC_FIELDS = ("nis", "flags", "steps", "skipped", "resets", "outliers",
-             "sprung_mass_kg", "a_m", "l_m", "sigma_m_kg", "sigma_a_m", "sigma_l_m", "valid",
-             "level", "ltr", "ltr_front", "ltr_rear", "ssf", "threshold_g", "threshold_low_g", "margin",
-             "min_load_frac", "latched", "yaw_acc", "monitor_nonfinite", "mapping_nonfinite")
-# run_rows record columns (rt/_kernel.c, REC_W)
-REC_FIELDS = (tuple(f"mean{d}" for d in range(9)) + tuple(f"std{d}" for d in range(9)) + ("nis",)
-              + tuple(f"excited{d}" for d in range(9)) + tuple(f"converged{d}" for d in range(9))
-              + ("sprung_mass_kg", "a_m", "l_m", "sigma_m_kg", "sigma_a_m", "sigma_l_m")
-              + tuple(f"nf_std{i}" for i in range(4))
-              + ("ltr", "ltr_front", "ltr_rear", "margin", "threshold_low_g", "min_ttl_s"))
-REC_W = len(REC_FIELDS)
+# the kernel's scalar report and run_rows' record row: rt/layout.py (rt/_layout.h in C)
+SC_FIELDS = SC.names()
+REC_FIELDS = REC.names()
+REC_W = REC.size
 ENTRY_NAMES = ("none", "caution", "warning", "critical", "invalid")
 
 def _source_sha() -> str | None:
     import hashlib
     import pathlib
 
-    src = pathlib.Path(__file__).with_name("_kernel.c")
-    return hashlib.sha256(src.read_bytes()).hexdigest()[:16] if src.exists() else None
+    here = pathlib.Path(__file__).parent
+    src = [here / "_kernel.c", here / "_layout.h"]            # as setup.py hashes them
+    if not all(p.exists() for p in src):
+        return None
+    return hashlib.sha256(b"".join(p.read_bytes() for p in src)).hexdigest()[:16]
 
 
 if _kernel is not None:                         # a stale build is not used
-    if _kernel.SC_N != len(SC_FIELDS) or _kernel.REC_W != REC_W:
-        UNAVAILABLE = "the built rt._kernel does not match rt/kernel.py; rebuild it (pip install -e .)"
+    if (tuple(getattr(_kernel, "SC_NAMES", "").split(",")) != SC_FIELDS
+            or tuple(getattr(_kernel, "REC_NAMES", "").split(",")) != REC_FIELDS):
+        UNAVAILABLE = "the built rt._kernel has other layouts than rt/layout.py; rebuild it (pip install -e .)"
         _kernel = None
     elif _source_sha() not in (None, getattr(_kernel, "SOURCE_SHA", "")):
         UNAVAILABLE = ("the built rt._kernel is older than rt/_kernel.c (edited since the build); "
@@ -136,23 +133,23 @@ def make_kernel(pipe: "Pipeline"):
 
 
 def sync(pipe: "Pipeline", level_changed: int) -> None:
-    """Copy the kernel's scalar report into the pipeline's result objects."""
-    (nis, flags, steps, skipped, resets, outliers, ms, a, l_, sm, sa, sl, valid, level, ltr, ltr_f, ltr_r,
-     ssf, thr, thr_low, margin, min_frac, latched, _racc, mon_nf, map_nf) = pipe._sc.tolist()
+    """Copy the kernel's scalar report into the pipeline's result objects (by name: rt/layout.py)."""
+    v = dict(zip(SC_FIELDS, pipe._sc.tolist()))
     res = pipe.result
     e = res.estimate
-    e.nis, e.flags, e.steps, e.skipped, e.resets, e.outliers = (nis, int(flags), int(steps), int(skipped),
-                                                               int(resets), int(outliers))
-    res.sprung_mass_kg, res.a_m, res.l_m = ms, a, l_
-    res.sigma_m_kg, res.sigma_a_m, res.sigma_l_m = sm, sa, sl
-    res.valid = valid != 0.0
+    e.nis = v["nis"]
+    e.flags, e.steps, e.skipped, e.resets, e.outliers = (int(v[k]) for k in ("flags", "steps", "skipped", "resets",
+                                                                             "outliers"))
+    for k in ("sprung_mass_kg", "a_m", "l_m", "sigma_m_kg", "sigma_a_m", "sigma_l_m"):
+        setattr(res, k, v[k])
+    res.valid = v["valid"] != 0.0
     s = res.stability
-    s.level = int(level)
-    s.ltr, s.ltr_front, s.ltr_rear, s.ssf = ltr, ltr_f, ltr_r, ssf
-    s.threshold_g, s.threshold_low_g, s.margin, s.min_load_frac = thr, thr_low, margin, min_frac
-    s.nonfinite = int(mon_nf)
-    pipe.mapping.result.nonfinite = int(map_nf)
-    pipe._latched = latched != 0.0
+    s.level = int(v["level"])
+    for k in ("ltr", "ltr_front", "ltr_rear", "ssf", "threshold_g", "threshold_low_g", "margin", "min_load_frac"):
+        setattr(s, k, v[k])
+    s.nonfinite = int(v["monitor_nonfinite"])
+    pipe.mapping.result.nonfinite = int(v["mapping_nonfinite"])
+    pipe._latched = v["latched"] != 0.0
     if level_changed:
         counts = pipe._entries.tolist()
         ent = s.entries

@@ -14,8 +14,15 @@ import numpy as np
 from . import kernel as _kn
 from .config import ControllerConfig
 from .estimation import EstimateResult, Hfltm, RegressionGpcEkf, derived_geometry
+from .layout import REC
 from .stability.mapping import NormalForceMapping, static_loads
 from .stability.warnings import StabilityMonitor, StabilityResult
+
+# run_rows' record row, by name (rt/layout.py; the kernel fills the same row in C)
+_R_MEAN, _R_STD, _R_EXC, _R_CONV, _R_NF = (REC.slice(k) for k in ("mean", "std", "excited", "converged", "nf_std"))
+_R_NIS, _R_TTL = REC.index("nis"), REC.index("min_ttl_s")
+_R_SCALARS = ("sprung_mass_kg", "a_m", "l_m", "sigma_m_kg", "sigma_a_m", "sigma_l_m")
+_R_STAB = ("ltr", "ltr_front", "ltr_rear", "margin", "threshold_low_g")
 
 __all__ = ["Pipeline", "PipelineResult"]
 
@@ -79,6 +86,27 @@ class Pipeline:
         if self.backend == "compiled":
             self._kern = _kn.make_kernel(self)
             _kn.sync(self, 1)
+            self.estimator.on_reset = self._reset_kernel_estimator
+
+    def _reset_kernel_estimator(self) -> None:
+        self._kern.reset_estimator()
+        _kn.sync(self, 0)
+
+    def state(self) -> dict:
+        """The state each part carries from one step to the next beyond its results, the same
+        keys in both backends (the compiled kernel keeps these in C): estimator
+        (``steps_since_start``, ``jw``, ``gates_open``, ``gate``, ``bound_flag``), mapping
+        (``strut_vel_mps``, ``yaw_acc``), monitor (``level``, ``since_s``), pipeline
+        (``pipeline_steps``, ``latched``)."""
+        if self._kern is not None:
+            k = self._kern.state()
+            k["gate"] = tuple(k["gate"])
+            pick = lambda *names: {n: k[n] for n in names}                         # noqa: E731
+            return {"estimator": pick("steps_since_start", "jw", "gates_open", "gate", "bound_flag"),
+                    "mapping": pick("strut_vel_mps", "yaw_acc"), "monitor": pick("level", "since_s"),
+                    "pipeline": {"pipeline_steps": k["pipeline_steps"], "latched": bool(k["latched"])}}
+        return {"estimator": self.estimator.state(), "mapping": self.mapping.state(), "monitor": self.monitor.state(),
+                "pipeline": {"pipeline_steps": self._k, "latched": self._latched}}
 
     @property
     def estimates_converged(self) -> bool:
@@ -198,11 +226,14 @@ class Pipeline:
             level[k] = st.level
             if k >= first and (k - first) % every == 0 and (k - first) // every < rec.shape[0]:
                 o = rec[(k - first) // every]
-                o[0:9], o[9:18], o[18] = r.mean, r.std, r.nis
-                o[19:28], o[28:37] = r.excited, r.converged
-                o[37:43] = (res.sprung_mass_kg, res.a_m, res.l_m, res.sigma_m_kg, res.sigma_a_m, res.sigma_l_m)
-                o[43:47] = res.normal_force_std_N
-                o[47:53] = (st.ltr, st.ltr_front, st.ltr_rear, st.margin, st.threshold_low_g, float(st.ttl_s.min()))
+                o[_R_MEAN], o[_R_STD], o[_R_NIS] = r.mean, r.std, r.nis
+                o[_R_EXC], o[_R_CONV] = r.excited, r.converged
+                for name in _R_SCALARS:
+                    o[REC.index(name)] = getattr(res, name)
+                o[_R_NF] = res.normal_force_std_N
+                for name in _R_STAB:
+                    o[REC.index(name)] = getattr(st, name)
+                o[_R_TTL] = float(st.ttl_s.min())
 
     def _refresh_spread(self) -> None:
         """Mass/CG standard deviations and static loads (periodic)."""

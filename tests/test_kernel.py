@@ -98,9 +98,42 @@ def _compare(pn, pc, U, Z, A, D, Y, dt, rows, drop_aux=False, every_check=1, inp
                 sn.min_load_frac], [sc.ltr, sc.ltr_front, sc.ltr_rear, sc.ssf, sc.threshold_g, sc.threshold_low_g,
                                     sc.margin, sc.min_load_frac], 1e-7, "stability indices", k)
         _close(sn.ttl_s, sc.ttl_s, 1e-6, "time to lift", k)
+        _same_state(pn.state(), pc.state(), k)
     assert pn.monitor.result.entries == pc.monitor.result.entries
     assert pn.estimates_converged == pc.estimates_converged
     return decisions
+
+
+def _same_state(a: dict, b: dict, k) -> None:
+    """Pipeline.state() of both backends: the same keys, the same values (to rounding)."""
+    assert a.keys() == b.keys(), k
+    for part in a:
+        assert a[part].keys() == b[part].keys(), (k, part)
+        for key, x in a[part].items():
+            _close(np.atleast_1d(x).astype(float), np.atleast_1d(b[part][key]).astype(float), 1e-7,
+                   f"state {part}.{key}", k)
+
+
+def test_state_is_public_in_both_backends_and_the_estimator_resets_in_both():
+    """Pipeline.state() gives the state that lives only in C in compiled mode (the gate window,
+    the strut velocities, the level's hold time) by the numpy path's names; estimator.reset()
+    alone (not Pipeline.reset) resets the kernel's filter too."""
+    log = read_log(DATA / "lap_30s.csv.gz")
+    cfg, dt = _config(log, shipped=True)
+    pn, pc = Pipeline(cfg, backend="numpy"), Pipeline(cfg, backend="compiled")
+    U, Z, A, D, Y = _rows(log)
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(0, 8000), every_check=17)
+    st = pc.state()
+    assert st["estimator"]["gates_open"] and any(g > 0 for g in st["estimator"]["gate"]), st
+    assert any(v != 0.0 for v in st["mapping"]["strut_vel_mps"]) and st["pipeline"]["pipeline_steps"] == 8000
+    mean_before = pc.result.estimate.mean.copy()
+    for p in (pn, pc):
+        p.estimator.reset()
+    st = pc.state()
+    assert not st["estimator"]["gates_open"] and all(g == 0.0 for g in st["estimator"]["gate"]), st
+    assert not np.allclose(pc.result.estimate.mean, mean_before)
+    _same_state(pn.state(), pc.state(), "after reset")
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(8000, 12000), every_check=13)
 
 
 @pytest.mark.parametrize("name, mode, shipped, ttl", [("lap_30s", "sqrt", False, "trend"),

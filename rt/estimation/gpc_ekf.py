@@ -401,6 +401,15 @@ class RegressionGpcEkf:
         self.reset()
 
     # ------------------------------------------------------------------ public surface
+    def state(self) -> dict:
+        """What the filter carries between steps beyond its coefficients (the numpy path's;
+        :meth:`rt.pipeline.Pipeline.state` gives the same keys in both backends)."""
+        return {"steps_since_start": self._k, "jw": float(self._jw), "gates_open": bool(self._gates_open),
+                "gate": tuple(float(g) for g in self._gate0), "bound_flag": int(self._bound_flag)}
+
+    #: called at the end of :meth:`reset` (the compiled Pipeline resets the kernel's own state)
+    on_reset = None
+
     def reset(self) -> None:
         """Back to the prior; counters are kept."""
         np.copyto(self.coef, self._prior)
@@ -418,6 +427,8 @@ class RegressionGpcEkf:
         np.multiply(self._hi, self._hi, out=self._sq)
         np.dot(self._ones_h, self._sq, out=self._var)
         np.sqrt(self._var, out=r.std)
+        if self.on_reset is not None:
+            self.on_reset()
 
     def freeze(self, on: bool) -> None:
         """Hold the parameters (e.g. while a strut input is stale); steps still predict."""

@@ -282,6 +282,10 @@ class NormalForceMapping:
         self._prev_r: float | None = None
         self._racc = 0.0
 
+    def state(self) -> dict:
+        """The filter states the next step starts from (the numpy path's)."""
+        return {"strut_vel_mps": tuple(float(v) for v in self._vel), "yaw_acc": float(self._racc)}
+
     def strut_velocity(self, disp_m: np.ndarray | None, dt_s: float,
                        az_body_mps2: np.ndarray | None = None,
                        az_unsprung_mps2: np.ndarray | None = None) -> np.ndarray | None:

@@ -158,6 +158,10 @@ class StabilityMonitor:
         self._dt_cached = -1.0
         r.level = int(Level.INVALID)
 
+    def state(self) -> dict:
+        """The level and how long it has been held (the numpy path's)."""
+        return {"level": int(self._level), "since_s": float(self._since)}
+
     def _lowpass(self, dt: float, hz: float) -> float:
         return 1.0 - math.exp(-2.0 * math.pi * hz * dt)
 

@@ -31,7 +31,8 @@ from rt.config import ConfigError, ControllerConfig, load_config, vehicle_from_s
 from rt.estimation import Hfltm
 from rt.estimation.rls import HfltmRls
 from rt.logio import CORNERS, DriveLog, LogError, read_log, sidecar_path, write_log
-from rt.kernel import BACKENDS, REC_W
+from rt.kernel import BACKENDS
+from rt.layout import REC
 from rt.pipeline import Pipeline
 
 PARAMS = Hfltm.params
@@ -102,7 +103,7 @@ def run_pipeline(log: DriveLog, config: ControllerConfig, every: int = 10, progr
     pipe = Pipeline(config, backend=backend)
     est = pipe.estimator
     idx = np.arange(first, T, every)
-    rec = np.full((idx.size, REC_W), np.nan)
+    rec = np.full((idx.size, REC.size), np.nan)
     pred = np.full((T, 4), np.nan)
     nforce = np.full((T, 4), np.nan)
     level = np.full(T, -1, dtype=np.int8)
@@ -121,13 +122,13 @@ def run_pipeline(log: DriveLog, config: ControllerConfig, every: int = 10, progr
     if bar is not None:
         bar.update(log.duration_s - bar.n)
         bar.close()
-    mean, std, nis = rec[:, 0:9], rec[:, 9:18], rec[:, 18]
-    exc, conv = rec[:, 19:28] > 0.5, rec[:, 28:37] > 0.5
-    geo = {"sprung_mass_kg": rec[:, 37], "a_m": rec[:, 38], "l_m": rec[:, 39]}
-    geo_std = {"sprung_mass_kg": rec[:, 40], "a_m": rec[:, 41], "l_m": rec[:, 42]}
-    nf_std = rec[:, 43:47]
-    stab = {k: rec[:, 47 + i] for i, k in enumerate(("ltr", "ltr_front", "ltr_rear", "margin",
-                                                      "threshold_low_g", "min_ttl_s"))}
+    col = lambda k: rec[:, REC.slice(k)] if REC.width[k] > 1 else rec[:, REC.index(k)]   # noqa: E731
+    mean, std, nis = col("mean"), col("std"), col("nis")
+    exc, conv = col("excited") > 0.5, col("converged") > 0.5
+    geo = {k: col(k) for k in ("sprung_mass_kg", "a_m", "l_m")}
+    geo_std = {k: col(s) for k, s in (("sprung_mass_kg", "sigma_m_kg"), ("a_m", "sigma_a_m"), ("l_m", "sigma_l_m"))}
+    nf_std = col("nf_std")
+    stab = {k: col(k) for k in ("ltr", "ltr_front", "ltr_rear", "margin", "threshold_low_g", "min_ttl_s")}
     res_e = est.result
     run = EstimatorRun("gpc-ekf " + config.estimator.mode, log.t_s[idx], mean, std, geo, geo_std, pred, nis,
                        exc, conv, wall, res_e.resets, res_e.skipped)

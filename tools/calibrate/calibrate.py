@@ -40,9 +40,9 @@ def collect(log, config: ControllerConfig, every: int = 5):
         raise LogError(f"{log.path}: calibration needs column(s) {', '.join(missing)}")
     arr, first = _held(log, names)
     truth = np.column_stack([log.columns[f"true_tire_fz_{c}_N"] for c in CORNERS])
-    # the Python path: the features below read the mapping's strut-velocity and yaw-acceleration
-    # state, which the compiled kernel keeps to itself (the two paths agree, tests/test_kernel.py)
-    pipe = Pipeline(config, backend="numpy")
+    # the features read the mapping's strut-velocity and yaw-acceleration state: Pipeline.state()
+    # gives it in either backend
+    pipe = Pipeline(config)
     t = log.t_s
     X, Y, S, tt = [], [], [], []
     phi = np.zeros((4, N_FEATURES))
@@ -53,9 +53,10 @@ def collect(log, config: ControllerConfig, every: int = 5):
         res = pipe.step(row[4:10], row[0:4], row[10:14], row[14:18], config.estimator.dt_s, yaw_rate=float(row[18]))
         if (k - first) % every or t[k] - t[first] < WARMUP_S or not np.isfinite(truth[k]).all():
             continue
+        ms = pipe.state()["mapping"]
         features(row[0:4], row[10:14], row[14:18], float(row[8]), float(row[9]),
                  res.sprung_mass_kg, res.a_m, res.l_m, veh.wheelbase_m,
-                 veh.track_m, h_s, phi, pipe.mapping._vel, pipe.mapping._racc, veh.unsprung_mass_kg)
+                 veh.track_m, h_s, phi, np.asarray(ms["strut_vel_mps"]), ms["yaw_acc"], veh.unsprung_mass_kg)
         X.append(phi.copy())
         Y.append(truth[k])
         S.append(res.static_N.copy())
