@@ -23,23 +23,12 @@
 #include <string.h>
 #include <stdlib.h>
 
-#define G_MPS2 9.80665
-#define FRICTION_VEL_MPS 0.02
-#define NF 14                 /* rt.stability.mapping.N_FEATURES (the map_coef buffer's size checks it) */
 #define MAXBUF 48
 
-/* the scalar report (SC_*), the record row (REC_*), the step flags (F_*) and the levels
-   (LV_*): generated from rt/layout.py, the one definition Python reads them by */
+/* the scalar report (SC_*), the record row (REC_*), the step flags (F_*), the levels (LV_*),
+   the HFLTM row structure, the shared constants and the refresh phases: generated from
+   rt/layout.py out of the Python definitions (rt/_layout.h) */
 #include "_layout.h"
-
-/* HFLTM structure: per corner (axle pair, roll height, roll sign, side pair, pitch height, pitch sign) */
-static const int ROW_AXLE[4][2] = {{0, 1}, {0, 1}, {2, 3}, {2, 3}};
-static const int ROW_HR[4] = {4, 5, 6, 6};
-static const double ROW_SR[4] = {-1.0, 1.0, -1.0, 1.0};
-static const int ROW_SIDE[4][2] = {{0, 2}, {1, 3}, {0, 2}, {1, 3}};
-static const int ROW_HP[4] = {7, 7, 8, 8};
-static const double ROW_SP[4] = {-1.0, -1.0, 1.0, 1.0};
-static const int PARTNER[4] = {1, 0, 3, 2};
 
 typedef struct {
     PyObject_HEAD
@@ -101,6 +90,10 @@ typedef struct {
 } Kernel;
 
 /* ------------------------------------------------------------------ spec parsing */
+/* keys read from the spec so far (Kernel_init, under the GIL): a key Python gives that the C
+   step never reads is an error, not a setting silently ignored */
+static Py_ssize_t spec_reads;
+
 static int spec_buf(Kernel *k, PyObject *spec, const char *name, Py_ssize_t n_items, int itemsize,
                     int writable, void **out)
 {
@@ -130,6 +123,7 @@ static int spec_buf(Kernel *k, PyObject *spec, const char *name, Py_ssize_t n_it
         return -1;
     }
     *out = v->buf;
+    spec_reads++;
     return 0;
 }
 
@@ -141,7 +135,10 @@ static int spec_f(PyObject *spec, const char *name, double *out)
         return -1;
     }
     *out = PyFloat_AsDouble(o);
-    return (*out == -1.0 && PyErr_Occurred()) ? -1 : 0;
+    if (*out == -1.0 && PyErr_Occurred())
+        return -1;
+    spec_reads++;
+    return 0;
 }
 
 static int spec_i(PyObject *spec, const char *name, int *out)
@@ -155,6 +152,7 @@ static int spec_i(PyObject *spec, const char *name, int *out)
     if (v == -1 && PyErr_Occurred())
         return -1;
     *out = (int)v;
+    spec_reads++;
     return 0;
 }
 
@@ -520,9 +518,9 @@ static void est_step(Kernel *k, int frozen)
         return;
     }
     long long phase = k->k_est % k->every;
-    if (phase == 1)
+    if (phase == EXCITATION_PHASE)
         est_refresh_excitation(k);
-    else if (phase == 2)
+    else if (phase == CONVERGENCE_PHASE)
         est_refresh_convergence(k);
     k->flags = flags;
     k->steps++;
@@ -891,10 +889,10 @@ static int pipeline_step(Kernel *k, const double *azu, const double *disp, doubl
     k->ms = ms;
     k->a_m = ms > 0 ? (c[2] + c[3]) * k->L / ms : NAN;                    /* [124] */
     k->l_m = ms > 0 ? (c[1] + c[3]) * k->B / ms : NAN;                    /* [125] */
-    long long phase = k->k_pipe % 100;
-    if (phase == 5)
+    long long phase = k->k_pipe % REFRESH_EVERY;
+    if (phase == SPREAD_PHASE)
         refresh_spread(k);
-    else if (phase == 55)
+    else if (phase == BAND_PHASE)
         refresh_band(k, disp);
     mapping_map(k, azu, disp, dt, yaw, azu != NULL);
     double roll = 0.0;
@@ -967,6 +965,7 @@ static int Kernel_init(Kernel *k, PyObject *args, PyObject *kw)
         PyErr_SetString(PyExc_RuntimeError, "Kernel is initialised once");
         return -1;
     }
+    spec_reads = 0;
     if (spec_i(spec, "n", &k->n) || spec_i(spec, "m", &k->m) || spec_i(spec, "S", &k->S) ||
         spec_i(spec, "N", &k->N) || spec_i(spec, "sqrt_mode", &k->sqrt_mode) ||
         spec_i(spec, "add_on", &k->add_on) || spec_i(spec, "vif_on", &k->vif_on) ||
@@ -1042,6 +1041,11 @@ static int Kernel_init(Kernel *k, PyObject *args, PyObject *kw)
         spec_f(spec, "cg_height_m", &k->cg_h) || spec_f(spec, "ttl_tau_s", &k->ttl_tau) ||
         spec_f(spec, "tyre_mu", &k->tyre_mu))
         return -1;
+    if (spec_reads != PyDict_Size(spec)) {
+        PyErr_Format(PyExc_ValueError, "kernel spec: %zd keys given, %zd read: a key the C step does not know",
+                     PyDict_Size(spec), spec_reads);
+        return -1;
+    }
     /* one block of scratch */
     size_t need = (size_t)N * n + (size_t)N * m + (size_t)S * m + (size_t)(n + 1) * n + (size_t)(n + 1) * m
                   + (size_t)n * m * 2 + (size_t)m * m + m + (size_t)(S - 1) * n + (size_t)n * n * 4

@@ -70,4 +70,24 @@
 #define LV_CRITICAL 3
 #define LV_INVALID 7
 
+/* constants: rt.estimation.models, rt.stability.mapping, rt.pipeline, rt.estimation.gpc_ekf */
+#define G_MPS2 9.80665
+#define FRICTION_VEL_MPS 0.02
+#define NF 14
+#define REFRESH_EVERY 100
+#define SPREAD_PHASE 5
+#define BAND_PHASE 55
+#define EXCITATION_PHASE 1
+#define CONVERGENCE_PHASE 2
+
+/* HFLTM structure (Hfltm._ROWS): per corner (axle pair, roll height, roll sign, side pair,
+   pitch height, pitch sign); the axle partner of each corner (mapping.PARTNER) */
+static const int ROW_AXLE[4][2] = {{0, 1}, {0, 1}, {2, 3}, {2, 3}};
+static const int ROW_HR[4] = {4, 5, 6, 6};
+static const double ROW_SR[4] = {-1.0, 1.0, -1.0, 1.0};
+static const int ROW_SIDE[4][2] = {{0, 2}, {1, 3}, {0, 2}, {1, 3}};
+static const int ROW_HP[4] = {7, 7, 8, 8};
+static const double ROW_SP[4] = {-1.0, -1.0, 1.0, 1.0};
+static const int PARTNER[4] = {1, 0, 3, 2};
+
 #endif

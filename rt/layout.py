@@ -12,7 +12,10 @@ defined here and nowhere else:
   refuses a build whose names differ from these;
 * Python reads and writes the rows by name (:data:`SC`, :data:`REC`), not by position;
 * the step flags and level codes come from their Python enums
-  (:class:`rt.estimation.gpc_ekf.EstimatorFlag`, :class:`rt.stability.warnings.Level`).
+  (:class:`rt.estimation.gpc_ekf.EstimatorFlag`, :class:`rt.stability.warnings.Level`), and
+  the constants the C step shares with the Python one from where Python defines them: the
+  HFLTM row structure (``Hfltm._ROWS``), gravity, the mapping's feature count, friction scale
+  and axle partners, and the refresh phases of the estimator and the pipeline.
 """
 from __future__ import annotations
 
@@ -98,8 +101,41 @@ def header() -> str:
     out.append("")
     out.append("/* levels: rt.stability.warnings.Level */")
     out += [f"#define LV_{lv.name} {int(lv)}" for lv in Level]
+    out += [""] + _constants()
     out += ["", "#endif", ""]
     return "\n".join(out)
+
+
+def _constants() -> list[str]:
+    from . import pipeline
+    from .estimation import gpc_ekf
+    from .estimation.models import G_MPS2, Hfltm
+    from .stability import mapping
+
+    rows = Hfltm._ROWS
+    ints = lambda xs: ", ".join(str(int(x)) for x in xs)                  # noqa: E731
+    dbls = lambda xs: ", ".join(f"{float(x):.1f}" for x in xs)            # noqa: E731
+    return [
+        "/* constants: rt.estimation.models, rt.stability.mapping, rt.pipeline, rt.estimation.gpc_ekf */",
+        f"#define G_MPS2 {G_MPS2!r}",
+        f"#define FRICTION_VEL_MPS {mapping.FRICTION_VEL_MPS!r}",
+        f"#define NF {mapping.N_FEATURES}",
+        f"#define REFRESH_EVERY {pipeline.REFRESH_EVERY}",
+        f"#define SPREAD_PHASE {pipeline.SPREAD_PHASE}",
+        f"#define BAND_PHASE {pipeline.BAND_PHASE}",
+        f"#define EXCITATION_PHASE {gpc_ekf.EXCITATION_PHASE}",
+        f"#define CONVERGENCE_PHASE {gpc_ekf.CONVERGENCE_PHASE}",
+        "",
+        "/* HFLTM structure (Hfltm._ROWS): per corner (axle pair, roll height, roll sign, side pair,",
+        "   pitch height, pitch sign); the axle partner of each corner (mapping.PARTNER) */",
+        "static const int ROW_AXLE[4][2] = {" + ", ".join("{" + ints(r[0]) + "}" for r in rows) + "};",
+        f"static const int ROW_HR[4] = {{{ints(r[1] for r in rows)}}};",
+        f"static const double ROW_SR[4] = {{{dbls(r[2] for r in rows)}}};",
+        "static const int ROW_SIDE[4][2] = {" + ", ".join("{" + ints(r[3]) + "}" for r in rows) + "};",
+        f"static const int ROW_HP[4] = {{{ints(r[4] for r in rows)}}};",
+        f"static const double ROW_SP[4] = {{{dbls(r[5] for r in rows)}}};",
+        f"static const int PARTNER[4] = {{{ints(mapping.PARTNER)}}};",
+    ]
 
 
 if __name__ == "__main__":

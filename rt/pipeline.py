@@ -30,7 +30,8 @@ __all__ = ["Pipeline", "PipelineResult"]
 def _f64_or_none(x):
     return None if x is None else np.ascontiguousarray(x, dtype=float)
 
-_G_STD_EVERY = 100         # steps between refreshes of the mass/CG spread and the force band (10 Hz)
+REFRESH_EVERY = 100        # steps between refreshes of the mass/CG spread and the force band (10 Hz)
+SPREAD_PHASE, BAND_PHASE = 5, 55   # on which step of those each runs (rt/layout.py puts them in C)
 
 
 @dataclass
@@ -163,10 +164,10 @@ class Pipeline:
         # the 10 Hz refreshes run on different steps so that no single step carries both
         # (the loop's compute p99 is set by its heaviest tick)
         # (and off the filter's own periodic steps, k % 10 == 0 and k % 50 in {1, 2})
-        phase = self._k % _G_STD_EVERY
-        if phase == 5:
+        phase = self._k % REFRESH_EVERY
+        if phase == SPREAD_PHASE:
             self._refresh_spread()
-        elif phase == 55:
+        elif phase == BAND_PHASE:
             self._refresh_band(az_unsprung, disp)
         ax, ay = self._u[4:6].tolist()
         azu = self._g if az_unsprung is None else az_unsprung

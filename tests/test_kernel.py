@@ -253,6 +253,21 @@ def test_kernel_refuses_a_malformed_spec():
     with pytest.raises(TypeError, match="az_unsprung"):
         Pipeline(cfg, backend="compiled")._kern.step(np.zeros(4, dtype=np.float32), None, 0.001, True,
                                                       math.nan, False)
+    # a setting Python passes that the C step does not read is refused, not ignored
+    real = kernel._kernel.Kernel
+    try:
+        kernel._kernel.Kernel = lambda spec: real({**spec, "new_setting": 1.0})
+        with pytest.raises(ValueError, match="a key the C step does not know"):
+            Pipeline(cfg, backend="compiled")
+    finally:
+        kernel._kernel.Kernel = real
+    # and one the C step needs but Python no longer gives is named
+    try:
+        kernel._kernel.Kernel = lambda spec: real({k: v for k, v in spec.items() if k != "tyre_mu"})
+        with pytest.raises(KeyError, match="missing tyre_mu"):
+            Pipeline(cfg, backend="compiled")
+    finally:
+        kernel._kernel.Kernel = real
 
 
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")

@@ -257,6 +257,8 @@ _RESET_NONFINITE = int(EstimatorFlag.RESET_NONFINITE)
 _RESET_NOT_PD = int(EstimatorFlag.RESET_NOT_PD)
 _GATED = int(EstimatorFlag.GATED)
 _BOUND_HIT = int(EstimatorFlag.BOUND_HIT)
+# on which step of each excite_every the excitation and the convergence checks run (the C step too)
+EXCITATION_PHASE, CONVERGENCE_PHASE = 1, 2
 _FROZEN = int(EstimatorFlag.FROZEN)
 _OUTLIER = int(EstimatorFlag.OUTLIER)
 
@@ -557,9 +559,9 @@ class RegressionGpcEkf:
         # carries all of it (it would set the p99): sensitivities on k % decim == 0,
         # excitation on k % every == 1, convergence and bounds on k % every == 2.
         phase = self._k % self._every
-        if phase == 1:
+        if phase == EXCITATION_PHASE:
             self._refresh_excitation()
-        elif phase == 2:
+        elif phase == CONVERGENCE_PHASE:
             self._refresh_convergence()
         r.flags = flags
         r.steps += 1
