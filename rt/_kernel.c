@@ -1225,6 +1225,7 @@ static PyObject *Kernel_run_rows(Kernel *k, PyObject *args)
                         mt = k->ttl[i];
                 o[REC_LTR] = k->ltr; o[REC_LTR_FRONT] = k->ltr_f; o[REC_LTR_REAR] = k->ltr_r;
                 o[REC_MARGIN] = k->margin; o[REC_THRESHOLD_LOW_G] = k->thr_low; o[REC_MIN_TTL_S] = mt;
+                o[REC_STEPS] = (double)k->steps; o[REC_OUTLIERS] = (double)k->outliers;
             }
         }
     }

@@ -32,7 +32,7 @@
 #define SC_N 26
 #define SC_NAMES "nis,flags,steps,skipped,resets,outliers,sprung_mass_kg,a_m,l_m,sigma_m_kg,sigma_a_m,sigma_l_m,valid,level,ltr,ltr_front,ltr_rear,ssf,threshold_g,threshold_low_g,margin,min_load_frac,latched,yaw_acc,monitor_nonfinite,mapping_nonfinite"
 
-/* REC: 53 columns */
+/* REC: 55 columns */
 #define REC_MEAN 0  /* 9 wide */
 #define REC_STD 9  /* 9 wide */
 #define REC_NIS 18
@@ -51,8 +51,10 @@
 #define REC_MARGIN 50
 #define REC_THRESHOLD_LOW_G 51
 #define REC_MIN_TTL_S 52
-#define REC_N 53
-#define REC_NAMES "mean0,mean1,mean2,mean3,mean4,mean5,mean6,mean7,mean8,std0,std1,std2,std3,std4,std5,std6,std7,std8,nis,excited0,excited1,excited2,excited3,excited4,excited5,excited6,excited7,excited8,converged0,converged1,converged2,converged3,converged4,converged5,converged6,converged7,converged8,sprung_mass_kg,a_m,l_m,sigma_m_kg,sigma_a_m,sigma_l_m,nf_std0,nf_std1,nf_std2,nf_std3,ltr,ltr_front,ltr_rear,margin,threshold_low_g,min_ttl_s"
+#define REC_STEPS 53
+#define REC_OUTLIERS 54
+#define REC_N 55
+#define REC_NAMES "mean0,mean1,mean2,mean3,mean4,mean5,mean6,mean7,mean8,std0,std1,std2,std3,std4,std5,std6,std7,std8,nis,excited0,excited1,excited2,excited3,excited4,excited5,excited6,excited7,excited8,converged0,converged1,converged2,converged3,converged4,converged5,converged6,converged7,converged8,sprung_mass_kg,a_m,l_m,sigma_m_kg,sigma_a_m,sigma_l_m,nf_std0,nf_std1,nf_std2,nf_std3,ltr,ltr_front,ltr_rear,margin,threshold_low_g,min_ttl_s,steps,outliers"
 
 /* step flags: rt.estimation.gpc_ekf.EstimatorFlag */
 #define F_SKIPPED 1

@@ -21,7 +21,7 @@ from typing import Any
 
 __all__ = ["SCHEMA_VERSION", "KINDS", "encode", "decode", "KEYS", "HEADER", "field_codes"]
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2                # 2: health carries the NIS gated fraction and the model-adequacy flag
 HEADER = struct.Struct("<2sBBIq")
 MAGIC = b"RT"
 
@@ -51,8 +51,9 @@ KINDS: dict[int, tuple[str, tuple[str, ...], str]] = {
     5: ("health",
         ("stale_mask",) + tuple(f"{g.lower()}_{k}" for g in GROUPS for k in ("ok", "rejected", "invalid_events"))
         + ("rx_frames", "tx_frames", "tx_dropped", "rx_error_frames", "rx_bus_off", "bus_down_events", "reconnects",
-           "unknown_ids", "diag_put_errors", "diag_slow_puts", "estimator_resets", "frozen_ticks"),
-        "<B" + "IIH" * len(GROUPS) + "12I"),
+           "unknown_ids", "diag_put_errors", "diag_slow_puts", "estimator_resets", "frozen_ticks",
+           "nis_gated_frac", "model_inadequate"),
+        "<B" + "IIH" * len(GROUPS) + "12IfB"),
 }
 _BODY = {k: struct.Struct(v[2]) for k, v in KINDS.items()}
 KEYS = {v[0]: k for k, v in KINDS.items()}

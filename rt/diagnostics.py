@@ -144,6 +144,8 @@ class Diagnostics:
         self._deadline = [-1] * 6          # per kind: tick by which the pending sample is due; -1 none
         self.overtaken = 0                 # samples replaced by a newer one before they went out
         self._fill = {1: self._estimates, 2: self._forces, 3: self._stability, 4: self._timing, 5: self._health}
+        from .estimation.health import GatedFraction
+        self._gated = GatedFraction()
 
     # --- life cycle -------------------------------------------------------------------
     def start(self) -> str:
@@ -341,7 +343,11 @@ class Diagnostics:
         for g in c.groups:
             vals += [min(g.n_ok, 0xFFFFFFFF), min(g.n_rejected, 0xFFFFFFFF), min(g.n_invalid_events, 0xFFFF)]
         u32 = lambda x: min(int(x), 0xFFFFFFFF)   # noqa: E731
+        e = c.pipe.result.estimate
         vals += [u32(b.rx_frames), u32(b.tx_frames), u32(b.tx_dropped), u32(b.rx_error_frames), u32(b.rx_bus_off),
                  u32(b.down_events), u32(b.reconnects), u32(c.stats.unknown_ids), u32(self.put_errors),
-                 u32(self.slow_puts), u32(c.pipe.result.estimate.resets), u32(c.stats.frozen_ticks)]
+                 u32(self.slow_puts), u32(e.resets), u32(c.stats.frozen_ticks)]
+        # the NIS health over the last 10 s of drive time (rt/estimation/health.py), at this 1 Hz
+        g = self._gated.update(c.uptime_s, e.steps, e.outliers)
+        vals += [g, int(self._gated.inadequate)]
         return vals

@@ -70,7 +70,7 @@ REC = Layout("REC", (
     ("mean", 9), ("std", 9), ("nis", 1), ("excited", 9), ("converged", 9),
     ("sprung_mass_kg", 1), ("a_m", 1), ("l_m", 1), ("sigma_m_kg", 1), ("sigma_a_m", 1), ("sigma_l_m", 1),
     ("nf_std", 4), ("ltr", 1), ("ltr_front", 1), ("ltr_rear", 1), ("margin", 1), ("threshold_low_g", 1),
-    ("min_ttl_s", 1),
+    ("min_ttl_s", 1), ("steps", 1), ("outliers", 1),            # cumulative: the NIS health (estimation.health)
 ))
 
 # the C names of the estimator's flags (F_*): EstimatorFlag's, one shortened

@@ -20,7 +20,7 @@ from .stability.warnings import StabilityMonitor, StabilityResult
 
 # run_rows' record row, by name (rt/layout.py; the kernel fills the same row in C)
 _R_MEAN, _R_STD, _R_EXC, _R_CONV, _R_NF = (REC.slice(k) for k in ("mean", "std", "excited", "converged", "nf_std"))
-_R_NIS, _R_TTL = REC.index("nis"), REC.index("min_ttl_s")
+_R_NIS, _R_TTL, _R_STEPS, _R_OUTL = (REC.index(k) for k in ("nis", "min_ttl_s", "steps", "outliers"))
 _R_SCALARS = ("sprung_mass_kg", "a_m", "l_m", "sigma_m_kg", "sigma_a_m", "sigma_l_m")
 _R_STAB = ("ltr", "ltr_front", "ltr_rear", "margin", "threshold_low_g")
 
@@ -235,6 +235,7 @@ class Pipeline:
                 for name in _R_STAB:
                     o[REC.index(name)] = getattr(st, name)
                 o[_R_TTL] = float(st.ttl_s.min())
+                o[_R_STEPS], o[_R_OUTL] = r.steps, r.outliers
 
     def _refresh_spread(self) -> None:
         """Mass/CG standard deviations and static loads (periodic)."""

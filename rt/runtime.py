@@ -488,12 +488,22 @@ class Controller:
             "estimates": {"sprung_mass_kg": r.sprung_mass_kg, "a_m": r.a_m, "l_m": r.l_m,
                           "valid": bool(r.valid), "resets": est.resets,
                           "mean": [float(x) for x in est.mean]},
+            "nis_health": self._nis_health(est),
             "stability": {"level": Level(self.pipe.result.stability.level).name,
                           "entries": dict(self.pipe.result.stability.entries)},
             "encode": {n: {"saturated": o.codec.saturated, "not_available": o.codec.not_finite}
                        for n, o in self.outputs.items()},
         }
         return out
+
+    @staticmethod
+    def _nis_health(est) -> dict:
+        """The run's gated fraction (rt/estimation/health.py; the windowed one is in diagnostics)."""
+        from .estimation.health import INADEQUATE_FRAC
+
+        frac = est.outliers / est.steps if est.steps else None
+        return {"gated_frac": frac, "outliers": est.outliers, "steps": est.steps, "threshold": INADEQUATE_FRAC,
+                "model_adequate": None if frac is None else frac <= INADEQUATE_FRAC}
 
     def close(self) -> None:
         self.link.close()

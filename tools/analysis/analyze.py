@@ -61,6 +61,8 @@ class EstimatorRun:
     entries: dict | None = None
     backend: str = "numpy"                          # Pipeline implementation that ran (rt/kernel.py)
     backend_reason: str = ""
+    steps: np.ndarray | None = None                 # (k,) cumulative estimator steps (the NIS health)
+    outliers: np.ndarray | None = None              # (k,) cumulative steps gated (NIS above nis_gate)
 
 
 @dataclass
@@ -132,6 +134,7 @@ def run_pipeline(log: DriveLog, config: ControllerConfig, every: int = 10, progr
     res_e = est.result
     run = EstimatorRun("gpc-ekf " + config.estimator.mode, log.t_s[idx], mean, std, geo, geo_std, pred, nis,
                        exc, conv, wall, res_e.resets, res_e.skipped)
+    run.steps, run.outliers = col("steps"), col("outliers")
     run.normal_force_N = nforce
     run.normal_force_std_N = nf_std
     run.level = level
@@ -256,10 +259,30 @@ def score(log: DriveLog, run: EstimatorRun, first: int, warmup_s: float = 10.0) 
             s["convergence_time_s"] = None               # never settled within 2 %
     if run.normal_force_N is not None:
         s.update(score_stability(log, run, first, use))
+    if run.steps is not None:
+        s["nis_health"] = nis_health(run)
     s["x_realtime"] = float(log.duration_s / run.wall_s) if run.wall_s > 0 else None
     s["resets"] = run.resets
     s["skipped_steps"] = run.skipped
     return s
+
+
+def nis_health(run: EstimatorRun) -> dict[str, Any]:
+    """The gated fraction of the drive and over 10 s windows (rt/estimation/health.py)."""
+    from rt.estimation.health import INADEQUATE_FRAC, WINDOW_S, windowed_fraction
+
+    ok = np.isfinite(run.steps) & np.isfinite(run.outliers)
+    st, ou, t = run.steps[ok], run.outliers[ok], run.t_s[ok]
+    if st.size < 2 or st[-1] <= st[0]:
+        return {"gated_frac": None, "threshold": INADEQUATE_FRAC, "model_adequate": None}
+    frac = float((ou[-1] - ou[0]) / (st[-1] - st[0]))
+    w = np.asarray(windowed_fraction(t, st, ou, WINDOW_S))
+    full = t >= t[0] + WINDOW_S                       # windows that hold 10 s
+    w = w[full & np.isfinite(w)]
+    return {"gated_frac": frac, "window_s": WINDOW_S, "threshold": INADEQUATE_FRAC,
+            "windowed_max": float(w.max()) if w.size else None,
+            "inadequate_windows_frac": float((w > INADEQUATE_FRAC).mean()) if w.size else None,
+            "model_adequate": frac <= INADEQUATE_FRAC}
 
 
 def config_for_log(log: DriveLog, config: ControllerConfig) -> ControllerConfig:
@@ -580,6 +603,9 @@ def print_report(a: Analysis, file=None) -> None:
     row("first critical (s)", lambda s: s["warnings"]["first_critical_s"], "{:.2f}")
     row("warning lead on lift (s)", lambda s: s["warning_lead_s"], "{:.2f}")
     row("false warnings", lambda s: s["warnings"]["false_warnings"], "{}")
+    row("NIS gated (% of steps)", lambda s: 100.0 * s["nis_health"]["gated_frac"], "{:.1f}")
+    row("NIS gated, worst 10 s (%)", lambda s: 100.0 * s["nis_health"]["windowed_max"], "{:.1f}")
+    row("model adequate (<= 5 %)", lambda s: {True: "yes", False: "NO"}[s["nis_health"]["model_adequate"]], "{}")
     row("convergence time (s)", lambda s: s["convergence_time_s"], "{:.1f}")
     row("x real time", lambda s: s["x_realtime"], "{:.0f}")
 
