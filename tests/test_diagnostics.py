@@ -203,9 +203,16 @@ def test_record_receives_every_stream_at_its_rate_in_drive_time(published):
     ctrl = published["ctrl"]
     assert last["sprung_mass_kg"] == pytest.approx(ctrl.pipe.result.sprung_mass_kg, rel=1e-3)
     assert last["valid"] == 1 and 0 <= last["converged_mask"] < 512
-    h = [r for r in recs if r["kind"] == "health"][-1]
+    hs = [r for r in recs if r["kind"] == "health"]
+    h = hs[-1]
     assert h["strut_fl_ok"] > 25_000 and h["diag_put_errors"] == 0 and h["stale_mask"] == 0
     assert published["diag"].put_errors == 0
+    # the NIS health: the last 10 s of the lap gate far more than 5 % (the model lacks strut
+    # friction, issue 17), and the whole run's fraction is the estimator's own outliers / steps
+    e = ctrl.pipe.result.estimate
+    assert 0.05 < h["nis_gated_frac"] < 1.0 and h["model_inadequate"] == 1, h
+    fracs = [r["nis_gated_frac"] for r in hs if r["nis_gated_frac"] is not None]   # NaN (no steps yet): null
+    assert len(fracs) >= 20 and max(fracs) >= e.outliers / e.steps
 
 
 def test_watch_json_and_status_query(published):
