@@ -75,3 +75,17 @@ def test_analyze_reports_the_gated_fraction_from_the_estimators_own_counters(bac
     assert h["gated_frac"] == pytest.approx((run.outliers[-1] - run.outliers[0]) / (run.steps[-1] - run.steps[0]))
     assert h["gated_frac"] > 0.10 and h["model_adequate"] is False and h["windowed_max"] >= h["gated_frac"]
     assert np.all(np.diff(run.steps) >= 0) and np.all(np.diff(run.outliers) >= 0)
+
+
+def test_diag_watch_shows_the_model_health(monkeypatch, capsys):
+    import argparse
+
+    import rt.tools.diag.cli as diag
+
+    def fake(a, out):
+        out({"vehicle": "v1", "kind": "health", "stale_mask": 0, "nis_gated_frac": 0.31, "model_inadequate": 1})
+        return 1
+    monkeypatch.setattr(diag, "_samples", fake)
+    assert diag._watch(argparse.Namespace(json=False)) == 0
+    out = capsys.readouterr().out
+    assert "NIS gated 31.0 % of steps over 10 s  MODEL INADEQUATE (> 5 %)" in out

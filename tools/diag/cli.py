@@ -152,7 +152,9 @@ def _watch(a) -> int:
                 f"   rollover {levels.get(s.get('level'), '?')}  LTR {g(s, 'ltr', 2)}  margin {g(s, 'margin', 2)}",
                 f"   loop: lateness p99 {g(t, 'lateness_p99_us', 0)} us  compute p99 {g(t, 'compute_p99_us', 0)} us  "
                 f"overruns {t.get('overruns', '--')}  CPU {g(t, 'cpu_percent', 0)} %  stale 0x{h.get('stale_mask', 0):02x}"
-                f"  diag drops {h.get('diag_put_errors', 0)}"]
+                f"  diag drops {h.get('diag_put_errors', 0)}",
+                f"   model: NIS gated {g({'x': 100.0 * h['nis_gated_frac']} if h.get('nis_gated_frac') is not None else {}, 'x', 1)}"
+                f" % of steps over 10 s{'  MODEL INADEQUATE (> 5 %)' if h.get('model_inadequate') else ''}"]
         if not lines:
             return
         if tty and state["lines"]:
