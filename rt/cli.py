@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str, bool]] = {
                   True),
     "replay": ("rt.tools.replay.cli", "replay drive logs or CAN logs onto a bus; convert and decode logs", True),
     "diag": ("rt.tools.diag.cli", "watch, record or query a controller's live diagnostics over Zenoh", True),
+    "fleet": ("rt.tools.fleet.cli", "many vehicles at once: a live fleet table over Zenoh (rt fleet watch)", True),
     "bench": ("rt.cli", "time the HFLTM estimator step (both update modes and RLS)", True),
 }
 
