@@ -129,3 +129,112 @@ def test_the_text_table_marks_silent_vehicles():
     assert lines[0].split()[:3] == ["vehicle", "state", "age"] and len(lines) == 3
     assert lines[1].split()[:4] == ["veh-a", "SILENT", "1.5", "1900"]
     assert "live" in lines[2] and "30.0" in lines[2] and "INADEQ." in lines[2]
+
+
+# ------------------------------------------------------------------ rt fleet record
+def test_recorder_batches_resumes_and_reads_back(tmp_path):
+    import pandas as pd
+
+    from rt.tools.fleet.store import Recorder, gaps
+
+    rec = Recorder(tmp_path, batch_rows=3, batch_s=10.0)
+    for i in range(7):
+        rec.add("veh-a", _decoded(1, sprung_mass_kg=1900.0 + i) | {"seq": i}, recv_unix_s=1.8e9 + i, now=float(i))
+    assert rec.files_written == 2 and rec.rows_written == 6           # full batches written as they fill
+    rec.tick(now=20.0)                                               # the last one by age
+    assert rec.files_written == 3 and rec.rows_written == 7
+    rec2 = Recorder(tmp_path, batch_rows=100, batch_s=10.0)          # a restart: continues, never overwrites
+    rec2.add("veh-a", _decoded(1, sprung_mass_kg=2000.0) | {"seq": 9}, recv_unix_s=1.8e9 + 9, now=0.0)
+    rec2.add("veh-b", _decoded(5, stale_mask=1) | {"seq": 0}, recv_unix_s=1.8e9, now=0.0)
+    rec2.close()
+    d = tmp_path / "estimates" / "vehicle=veh-a" / "date=2027-01-15"
+    assert sorted(p.name for p in d.iterdir()) == [f"part-{i:06d}.parquet" for i in range(4)]
+    df = pd.read_parquet(tmp_path / "estimates")
+    assert len(df) == 8 and set(df["vehicle"].astype(str)) == {"veh-a"}
+    assert sorted(df["seq"]) == [0, 1, 2, 3, 4, 5, 6, 9] and gaps(df["seq"]) == 2
+    assert df["sprung_mass_kg"].dtype == "float32" and df["converged_mask"].dtype == "uint16"
+    h = pd.read_parquet(tmp_path / "health")
+    assert len(h) == 1 and int(h["stale_mask"].iloc[0]) == 1
+    with pytest.raises(ValueError):
+        Recorder(tmp_path, batch_rows=0)
+
+
+def test_record_killed_and_restarted_loses_at_most_a_batch_and_reads_with_pandas_and_duckdb(tmp_path):
+    """Three vehicles at 50 Hz (estimates) and 5 Hz (health); the recorder is killed with SIGKILL
+    mid-run and started again: what it had written survives, the kill loses at most the batch
+    it held (1 s of samples), and the dataset reads back with pandas and DuckDB."""
+    import signal
+
+    import duckdb
+    import pandas as pd
+    import zenoh
+
+    from rt.config import DiagConfig
+    from rt.diagnostics import zenoh_config
+    from rt.tools.fleet.store import gaps
+
+    port = _free_port()
+    session = zenoh.open(zenoh_config(DiagConfig(enabled=True, mode="peer", listen=(f"tcp/127.0.0.1:{port}",))))
+    ids = ["veh-00", "veh-01", "veh-02"]
+    pubs = {(v, k): session.declare_publisher(f"rt/{v}/{KINDS[k][0]}") for v in ids for k in (1, 5)}
+    ds = tmp_path / "fleet"
+
+    def recorder():
+        return subprocess.Popen([sys.executable, "-m", "rt.cli", "fleet", "record", str(ds), "--connect",
+                                 f"tcp/127.0.0.1:{port}", "--batch-s", "1", "--stream", "estimates", "--stream",
+                                 "health"], env=ENV, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+
+    def wait_listening(p):
+        line = p.stderr.readline()
+        assert "listening" in line, line
+
+    seq = 0
+    killed_at = None
+    try:
+        r1 = recorder()
+        wait_listening(r1)
+        time.sleep(1.0)                                    # the subscription reaches the publisher
+        t0 = time.monotonic()
+        phase = 1
+        r2 = None
+        while time.monotonic() - t0 < 9.0:
+            t = time.monotonic() - t0
+            if phase == 1 and t > 3.5:
+                r1.send_signal(signal.SIGKILL)
+                r1.wait(timeout=30)
+                killed_at = seq
+                r2 = recorder()
+                wait_listening(r2)
+                time.sleep(1.0)
+                phase = 2
+            for i, v in enumerate(ids):
+                pubs[(v, 1)].put(encode(1, seq, int(t * 1e9), _body(1, sprung_mass_kg=1800.0 + i, valid=1)))
+                if seq % 10 == 0:
+                    pubs[(v, 5)].put(encode(5, seq // 10, int(t * 1e9), _body(5, estimator_resets=i)))
+            seq += 1
+            time.sleep(0.02)
+        r2.send_signal(signal.SIGTERM)                     # a clean stop flushes what it holds
+        assert r2.wait(timeout=60) == 0, r2.stderr.read()
+    finally:
+        for p in (locals().get("r1"), locals().get("r2")):
+            if p is not None and p.poll() is None:
+                p.kill()
+        session.close()
+    df = pd.read_parquet(ds / "estimates")
+    assert sorted(set(df["vehicle"].astype(str))) == ids
+    for v in ids:
+        s = sorted(df.loc[df["vehicle"].astype(str) == v, "seq"].astype(int))
+        first_run = [x for x in s if x < killed_at]
+        second = [x for x in s if x >= killed_at]
+        assert first_run and second, (v, s[:5], killed_at)
+        assert gaps(first_run) == 0 and gaps(second) == 0                 # nothing lost within a run
+        lost_at_kill = killed_at - 1 - first_run[-1]                        # what the killed process held
+        assert 0 <= lost_at_kill <= 75, (v, lost_at_kill)                   # one 1 s batch at 50 Hz (+ scheduling)
+        assert second[-1] >= seq - 2                                        # the clean stop flushed to the end
+    con = duckdb.connect()
+    n = con.execute(f"SELECT vehicle, count(*), max(sprung_mass_kg) FROM read_parquet('{ds}/estimates/*/*/*.parquet', "
+                    "hive_partitioning = true) GROUP BY vehicle ORDER BY vehicle").fetchall()
+    assert [(r[0], r[1]) for r in n] == [(v, int((df["vehicle"].astype(str) == v).sum())) for v in ids]
+    assert [round(r[2]) for r in n] == [1800, 1801, 1802]
+    h = pd.read_parquet(ds / "health")
+    assert set(h["vehicle"].astype(str)) == set(ids) and h["estimator_resets"].max() == 2

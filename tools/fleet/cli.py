@@ -1,7 +1,10 @@
 """``rt fleet``: many vehicles' diagnostics at once (issue 16).
 
     rt fleet watch [--connect tcp/router:7447] [--json] [--silent-s 3] [--interval 1]
+    rt fleet record DATASET [--connect ...] [--batch-s 2] [--batch-rows 5000]
 
+``record`` writes every vehicle's streams to a Parquet dataset partitioned by vehicle and
+day, in bounded batches (``tools/fleet/store.py``: layout, schema, what a crash loses).
 ``watch`` subscribes to every vehicle's streams (``rt/*/estimates``, ``stability``,
 ``health``) and liveliness tokens (``rt/*/alive``) through a router or a peer, and shows
 one row per vehicle seen: mass, ``a``, ``l``, rollover level, stale inputs, estimator
@@ -23,7 +26,7 @@ __all__ = ["add_parser"]
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("fleet", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    s = p.add_subparsers(dest="fleet_command", metavar="{watch}")
+    s = p.add_subparsers(dest="fleet_command", metavar="{watch,record}")
     w = s.add_parser("watch", help="a live table of every vehicle seen (or --json snapshots)")
     w.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
                    help="a router's (or a controller's) endpoint, repeatable; default tcp/127.0.0.1:7447")
@@ -36,45 +39,53 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     w.add_argument("--count", type=int, help="stop after this many refreshes")
     w.add_argument("--duration", type=float, help="stop after this many seconds")
     w.set_defaults(func=_watch)
+    r = s.add_parser("record", help="every vehicle's streams into a Parquet dataset (vehicle= / date= partitions)")
+    r.add_argument("dataset", help="the dataset's folder (created; a restart continues it)")
+    r.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                   help="a router's (or a controller's) endpoint, repeatable; default tcp/127.0.0.1:7447")
+    r.add_argument("--prefix", default="rt")
+    r.add_argument("--open-timeout-ms", type=float, default=500.0)
+    r.add_argument("--stream", action="append", choices=("estimates", "normal_forces", "stability", "timing", "health"),
+                   help="record only these streams (repeatable; default all)")
+    r.add_argument("--batch-rows", type=int, default=5000, help="rows per file, at most")
+    r.add_argument("--batch-s", type=float, default=2.0,
+                   help="a buffer is written at this age: what a crash can lose, at most")
+    r.add_argument("--count", type=int, help="stop after this many samples")
+    r.add_argument("--duration", type=float, help="stop after this many seconds")
+    r.set_defaults(func=_record)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
 
 
-def _watch(a) -> int:
+def _listen(a, streams, on_sample, on_token, on_tick, what: str) -> int:
+    """Subscribe to ``rt/*/<stream>`` and the liveliness tokens; call ``on_sample(vehicle, decoded)``,
+    ``on_token(vehicle, alive)`` and ``on_tick(now)`` (every pass) until the duration or count is
+    reached or Ctrl-C/SIGTERM.  Returns 0, or 2 when Zenoh cannot be opened."""
+    import signal
+
     import zenoh
 
     from rt.diag_schema import decode
 
-    from ..diag.cli import _clean, _session
-    from .view import FleetView
+    from ..diag.cli import _session
 
-    if not (a.interval > 0 and math.isfinite(a.interval)):
-        print(f"rt fleet watch: --interval {a.interval}: seconds > 0", file=sys.stderr)
-        return 2
-    try:
-        view = FleetView(a.silent_s)
-    except ValueError as e:
-        print(f"rt fleet watch: --silent-s: {e}", file=sys.stderr)
-        return 2
     if not a.connect:
         a.connect = ["tcp/127.0.0.1:7447"]
     try:
         session = _session(a)
     except Exception as e:                        # noqa: BLE001 - zenoh's errors are one exception type
-        print(f"rt fleet watch: cannot open zenoh to {a.connect}: {str(e).split(' at /')[0]}", file=sys.stderr)
+        print(f"rt fleet {what}: cannot open zenoh to {a.connect}: {str(e).split(' at /')[0]}", file=sys.stderr)
         return 2
-    subs = [session.declare_subscriber(f"{a.prefix}/*/{k}", zenoh.handlers.FifoChannel(8192))
-            for k in ("estimates", "stability", "health")]
+    subs = [session.declare_subscriber(f"{a.prefix}/*/{k}", zenoh.handlers.FifoChannel(16384)) for k in streams]
     alive = session.liveliness().declare_subscriber(f"{a.prefix}/*/alive", history=True,
                                                     handler=zenoh.handlers.FifoChannel(1024))
-    print(f"rt fleet watch: listening on {a.prefix}/*/{{estimates,stability,health,alive}} via "
-          f"{', '.join(a.connect)}", file=sys.stderr, flush=True)
-    tty = sys.stdout.isatty() and not a.json
-    t0 = time.monotonic()
-    t_end = t0 + a.duration if a.duration else math.inf
-    nxt = t0 + a.interval
-    shown = bad = lines = 0
+    print(f"rt fleet {what}: listening on {a.prefix}/*/{{{','.join(streams)},alive}} via {', '.join(a.connect)}",
+          file=sys.stderr, flush=True)
+    stop = []
+    old = signal.signal(signal.SIGTERM, lambda *_: stop.append(1))       # systemd's stop: flush, then exit
+    t_end = time.monotonic() + a.duration if a.duration else math.inf
+    bad = 0
     try:
-        while time.monotonic() < t_end and (a.count is None or shown < a.count):
+        while not stop and time.monotonic() < t_end:
             got = False
             for sub in subs:
                 while (smp := sub.try_recv()) is not None:
@@ -85,42 +96,111 @@ def _watch(a) -> int:
                     except ValueError as e:
                         bad += 1
                         if bad <= 3:
-                            print(f"rt fleet watch: {key}: {e}", file=sys.stderr)
+                            print(f"rt fleet {what}: {key}: {e}", file=sys.stderr)
                         continue
-                    view.sample(key.split("/")[-2], d["kind"], d, time.monotonic())
+                    on_sample(key.split("/")[-2], d)
             while (tok := alive.try_recv()) is not None:
                 got = True
-                view.token(str(tok.key_expr).split("/")[-2], tok.kind == zenoh.SampleKind.PUT, time.monotonic())
-            now = time.monotonic()
-            if now >= nxt:
-                nxt += a.interval
-                rows = view.rows(now)
-                shown += 1
-                try:
-                    if a.json:
-                        sys.stdout.write(json.dumps({"t_s": round(now - t0, 3), "vehicles": [_clean(r) for r in rows]})
-                                         + "\n")
-                    else:
-                        text = _table(rows)
-                        if tty and lines:
-                            sys.stdout.write(f"\x1b[{lines}F")
-                        sys.stdout.write("".join(ln + ("\x1b[K" if tty else "") + "\n" for ln in text))
-                        lines = len(text)
-                    sys.stdout.flush()
-                except BrokenPipeError:
-                    break
+                on_token(str(tok.key_expr).split("/")[-2], tok.kind == zenoh.SampleKind.PUT)
+            if on_tick(time.monotonic()):
+                break
             if not got:
                 time.sleep(0.01)
     except KeyboardInterrupt:
         pass
     finally:
+        signal.signal(signal.SIGTERM, old)
         for sub in subs:
             sub.undeclare()
         alive.undeclare()
         session.close()
     if bad:
-        print(f"rt fleet watch: {bad} sample(s) not decodable", file=sys.stderr)
+        print(f"rt fleet {what}: {bad} sample(s) not decodable", file=sys.stderr)
+    return 0
+
+
+def _watch(a) -> int:
+    from ..diag.cli import _clean
+    from .view import FleetView
+
+    if not (a.interval > 0 and math.isfinite(a.interval)):
+        print(f"rt fleet watch: --interval {a.interval}: seconds > 0", file=sys.stderr)
+        return 2
+    try:
+        view = FleetView(a.silent_s)
+    except ValueError as e:
+        print(f"rt fleet watch: --silent-s: {e}", file=sys.stderr)
+        return 2
+    tty = sys.stdout.isatty() and not a.json
+    t0 = time.monotonic()
+    st = {"next": t0 + a.interval, "shown": 0, "lines": 0}
+
+    def tick(now: float) -> bool:
+        if now < st["next"]:
+            return False
+        st["next"] += a.interval
+        rows = view.rows(now)
+        st["shown"] += 1
+        try:
+            if a.json:
+                sys.stdout.write(json.dumps({"t_s": round(now - t0, 3), "vehicles": [_clean(r) for r in rows]}) + "\n")
+            else:
+                text = _table(rows)
+                if tty and st["lines"]:
+                    sys.stdout.write(f"\x1b[{st['lines']}F")
+                sys.stdout.write("".join(ln + ("\x1b[K" if tty else "") + "\n" for ln in text))
+                st["lines"] = len(text)
+            sys.stdout.flush()
+        except BrokenPipeError:
+            return True
+        return a.count is not None and st["shown"] >= a.count
+
+    rc = _listen(a, ("estimates", "stability", "health"),
+                 lambda v, d: view.sample(v, d["kind"], d, time.monotonic()),
+                 lambda v, alive: view.token(v, alive, time.monotonic()), tick, "watch")
+    if rc:
+        return rc
     return 0 if view.vehicles else 1
+
+
+def _record(a) -> int:
+    import importlib.util
+
+    from .store import STREAMS, Recorder
+
+    if importlib.util.find_spec("pyarrow") is None:
+        print("rt fleet record: writing Parquet needs pyarrow: pip install 'rt[fleet]' (or pip install pyarrow)",
+              file=sys.stderr)
+        return 2
+    try:
+        rec = Recorder(a.dataset, a.batch_rows, a.batch_s)
+    except ValueError as e:
+        print(f"rt fleet record: {e}", file=sys.stderr)
+        return 2
+    streams = tuple(a.stream) if a.stream else STREAMS
+    st = {"next": time.monotonic() + 5.0, "vehicles": set()}
+
+    def sample(v, d) -> None:
+        st["vehicles"].add(v)
+        rec.add(v, d, time.time())
+
+    def tick(now: float) -> bool:
+        rec.tick(now)
+        if now >= st["next"]:
+            st["next"] += 5.0
+            print(f"rt fleet record: {len(st['vehicles'])} vehicle(s), {rec.rows_received} samples received, "
+                  f"{rec.rows_written} written in {rec.files_written} file(s)", file=sys.stderr, flush=True)
+        return a.count is not None and rec.rows_received >= a.count
+
+    try:
+        rc = _listen(a, streams, sample, lambda v, alive: None, tick, "record")
+    finally:
+        rec.close()
+    print(f"rt fleet record: {len(st['vehicles'])} vehicle(s), {rec.rows_written} samples written to {a.dataset} "
+          f"in {rec.files_written} file(s)", file=sys.stderr)
+    if rc:
+        return rc
+    return 0 if rec.rows_written else 1
 
 
 def _table(rows: list[dict]) -> list[str]:
