@@ -238,3 +238,114 @@ def test_record_killed_and_restarted_loses_at_most_a_batch_and_reads_with_pandas
     assert [round(r[2]) for r in n] == [1800, 1801, 1802]
     h = pd.read_parquet(ds / "health")
     assert set(h["vehicle"].astype(str)) == set(ids) and h["estimator_resets"].max() == 2
+
+
+# ------------------------------------------------------------------ rt fleet router
+def test_router_config_gives_each_vehicle_only_its_own_prefix(tmp_path):
+    from rt.tools.fleet.router import acl_config, read_users, router_config
+
+    users = tmp_path / "users.txt"
+    users.write_text("# fleet\nveh-01:a\nveh-02:b\neng:c\ndepot:d\n")
+    assert read_users(users) == ["veh-01", "veh-02", "eng", "depot"]
+    acl = acl_config(read_users(users), ["eng"], ["depot"])
+    assert acl["default_permission"] == "deny"
+    rules = {r["id"]: r for r in acl["rules"]}
+    assert rules["publish-veh-01"]["key_exprs"] == ["rt/veh-01/**"] and "put" in rules["publish-veh-01"]["messages"]
+    assert "put" not in rules["read"]["messages"] and rules["read"]["key_exprs"] == ["rt/**"]
+    pol = {p["subjects"][0]: p["rules"] for p in acl["policies"]}
+    assert pol == {"veh-01": ["publish-veh-01", "deliver"], "veh-02": ["publish-veh-02", "deliver"],
+                   "eng": ["read", "deliver"], "depot": ["relay", "deliver"]}
+    cfg = router_config(["tcp/127.0.0.1:1"], ["tcp/127.0.0.1:2"], str(users), ["eng"], ["depot"], user="d1",
+                        password="x")
+    assert cfg["mode"] == "router" and cfg["transport"]["auth"]["usrpwd"]["user"] == "d1"
+    for bad, match in (("veh-01\n", "expected user:password"), ("a b:c\n", "letters, digits"), ("a:1\na:2\n", "twice"),
+                       ("", "no users")):
+        users.write_text(bad)
+        with pytest.raises(ValueError, match=match):
+            read_users(users)
+    users.write_text("veh-01:a\n")
+    with pytest.raises(ValueError, match="--readers: eng not in the users file"):
+        acl_config(read_users(users), ["eng"], [])
+    up = acl_config(["veh-01"], [], [], uplinks=["c10d0001"])
+    assert {"id": "uplinks", "zids": ["c10d0001"]} in up["subjects"]
+    with pytest.raises(ValueError, match="hex"):
+        acl_config(["veh-01"], [], [], uplinks=["Cloud!"])
+
+
+def test_chained_routers_with_access_control(tmp_path):
+    """vehicle -> depot router -> cloud router -> engineer, all with user/password: each vehicle's
+    samples reach the cloud; a vehicle publishing under another's prefix and an engineer
+    publishing at all are refused; a wrong password cannot connect."""
+    import zenoh
+
+    # the depot connects up and authenticates at the cloud as a relay; the cloud, not
+    # authenticated on that link, is named at the depot by its fixed Zenoh ID (an uplink)
+    (tmp_path / "depot_users.txt").write_text("veh-01:p1\nveh-02:p2\neng:pe\n")
+    (tmp_path / "cloud_users.txt").write_text("depot:pd\neng:pe\n")
+    (tmp_path / "depot.pw").write_text("pd\n")
+    (tmp_path / "eng.pw").write_text("pe\n")
+    (tmp_path / "bad.pw").write_text("nope\n")
+    p_depot, p_cloud = _free_port(), _free_port()
+    rt = [sys.executable, "-m", "rt.cli", "fleet"]
+    procs = []
+
+    def start(args, wait="listening"):
+        p = subprocess.Popen(rt + args, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+        procs.append(p)
+        line = p.stderr.readline()
+        assert wait in line, line + p.stderr.read()
+        return p
+
+    def client(user, pw, port):
+        c = zenoh.Config()
+        for k, v in (("mode", "client"), ("scouting/multicast/enabled", False),
+                     ("connect/endpoints", [f"tcp/127.0.0.1:{port}"]), ("transport/auth/usrpwd/user", user),
+                     ("transport/auth/usrpwd/password", pw)):
+            c.insert_json5(k, json.dumps(v))
+        return zenoh.open(c)
+
+    sessions = []
+    try:
+        start(["router", "--listen", f"tcp/127.0.0.1:{p_cloud}", "--users", str(tmp_path / "cloud_users.txt"),
+               "--readers", "eng", "--relays", "depot", "--id", "c10d0001"])
+        start(["router", "--listen", f"tcp/127.0.0.1:{p_depot}", "--connect", f"tcp/127.0.0.1:{p_cloud}", "--users",
+               str(tmp_path / "depot_users.txt"), "--readers", "eng", "--uplinks", "c10d0001", "--user", "depot",
+               "--password-file", str(tmp_path / "depot.pw")])
+        watch = start(["watch", "--json", "--connect", f"tcp/127.0.0.1:{p_cloud}", "--user", "eng", "--password-file",
+                       str(tmp_path / "eng.pw"), "--interval", "0.5", "--duration", "7"])
+        time.sleep(1.5)
+        v1, v2, eng = client("veh-01", "p1", p_depot), client("veh-02", "p2", p_depot), client("eng", "pe", p_depot)
+        sessions += [v1, v2, eng]
+        tok = [v1.liveliness().declare_token("rt/veh-01/alive"), v2.liveliness().declare_token("rt/veh-02/alive")]
+        t0 = time.monotonic()
+        seq = 0
+        while time.monotonic() - t0 < 4.0:
+            v1.put("rt/veh-01/estimates", encode(1, seq, 0, _body(1, sprung_mass_kg=1801.0, valid=1)))
+            v2.put("rt/veh-02/estimates", encode(1, seq, 0, _body(1, sprung_mass_kg=1802.0, valid=1)))
+            v1.put("rt/veh-02/estimates", encode(1, seq, 0, _body(1, sprung_mass_kg=9999.0, valid=1)))   # spoof
+            eng.put("rt/veh-09/estimates", encode(1, seq, 0, _body(1, sprung_mass_kg=9999.0, valid=1)))  # a reader
+            seq += 1
+            time.sleep(0.02)
+        out, err = watch.communicate(timeout=30)
+        assert watch.returncode == 0, err
+        snaps = [json.loads(ln) for ln in out.splitlines()]
+        seen = {r["vehicle"]: r for s in snaps for r in s["vehicles"]}
+        assert sorted(seen) == ["veh-01", "veh-02"], seen                      # veh-09 (the reader's) refused
+        masses = {(r["vehicle"], r["sprung_mass_kg"]) for s in snaps for r in s["vehicles"]
+                  if r["sprung_mass_kg"] is not None}
+        assert masses == {("veh-01", 1801.0), ("veh-02", 1802.0)}, masses      # the spoof never arrived
+        assert seen["veh-01"]["samples"] > 50 and seen["veh-02"]["samples"] > 50
+        assert all(seen[v]["alive_token"] for v in seen)
+        for t in tok:
+            t.undeclare()
+        r = subprocess.run(rt + ["watch", "--json", "--connect", f"tcp/127.0.0.1:{p_cloud}", "--user", "eng",
+                                 "--password-file", str(tmp_path / "bad.pw"), "--duration", "1"], env=ENV,
+                           capture_output=True, text=True, cwd=ROOT, timeout=60)
+        assert r.returncode == 2 and "cannot open zenoh" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    finally:
+        for s in sessions:
+            s.close()
+        for p in procs:
+            if p.poll() is None:
+                p.terminate()
+                p.wait(timeout=30)

@@ -18,15 +18,36 @@ import time
 __all__ = ["add_parser"]
 
 
-def _session(a):
+def _session(a, mode: str = "peer"):
     import zenoh
 
     from rt.config import DiagConfig
     from rt.diagnostics import zenoh_config
 
-    cfg = DiagConfig(enabled=True, mode="peer", listen=(), connect=tuple(a.connect), prefix=a.prefix,
-                     open_timeout_ms=a.open_timeout_ms).validate("--connect/--prefix")
+    user, pw = getattr(a, "user", None) or "", ""
+    if user:
+        pw = _password(a)
+    cfg = DiagConfig(enabled=True, mode=mode, listen=(), connect=tuple(a.connect), prefix=a.prefix,
+                     open_timeout_ms=a.open_timeout_ms, auth_user=user, auth_password=pw).validate("--connect/--prefix")
     return zenoh.open(zenoh_config(cfg, listen=False))
+
+
+def _password(a) -> str:
+    """--password-file (first line), or RT_ZENOH_PASSWORD: never on the command line (ps shows it)."""
+    import os
+
+    if getattr(a, "password_file", None):
+        return open(a.password_file).readline().strip()
+    pw = os.environ.get("RT_ZENOH_PASSWORD", "")
+    if not pw:
+        raise ValueError("--user needs --password-file FILE (or RT_ZENOH_PASSWORD in the environment)")
+    return pw
+
+
+def auth_args(q) -> None:
+    """--user/--password-file: this session's credentials for a router with access control."""
+    q.add_argument("--user", help="user name for a router with access control (rt fleet router --users)")
+    q.add_argument("--password-file", metavar="FILE", help="the password, first line (or RT_ZENOH_PASSWORD)")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -39,6 +60,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                        help="the controller's (or a router's) endpoint; default tcp/127.0.0.1:7447")
         q.add_argument("--prefix", default="rt")
         q.add_argument("--open-timeout-ms", type=float, default=500.0)
+        auth_args(q)
 
     w = s.add_parser("watch", help="a live terminal view (or --json lines)")
     common(w)

@@ -1,5 +1,6 @@
 """``rt fleet``: many vehicles' diagnostics at once (issue 16).
 
+    rt fleet router [--listen tcp/0.0.0.0:7447] [--connect tcp/cloud:7447] [--users FILE --readers eng,rec]
     rt fleet watch [--connect tcp/router:7447] [--json] [--silent-s 3] [--interval 1]
     rt fleet record DATASET [--connect ...] [--batch-s 2] [--batch-rows 5000]
 
@@ -26,12 +27,35 @@ __all__ = ["add_parser"]
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("fleet", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    s = p.add_subparsers(dest="fleet_command", metavar="{watch,record}")
+    s = p.add_subparsers(dest="fleet_command", metavar="{router,watch,record}")
+    from ..diag.cli import auth_args
+
+    ro = s.add_parser("router", help="Zenoh's router for the fleet: chaining, user/password, access control")
+    ro.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                    help="repeatable; default tcp/127.0.0.1:7447 (give tcp/0.0.0.0:7447 for a depot's network)")
+    ro.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                    help="an upstream router (vehicle -> depot -> cloud), repeatable")
+    ro.add_argument("--users", metavar="FILE", help="Zenoh's user:password dictionary: turns on access control "
+                    "(vehicles publish only under their own prefix, readers only read)")
+    ro.add_argument("--readers", default="", help="comma-separated users that may only read (engineers, recorders)")
+    ro.add_argument("--relays", default="", help="comma-separated users that may publish for any vehicle "
+                    "(downstream routers)")
+    ro.add_argument("--uplinks", default="", help="comma-separated Zenoh IDs of upstream routers that may read "
+                    "through this one (each started with --id)")
+    ro.add_argument("--id", default="", help="this router's Zenoh ID (hex), fixed so that downstream routers can "
+                    "name it in --uplinks")
+    ro.add_argument("--prefix", default="rt")
+    auth_args(ro)
+    ro.add_argument("--print-config", action="store_true", help="print the Zenoh configuration (JSON, for "
+                    "zenohd -c) and exit")
+    ro.add_argument("--duration", type=float, help="stop after this many seconds (default: until Ctrl-C/SIGTERM)")
+    ro.set_defaults(func=_router)
     w = s.add_parser("watch", help="a live table of every vehicle seen (or --json snapshots)")
     w.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
                    help="a router's (or a controller's) endpoint, repeatable; default tcp/127.0.0.1:7447")
     w.add_argument("--prefix", default="rt")
     w.add_argument("--open-timeout-ms", type=float, default=500.0)
+    auth_args(w)
     w.add_argument("--json", action="store_true", help="one JSON snapshot of the table per refresh on stdout")
     w.add_argument("--interval", type=float, default=1.0, help="seconds between refreshes")
     w.add_argument("--silent-s", type=float, default=3.0,
@@ -45,6 +69,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="a router's (or a controller's) endpoint, repeatable; default tcp/127.0.0.1:7447")
     r.add_argument("--prefix", default="rt")
     r.add_argument("--open-timeout-ms", type=float, default=500.0)
+    auth_args(r)
     r.add_argument("--stream", action="append", choices=("estimates", "normal_forces", "stability", "timing", "health"),
                    help="record only these streams (repeatable; default all)")
     r.add_argument("--batch-rows", type=int, default=5000, help="rows per file, at most")
@@ -54,6 +79,51 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--duration", type=float, help="stop after this many seconds")
     r.set_defaults(func=_record)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
+
+
+def _router(a) -> int:
+    import signal
+
+    from ..diag.cli import _password
+    from .router import open_router, router_config
+
+    split = lambda s: [x.strip() for x in s.split(",") if x.strip()]           # noqa: E731
+    try:
+        if (a.readers or a.relays) and not a.users:
+            raise ValueError("--readers/--relays need --users FILE")
+        cfg = router_config(a.listen or ["tcp/127.0.0.1:7447"], a.connect, a.users, split(a.readers),
+                            split(a.relays), a.prefix, a.user or "", _password(a) if a.user else "", a.id,
+                            split(a.uplinks))
+    except (OSError, ValueError) as e:
+        print(f"rt fleet router: {e}", file=sys.stderr)
+        return 2
+    if a.print_config:
+        try:
+            print(json.dumps(cfg, indent=1))
+        except BrokenPipeError:                   # piped into head
+            pass
+        return 0
+    try:
+        session = open_router(cfg)
+    except Exception as e:                        # noqa: BLE001 - zenoh's errors are one exception type
+        print(f"rt fleet router: cannot start: {str(e).split(' at /')[0]}", file=sys.stderr)
+        return 2
+    acl = cfg.get("access_control")
+    who = (f"access control on: {len(acl['subjects'])} users ({len(split(a.readers))} readers, "
+           f"{len(split(a.relays))} relays)" if acl else "no access control")
+    print(f"rt fleet router: listening on {', '.join(cfg['listen']['endpoints'])}"
+          f"{' -> ' + ', '.join(a.connect) if a.connect else ''}; {who}", file=sys.stderr, flush=True)
+    stop = []
+    signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
+    t_end = time.monotonic() + a.duration if a.duration else math.inf
+    try:
+        while not stop and time.monotonic() < t_end:
+            time.sleep(0.1)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        session.close()
+    return 0
 
 
 def _listen(a, streams, on_sample, on_token, on_tick, what: str) -> int:
@@ -71,7 +141,10 @@ def _listen(a, streams, on_sample, on_token, on_tick, what: str) -> int:
     if not a.connect:
         a.connect = ["tcp/127.0.0.1:7447"]
     try:
-        session = _session(a)
+        session = _session(a, mode="client")       # a router (or a peer): a refused login fails at once
+    except ValueError as e:
+        print(f"rt fleet {what}: {e}", file=sys.stderr)
+        return 2
     except Exception as e:                        # noqa: BLE001 - zenoh's errors are one exception type
         print(f"rt fleet {what}: cannot open zenoh to {a.connect}: {str(e).split(' at /')[0]}", file=sys.stderr)
         return 2
