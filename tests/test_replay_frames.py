@@ -8,6 +8,7 @@ import subprocess
 import sys
 
 import can
+import numpy as np
 import pytest
 
 from rt.cli import main
@@ -283,3 +284,27 @@ def test_gzipped_trc_and_csv_convert_and_play(tmp_path, fmt, capsys):
     capsys.readouterr()
     assert main(["replay", str(dst), "--dry-run"]) == 0
     assert len(capsys.readouterr().out.splitlines()) == len(classic) >= 1
+
+
+def test_mf4_plays_and_decodes(tmp_path, capsys):
+    """ASAM MDF 4 as a first-class format: a drive log converted to .mf4 plays (--dry-run) and
+    decodes back into a drive log like the candump form of the same frames."""
+    from pathlib import Path
+
+    data = Path(__file__).parent / "data" / "fishhook.csv.gz"
+    mf4, log = tmp_path / "d.mf4", tmp_path / "d.log"
+    assert main(["replay", "convert", str(data), str(mf4), "--channel", "can0"]) == 0
+    assert main(["replay", "convert", str(data), str(log), "--channel", "can0"]) == 0
+    capsys.readouterr()
+    assert main(["replay", str(mf4), "--dry-run", "--end", "0.05"]) == 0
+    a = capsys.readouterr().out.splitlines()
+    assert main(["replay", str(log), "--dry-run", "--end", "0.05"]) == 0
+    b = capsys.readouterr().out.splitlines()
+    assert a == b and len(a) > 100
+    for src in (mf4, log):
+        assert main(["replay", "decode", str(src), "-o", str(tmp_path / f"{src.suffix[1:]}.csv.gz")]) == 0
+    from rt.logio import read_log
+    x, y = read_log(tmp_path / "mf4.csv.gz"), read_log(tmp_path / "log.csv.gz")
+    assert x.columns.keys() == y.columns.keys()
+    for k in x.columns:
+        np.testing.assert_array_equal(x.columns[k], y.columns[k])
