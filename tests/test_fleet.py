@@ -349,3 +349,62 @@ def test_chained_routers_with_access_control(tmp_path):
             if p.poll() is None:
                 p.terminate()
                 p.wait(timeout=30)
+
+
+def test_a_controller_through_an_access_controlled_router_to_rt_diag_watch_and_fleet_watch(tmp_path):
+    """The real publisher (rt.diagnostics, client mode, logged in as its vehicle) through
+    rt fleet router: rt diag watch (one vehicle) and rt fleet watch (the fleet) both see it."""
+    from rt.config import BusConfig, ControllerConfig, DiagConfig, vehicle_from_sidecar
+    from rt.diagnostics import Diagnostics
+    from rt.drivers.codec import Codec
+    from rt.logio import read_log
+    from rt.runtime import Controller
+    from rt.tools.replay.encode import encode_log
+    from rt.tools.replay.lockstep import run_lockstep
+
+    (tmp_path / "users.txt").write_text("truck-7:pt\neng:pe\n")
+    (tmp_path / "eng.pw").write_text("pe\n")
+    port = _free_port()
+    router = subprocess.Popen([sys.executable, "-m", "rt.cli", "fleet", "router", "--listen", f"tcp/127.0.0.1:{port}",
+                               "--users", str(tmp_path / "users.txt"), "--readers", "eng"], env=ENV,
+                              stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    procs = [router]
+    try:
+        assert "listening" in router.stderr.readline()
+        common = ["--connect", f"tcp/127.0.0.1:{port}", "--user", "eng", "--password-file", str(tmp_path / "eng.pw")]
+        dw = subprocess.Popen([sys.executable, "-m", "rt.cli", "diag", "watch", "--json", "--vehicle", "truck-7",
+                               "--count", "30", "--duration", "40", *common], env=ENV, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True, cwd=ROOT)
+        fw = subprocess.Popen([sys.executable, "-m", "rt.cli", "fleet", "watch", "--json", "--interval", "0.5",
+                               "--duration", "12", *common], env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True, cwd=ROOT)
+        procs += [dw, fw]
+        for p in (dw, fw):
+            assert "listening" in p.stderr.readline()
+        time.sleep(1.5)
+        log = read_log(ROOT / "tests" / "data" / "lap_30s.csv.gz")
+        dcfg = DiagConfig(enabled=True, vehicle_id="truck-7", mode="client", listen=(),
+                          connect=(f"tcp/127.0.0.1:{port}",), auth_user="truck-7", auth_password="pt")
+        cfg = ControllerConfig(vehicle=vehicle_from_sidecar(log.sidecar),
+                               bus=BusConfig(interface="virtual", channel="fleet-router-test"), diagnostics=dcfg)
+        ctrl = Controller(cfg, codec=Codec())
+        diag = Diagnostics(dcfg, ctrl)
+        diag.start()
+        ctrl.diag = diag
+        run_lockstep(ctrl, encode_log(log, ctrl.codec))
+        time.sleep(1.0)
+        d_out, d_err = dw.communicate(timeout=60)
+        f_out, f_err = fw.communicate(timeout=60)
+        diag.close()
+        ctrl.close()
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.terminate()
+                p.wait(timeout=30)
+    assert dw.returncode == 0, d_err
+    lines = [json.loads(x) for x in d_out.splitlines()]
+    assert len(lines) == 30 and {ln["vehicle"] for ln in lines} == {"truck-7"}
+    assert fw.returncode == 0, f_err
+    last = json.loads(f_out.splitlines()[-1])["vehicles"]
+    assert [r["vehicle"] for r in last] == ["truck-7"] and last[0]["sprung_mass_kg"] is not None
