@@ -308,3 +308,18 @@ def test_mf4_plays_and_decodes(tmp_path, capsys):
     assert x.columns.keys() == y.columns.keys()
     for k in x.columns:
         np.testing.assert_array_equal(x.columns[k], y.columns[k])
+
+
+@pytest.mark.parametrize("name, content", [("cut.asc", _ASC + b"   1.100000 1  124             Rx   d 8 01 02\n"),
+                                           ("cut.trc", _TRC + b"     2)         0.2  Rx         0100  8  00 11 22\n")])
+def test_a_cut_last_record_of_a_text_log_is_refused_unless_allowed(tmp_path, capsys, name, content):
+    p = tmp_path / name
+    p.write_bytes(content)
+    assert main(["replay", str(p), "--dry-run"]) == 2
+    assert "--allow-truncated replays what is before it" in capsys.readouterr().err
+    assert main(["replay", str(p), "--dry-run", "--allow-truncated"]) == 0
+    cap = capsys.readouterr()
+    assert len(cap.out.splitlines()) == 1 and "is cut and was not read" in cap.err
+    # a bad record in the middle is never skipped, allowed or not
+    p.write_bytes(content + content.splitlines(keepends=True)[-2])
+    assert main(["replay", str(p), "--dry-run", "--allow-truncated"]) == 2

@@ -17,9 +17,11 @@ writer does the same), and a frame without a channel gets the default.
 
 Reading: candump ``.log`` (and ``.log.gz``) with our own parser, so that a bad line is
 named by its number and error frames keep their class bits; every other format with
-python-can's readers (``.gz`` wherever python-can reads it compressed).  A BLF whose
-header promises more bytes or objects than the file holds is truncated: an error that
-names the object index, unless ``allow_truncated``.
+python-can's readers (``.gz`` for the text ones), the text ones through a line counter so
+that what python-can raises, logs or skips is named by its line.  A BLF whose header
+promises more bytes or objects than the file holds is truncated, and so is a text log
+whose last record is cut: an error naming the object or line, unless ``allow_truncated``
+(then what is before it is read, and a note says what was lost).
 """
 from __future__ import annotations
 
@@ -271,6 +273,12 @@ def _check_text_frame(m: can.Message | None, lines: _Lines, suffix: str) -> str:
     return ""
 
 
+def _last_record(p: Path, n: int) -> bool:
+    """Whether line ``n`` of the text log ``p`` is its last non-blank one (a cut file's end)."""
+    with (gzip.open(p, "rt", errors="replace") if p.name.lower().endswith(".gz") else open(p, errors="replace")) as f:
+        return all(not line.strip() for k, line in enumerate(f, 1) if k > n)
+
+
 def _collect_quietly() -> None:
     import gc
     import sys
@@ -329,6 +337,7 @@ def read_messages(path: str | Path, allow_truncated: bool = False, stdin=None) -
     lines = None
     log = logging.getLogger("can.io")
     bad = ""
+    at_end = False                      # the bad record was the file's last (a cut file)
     try:
         reader, lines = _reader(p, suffix)
         catch = _Warnings(lines)
@@ -358,11 +367,21 @@ def read_messages(path: str | Path, allow_truncated: bool = False, stdin=None) -
     if failed:
         _collect_quietly()              # asammdf's half-built MDF object raises in __del__: not the user's news
         raise LogError(failed)
+    if lines is not None and (catch.seen or bad):
+        where = catch.seen[0][0] if catch.seen else int(bad.split(":")[0])
+        at_end = _last_record(p, where)
+    if (catch.seen or bad) and at_end and allow_truncated:
+        # the last record is cut (a logger that died mid-line): replay what is before it
+        if bad and msgs:
+            msgs.pop()                  # the cut frame was read short: not replayed
+        notes.append(f"truncated: the last record (line {where}) is cut and was not read")
+        return msgs, notes
+    hint = "; it is the file's last record: --allow-truncated replays what is before it" if at_end else ""
     if catch.seen:
         n, text = catch.seen[0]
-        raise LogError(f"{p}:{n}: cannot read: {text}")
+        raise LogError(f"{p}:{n}: cannot read: {text}{hint}")
     if bad:
-        raise LogError(f"{p}:{bad}")
+        raise LogError(f"{p}:{bad}{hint}")
     if suffix == ".blf":
         size = p.stat().st_size
         want, objs = getattr(reader, "file_size", 0), getattr(reader, "object_count", 0)
