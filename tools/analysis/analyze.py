@@ -355,6 +355,28 @@ def analyze(log: DriveLog, config: ControllerConfig, every: int = 10, compare: t
     return a
 
 
+def drive_config(log: DriveLog, config_path: str | None = None) -> tuple[ControllerConfig, str | None]:
+    """The configuration ``rt analyze`` runs a log with: the TOML when one is given, else the
+    sidecar's vehicle with the default estimator, else the defaults (and a note saying so)."""
+    if config_path:
+        return load_config(config_path), None
+    cfg = ControllerConfig()
+    veh = vehicle_from_sidecar(log.sidecar)
+    if veh is None:
+        return cfg, f"{log.path.name} has no sidecar vehicle: using the default vehicle geometry"
+    return ControllerConfig(vehicle=veh, estimator=cfg.estimator, source="sidecar vehicle + defaults"), None
+
+
+def summarize(log: DriveLog, config: ControllerConfig, every: int = 10, backend: str | None = None) -> dict[str, Any]:
+    """``rt analyze LOG --summary-json``'s summary, without the estimates CSV and the figures
+    (``wall_s`` holds the estimation's time only).  ``rt fleet analyze`` runs this per drive."""
+    t0 = time.perf_counter()
+    a = analyze(log, config, every, backend=backend)
+    summ = summary_json(a)
+    summ["wall_s"] = {"estimation": next(iter(a.runs.values())).wall_s, "total": time.perf_counter() - t0}
+    return _clean(summ)
+
+
 def write_estimates(a: Analysis, path: Path) -> Path:
     run = next(iter(a.runs.values()))
     cols: dict[str, np.ndarray] = {"t_s": run.t_s}
@@ -637,16 +659,9 @@ def run(args: argparse.Namespace) -> int:
         if args.every < 1:
             raise ValueError("--every must be >= 1")
         log = read_log(args.log)
-        if args.config:
-            cfg = load_config(args.config)
-        else:
-            cfg = ControllerConfig()
-            veh = vehicle_from_sidecar(log.sidecar)
-            if veh is not None:
-                cfg = ControllerConfig(vehicle=veh, estimator=cfg.estimator, source="sidecar vehicle + defaults")
-            else:
-                print(f"rt analyze: {log.path.name} has no sidecar vehicle: using the default vehicle geometry",
-                      file=sys.stderr)
+        cfg, note = drive_config(log, args.config)
+        if note:
+            print(f"rt analyze: {note}", file=sys.stderr)
         if args.summary_json and Path(args.summary_json).resolve() == sidecar_path(log.path).resolve():
             raise ValueError(f"--summary-json {args.summary_json} is the log's own sidecar: choose another name")
         for name in args.compare:

@@ -3,6 +3,7 @@
     rt fleet router [--listen tcp/0.0.0.0:7447] [--connect tcp/cloud:7447] [--users FILE --readers eng,rec]
     rt fleet watch [--connect tcp/router:7447] [--json] [--silent-s 3] [--interval 1]
     rt fleet record DATASET [--connect ...] [--batch-s 2] [--batch-rows 5000]
+    rt fleet analyze LOGS_OR_GLOB ... [--scheduler tcp://host:8786 | --workers 2] [-o fleet_report]
 
 ``record`` writes every vehicle's streams to a Parquet dataset partitioned by vehicle and
 day, in bounded batches (``tools/fleet/store.py``: layout, schema, what a crash loses).
@@ -19,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 
@@ -27,7 +29,9 @@ __all__ = ["add_parser"]
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("fleet", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    s = p.add_subparsers(dest="fleet_command", metavar="{router,watch,record}")
+    s = p.add_subparsers(dest="fleet_command", metavar="{router,watch,record,analyze}")
+    from rt.kernel import BACKENDS
+
     from ..diag.cli import auth_args
 
     ro = s.add_parser("router", help="Zenoh's router for the fleet: chaining, user/password, access control")
@@ -78,7 +82,118 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--count", type=int, help="stop after this many samples")
     r.add_argument("--duration", type=float, help="stop after this many seconds")
     r.set_defaults(func=_record)
+    an = s.add_parser("analyze", help="rt analyze over many drive logs as Dask tasks, with a fleet report",
+                      description=_ANALYZE_DOC, formatter_class=argparse.RawDescriptionHelpFormatter)
+    an.add_argument("logs", nargs="+", metavar="LOGS_OR_GLOB",
+                    help="drive logs, folders (every .csv/.csv.gz below) or glob patterns ('fleet/**/*.csv.gz')")
+    an.add_argument("--scheduler", metavar="ADDRESS", help="a dask.distributed scheduler (tcp://host:8786); its "
+                    "workers must see the logs at the same paths. Default: a LocalCluster on this machine")
+    an.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                    help="LocalCluster worker processes, one thread each (default: the cores, %(default)s)")
+    an.add_argument("--config", help="controller TOML for every drive (a calibration from rt calibrate: its "
+                    "residuals are checked); default: each log's sidecar vehicle, as rt analyze")
+    an.add_argument("--backend", choices=BACKENDS, default=None, help="Pipeline backend, as rt analyze")
+    an.add_argument("--retries", type=int, default=2, help="times Dask retries a task that failed for a reason "
+                    "outside the drive (a worker lost); default 2")
+    an.add_argument("--max-error", type=float, default=3.0, metavar="PCT",
+                    help="largest normal-force RMS, %% of static, before a drive's residual is flagged (default 3, "
+                         "rt calibrate's)")
+    an.add_argument("-o", "--out-dir", default="fleet_report", help="report folder (default %(default)s)")
+    an.add_argument("--no-plots", action="store_true", help="no figures")
+    an.add_argument("--no-progress", action="store_true", help="no progress bar")
+    an.set_defaults(func=_analyze)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
+
+
+_ANALYZE_DOC = """Run rt analyze on every drive log as a Dask task and write a fleet report.
+
+The per-drive work is rt analyze's own code; a drive's summary equals rt analyze LOG
+--summary-json's but for wall-clock fields.  Dask: a LocalCluster of --workers processes
+here, or any dask.distributed scheduler given by --scheduler (start one with
+'dask scheduler' and workers with 'dask worker ADDRESS --nthreads 1').
+
+Report (in --out-dir): drives.parquet and drives.csv (one row per drive: vehicle, start,
+drive type, estimates and errors, warning entries and lead times, NIS health, normal-force
+residuals as %% of static), summaries.jsonl (each drive's whole summary), fig_mass_cg.png,
+fig_warning_rates.png, fig_calibration_residuals.png.  Vehicle and start time come from
+the sidecar's vehicle_id and start_time, else a vehicle=<id> folder (or the log's folder)
+and the file's time.  Exit 0 when every drive was analysed, 1 when any was not (its row
+says why; nothing is dropped), 2 on a usage error.""".replace("%%", "%")
+
+
+def _analyze(a) -> int:
+    import importlib.util
+    from pathlib import Path
+
+    what = "rt fleet analyze"
+    missing = [m for m in ("dask", "distributed", "pyarrow") if importlib.util.find_spec(m) is None]
+    if missing:
+        print(f"{what}: needs {', '.join(missing)}: pip install 'rt[fleet]'", file=sys.stderr)
+        return 2
+    from .analysis import client_for, expand, run, write_report
+
+    try:
+        if a.workers < 1 or a.retries < 0:
+            raise ValueError("--workers must be >= 1 and --retries >= 0")
+        if not 0 < a.max_error <= 100:
+            raise ValueError(f"--max-error {a.max_error:g}: a share of the static load in (0, 100] %")
+        if a.config:
+            from rt.config import load_config
+            load_config(a.config)                 # a bad TOML is one error, not one per drive
+        paths = expand(a.logs)
+    except Exception as e:                        # noqa: BLE001 - ConfigError, ValueError: one line
+        print(f"{what}: {e}", file=sys.stderr)
+        return 2
+    backend = None if a.backend in (None, "auto") else a.backend
+    t0 = time.perf_counter()
+    try:
+        client, cluster = client_for(a.scheduler, a.workers)
+    except (OSError, TimeoutError) as e:
+        print(f"{what}: cannot reach the scheduler {a.scheduler}: {e}", file=sys.stderr)
+        return 2
+    try:
+        nw = len(client.scheduler_info().get("workers", {}))
+        print(f"{what}: {len(paths)} drive(s) on {nw} worker(s) "
+              f"({'scheduler ' + a.scheduler if a.scheduler else 'LocalCluster'})", file=sys.stderr, flush=True)
+        results = run(paths, client, a.config and str(Path(a.config).resolve()), backend, a.retries,
+                      progress=not a.no_progress)
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+    wall = time.perf_counter() - t0
+    out = Path(a.out_dir)
+    files = write_report(results, out, a.max_error, plots=not a.no_plots)
+    _print_fleet(results, a.max_error)
+    print(f"\n{len(results)} drive(s) in {wall:.1f} s")
+    for f in files:
+        print(f"wrote {f}")
+    return 0 if all(r["status"] == "ok" for r in results) else 1
+
+
+def _print_fleet(results, max_error: float) -> None:
+    import statistics
+
+    bad = [r for r in results if r["status"] != "ok"]
+    per: dict[str, list] = {}
+    for r in results:
+        if r["status"] == "ok":
+            per.setdefault(r["vehicle_id"], []).append(r)
+    print(f"{'vehicle':16s} {'drives':>6s} {'mass kg (median)':>17s} {'mass err % (max |.|)':>21s} "
+          f"{'warn+crit':>9s} {'false':>5s} {'residual % (max)':>16s}")
+    for v in sorted(per):
+        rs = per[v]
+        m = [r["summary"]["estimates"]["sprung_mass_kg"] for r in rs]
+        me = [abs(r["summary"]["sprung_mass_err_pct"]) for r in rs if r["summary"].get("sprung_mass_err_pct") is not None]
+        wc = sum((r["summary"]["warnings"]["counts"].get("warning", 0) + r["summary"]["warnings"]["counts"].get("critical", 0))
+                 for r in rs)
+        fw = sum(r["summary"]["warnings"].get("false_warnings", 0) for r in rs)
+        res = [max(r["nf_rms_pct_static"].values()) for r in rs if r.get("nf_rms_pct_static")]
+        rtxt = "--" if not res else f"{max(res):.2f}{' > ' + format(max_error, 'g') if max(res) > max_error else ''}"
+        print(f"{v[:16]:16s} {len(rs):6d} {statistics.median(m):17.1f} {(max(me) if me else float('nan')):21.2f} "
+              f"{wc:9d} {fw:5d} {rtxt:>16s}")
+    for r in bad:
+        print(f"{r['status'].upper()}: {r['path']}: {r['error']}", file=sys.stderr)
 
 
 def _router(a) -> int:
