@@ -408,3 +408,34 @@ def test_a_controller_through_an_access_controlled_router_to_rt_diag_watch_and_f
     assert fw.returncode == 0, f_err
     last = json.loads(f_out.splitlines()[-1])["vehicles"]
     assert [r["vehicle"] for r in last] == ["truck-7"] and last[0]["sprung_mass_kg"] is not None
+
+
+def _can_unshare() -> bool:
+    import shutil
+    return shutil.which("unshare") is not None and shutil.which("ip") is not None and \
+        subprocess.run(["unshare", "-n", "true"], capture_output=True).returncode == 0
+
+
+@pytest.mark.skipif(not _can_unshare(), reason="'unshare -n' is not permitted here (needs root or user namespaces); "
+                    ".ci/run runs as root")
+def test_twenty_vehicles_through_an_access_controlled_router_in_a_private_network_namespace(tmp_path):
+    """Issue 16's fleet test: a router with access control, 20 vehicles (one process each, at the
+    controller's real rates, logged in as themselves) and one more that also publishes under
+    veh-000's prefix, rt fleet watch --json and rt fleet record, all inside ``unshare -n``."""
+    script = ('ip link set lo up && exec "$PY" tools/bench/bench_fleet.py --vehicles 20 --seconds 8 --acl '
+              '--record "$OUT/rec" --json "$OUT/fleet.json" --loop-seconds 0')
+    r = subprocess.run(["unshare", "-n", "sh", "-c", script], env=dict(ENV, PY=sys.executable, OUT=str(tmp_path)),
+                       capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert r.returncode == 0, (r.stdout, r.stderr[-3000:])
+    d = json.loads((tmp_path / "fleet.json").read_text())
+    ids = [f"veh-{i:03d}" for i in range(20)] + ["veh-rogue"]
+    w = d["watch"]
+    assert w["seen"] == sorted(ids)                                  # every vehicle, silent ones kept
+    assert all(w["mass"][f"veh-{i:03d}"] == 1000.0 + i for i in range(20))   # each its own numbers
+    rec = d["record"]
+    assert rec["vehicles"] == sorted(ids)
+    assert rec["missing"] == {} and rec["duplicates"] == 0           # every sequence number, once
+    assert rec["rows"] == sum(d["sent"].values())
+    assert rec["intruded_rows"] == 0, "the router let a vehicle publish under another's prefix"
+    assert rec["rogue_rows"] > 0                                     # it was connected: refused, not absent
+    assert d["gaps"] == 0 and d["received"] == d["sent"]
