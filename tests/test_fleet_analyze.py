@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -64,13 +65,31 @@ def test_a_scheduler_and_two_workers_give_what_rt_analyze_gives_one_by_one(fleet
                                            "--no-dashboard", "--name", f"w{i}"], env=env,
                                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         from distributed import Client
+        out = tmp_path / "report"
         with Client(addr, timeout="60s") as c:
             c.wait_for_workers(2, timeout=120)
-        out = tmp_path / "report"
-        r = subprocess.run([str(BIN / "rt"), "fleet", "analyze", str(fleet), "--scheduler", addr, "-o", str(out),
-                            "--no-progress"], env=env, capture_output=True, text=True, timeout=900)
-        assert r.returncode == 0, r.stderr[-3000:]
-        assert "50 drive(s) on 2 worker(s)" in r.stderr
+            pids = c.run(os.getpid)                      # {worker address: its process}
+            fa = subprocess.Popen([str(BIN / "rt"), "fleet", "analyze", str(fleet), "--scheduler", addr, "-o",
+                                   str(out), "--no-progress"], env=env, stdout=subprocess.PIPE,
+                                  stderr=subprocess.PIPE, text=True)
+            # a worker lost mid-run (SIGKILL while it holds a drive): its tasks go to the
+            # other worker (and to the one its nanny starts again); no drive is lost
+            t_end = time.monotonic() + 120
+            victim = None
+
+            def finished(dask_scheduler) -> int:        # runs on the scheduler (pickled by value)
+                return sum(ts.state == "memory" for ts in dask_scheduler.tasks.values())
+
+            while victim is None and time.monotonic() < t_end and fa.poll() is None:
+                done = c.run_on_scheduler(finished)
+                busy = [w for w, keys in c.processing().items() if keys]
+                victim = busy[0] if done >= 10 and busy else None
+                time.sleep(0.05)
+            assert victim is not None and fa.poll() is None, "the fleet run ended before a worker could be killed"
+            os.kill(pids[victim], signal.SIGKILL)
+            f_out, f_err = fa.communicate(timeout=900)
+        assert fa.returncode == 0, f_err[-3000:]
+        assert "50 drive(s) on 2 worker(s)" in f_err
     finally:
         for p in reversed(procs):
             p.terminate()
@@ -81,7 +100,8 @@ def test_a_scheduler_and_two_workers_give_what_rt_analyze_gives_one_by_one(fleet
                 p.kill()
     results = [json.loads(ln) for ln in (out / "summaries.jsonl").read_text().splitlines()]
     assert len(results) == 50 and all(x["status"] == "ok" for x in results)
-    assert len({x["worker"] for x in results}) == 2, "both workers should have analysed drives"
+    done_by = {x["worker"] for x in results}
+    assert victim in done_by and len(done_by) >= 2, "both workers should have analysed drives"
     # one by one, through rt analyze's own command line
     for x in results:
         js = tmp_path / "one.json"
