@@ -29,19 +29,12 @@ from rt.logio import read_log
 from rt.runtime import Controller
 from rt.tools.replay.encode import encode_log
 from rt.tools.replay.lockstep import run_lockstep
+from rt.tools.ports import free_tcp_port
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 DATA = ROOT / "tests" / "data"
 _chan = itertools.count()
 ENV = dict(os.environ, PYTHONPATH=str(ROOT))
-
-
-def _free_port() -> int:
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    p = s.getsockname()[1]
-    s.close()
-    return p
 
 
 def _controller(diag: DiagConfig, log=None):
@@ -146,7 +139,7 @@ def test_the_controller_declares_only_drop_remote_publishers_and_no_write_path()
 @pytest.fixture(scope="module")
 def published(tmp_path_factory):
     out = tmp_path_factory.mktemp("diag")
-    port = _free_port()
+    port = free_tcp_port()
     log = read_log(DATA / "lap_30s.csv.gz")
     dcfg = DiagConfig(enabled=True, vehicle_id="test-veh", listen=(f"tcp/127.0.0.1:{port}",))
     ctrl = _controller(dcfg, log)
@@ -259,7 +252,7 @@ def _run_realtime(ctrl, seconds):
 
 
 def test_slow_subscriber_in_another_process_does_not_hold_the_loop():
-    port = _free_port()
+    port = free_tcp_port()
     dcfg = DiagConfig(enabled=True, vehicle_id="slow", listen=(f"tcp/127.0.0.1:{port}",))
     ctrl = _controller(dcfg)
     diag = Diagnostics(dcfg, ctrl)
@@ -283,7 +276,7 @@ def test_slow_subscriber_in_another_process_does_not_hold_the_loop():
 
 
 def test_missing_router_in_client_mode_is_bounded_and_the_loop_runs():
-    port = _free_port()                                    # nothing listens there
+    port = free_tcp_port()                                    # nothing listens there
     dcfg = DiagConfig(enabled=True, mode="client", listen=(), connect=(f"tcp/127.0.0.1:{port}",), retry_s=0.5)
     ctrl = _controller(dcfg)
     diag = Diagnostics(dcfg, ctrl)
@@ -318,7 +311,7 @@ def test_peer_that_accepts_tcp_but_never_answers_is_bounded():
     th = threading.Thread(target=accept, daemon=True)
     th.start()
     try:
-        dcfg = DiagConfig(enabled=True, listen=(f"tcp/127.0.0.1:{_free_port()}",), connect=(f"tcp/127.0.0.1:{port}",))
+        dcfg = DiagConfig(enabled=True, listen=(f"tcp/127.0.0.1:{free_tcp_port()}",), connect=(f"tcp/127.0.0.1:{port}",))
         ctrl = _controller(dcfg)
         diag = Diagnostics(dcfg, ctrl)
         t0 = time.monotonic()

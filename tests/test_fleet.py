@@ -5,7 +5,6 @@ import json
 import math
 import os
 import pathlib
-import socket
 import subprocess
 import sys
 import time
@@ -14,6 +13,7 @@ import pytest
 
 from rt.diag_schema import KINDS, encode
 from rt.tools.fleet.view import FleetView
+from rt.tools.ports import free_tcp_port
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 ENV = dict(os.environ, PYTHONPATH=str(ROOT))
@@ -54,14 +54,6 @@ def test_the_view_keeps_every_vehicle_and_marks_the_silent_ones():
         FleetView(silent_s=0.0)
 
 
-def _free_port() -> int:
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    p = s.getsockname()[1]
-    s.close()
-    return p
-
-
 def test_watch_json_over_zenoh_sees_every_vehicle_and_one_going_silent():
     """Six vehicles publish at their real rates through one peer on loopback; one stops and
     drops its liveliness token: rt fleet watch --json shows all six, that one silent."""
@@ -70,7 +62,7 @@ def test_watch_json_over_zenoh_sees_every_vehicle_and_one_going_silent():
     from rt.config import DiagConfig
     from rt.diagnostics import zenoh_config
 
-    port = _free_port()
+    port = free_tcp_port()
     cfg = DiagConfig(enabled=True, mode="peer", listen=(f"tcp/127.0.0.1:{port}",))
     session = zenoh.open(zenoh_config(cfg))
     ids = [f"veh-{i:02d}" for i in range(6)]
@@ -173,7 +165,7 @@ def test_record_killed_and_restarted_loses_at_most_a_batch_and_reads_with_pandas
     from rt.diagnostics import zenoh_config
     from rt.tools.fleet.store import gaps
 
-    port = _free_port()
+    port = free_tcp_port()
     session = zenoh.open(zenoh_config(DiagConfig(enabled=True, mode="peer", listen=(f"tcp/127.0.0.1:{port}",))))
     ids = ["veh-00", "veh-01", "veh-02"]
     pubs = {(v, k): session.declare_publisher(f"rt/{v}/{KINDS[k][0]}") for v in ids for k in (1, 5)}
@@ -285,7 +277,7 @@ def test_chained_routers_with_access_control(tmp_path):
     (tmp_path / "depot.pw").write_text("pd\n")
     (tmp_path / "eng.pw").write_text("pe\n")
     (tmp_path / "bad.pw").write_text("nope\n")
-    p_depot, p_cloud = _free_port(), _free_port()
+    p_depot, p_cloud = free_tcp_port(), free_tcp_port()
     rt = [sys.executable, "-m", "rt.cli", "fleet"]
     procs = []
 
@@ -364,7 +356,7 @@ def test_a_controller_through_an_access_controlled_router_to_rt_diag_watch_and_f
 
     (tmp_path / "users.txt").write_text("truck-7:pt\neng:pe\n")
     (tmp_path / "eng.pw").write_text("pe\n")
-    port = _free_port()
+    port = free_tcp_port()
     router = subprocess.Popen([sys.executable, "-m", "rt.cli", "fleet", "router", "--listen", f"tcp/127.0.0.1:{port}",
                                "--users", str(tmp_path / "users.txt"), "--readers", "eng"], env=ENV,
                               stderr=subprocess.PIPE, text=True, cwd=ROOT)

@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -25,16 +24,9 @@ pytest.importorskip("distributed", reason="rt fleet analyze needs dask.distribut
 from rt.cli import main as rt_main                                        # noqa: E402
 from rt.tools.fleet.analysis import WALL_FIELDS                           # noqa: E402
 from rt.tools.fleet.simfleet import plan, simulate_one                    # noqa: E402
+from rt.tools.ports import free_tcp_port                                  # noqa: E402
 
 BIN = Path(sys.executable).parent
-
-
-def _free_port() -> int:
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    p = s.getsockname()[1]
-    s.close()
-    return p
 
 
 @pytest.fixture(scope="module")
@@ -54,7 +46,7 @@ def _strip(summary: dict) -> dict:
 
 
 def test_a_scheduler_and_two_workers_give_what_rt_analyze_gives_one_by_one(fleet, tmp_path):
-    port = _free_port()
+    port = free_tcp_port()
     addr = f"tcp://127.0.0.1:{port}"
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
     procs = [subprocess.Popen([str(BIN / "dask"), "scheduler", "--host", "127.0.0.1", "--port", str(port),

@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import subprocess
 import sys
 import time
@@ -28,6 +27,7 @@ from rt.config import BusConfig, ControllerConfig, DiagConfig
 from rt.diag_schema import KINDS, encode, field_codes
 from rt.diagnostics import Diagnostics
 from rt.runtime import Controller
+from rt.tools.ports import free_tcp_port
 
 SUB = r"""
 import sys, time, zenoh, json, os
@@ -60,10 +60,7 @@ def main(argv=None) -> int:
     t_json = timeit.timeit(lambda: json.dumps(d).encode(), number=n) / n * 1e6
     print(f"1. encode {len(fields)}-field estimates: struct {t_struct:.2f} us ({len(encode(1, 1, 123, vals))} B), "
           f"msgpack {t_msgpack:.2f} us ({len(msgpack.packb(d))} B), json {t_json:.2f} us ({len(json.dumps(d))} B)")
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
+    port = free_tcp_port()
     dcfg = DiagConfig(enabled=True, vehicle_id="bench", listen=(f"tcp/127.0.0.1:{port}",))
     sub = subprocess.Popen([sys.executable, "-c", SUB, f"tcp/127.0.0.1:{port}", str(4 * a.seconds + 20)],
                            stdout=subprocess.PIPE, text=True)

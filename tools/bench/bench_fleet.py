@@ -10,7 +10,7 @@ clock in the header's time field against the subscriber's), and the router's CPU
 Part 2 (``--loop-seconds``, 0 to skip): one controller's 1 kHz loop with diagnostics in
 client mode through the router, in phases of the same run: diagnostics off (reference),
 router healthy, router stopped (killed), router flapping (killed and started again every
-``--flap-s``), each twice, alternating.  Printed: lateness p50/p99/max per phase, the ratio
+``--flap-s``), each ``--loop-cycles`` times, alternating.  Printed: lateness p50/p99/max per phase, the ratio
 of each phase's p99 to the healthy one's (target <= 1.05), and the puts and put errors.
 
     python tools/bench/bench_fleet.py [--vehicles 20] [--seconds 10] [--loop-seconds 5]
@@ -21,21 +21,13 @@ import argparse
 import json
 import os
 import pathlib
-import socket
 import subprocess
 import sys
 import time
+from rt.tools.ports import free_tcp_port
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 RATES = {1: 50, 2: 50, 3: 50, 4: 1, 5: 1}
-
-
-def _port() -> int:
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    p = s.getsockname()[1]
-    s.close()
-    return p
 
 
 def _cfg(port: int, user: str = "", password: str = ""):
@@ -154,7 +146,7 @@ def flapper(port: int, seconds: float, period: float) -> None:
     print(ups, flush=True)
 
 
-def loop_under_router(seconds: float, flap_s: float) -> None:
+def loop_under_router(seconds: float, flap_s: float, cycles: int = 4) -> None:
     import gc
 
     import numpy as np
@@ -164,13 +156,13 @@ def loop_under_router(seconds: float, flap_s: float) -> None:
     from rt.runtime import Controller
 
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    port = _port()
+    port = free_tcp_port()
     router = _start_router(env, port)
     ctrl = Controller(ControllerConfig(bus=BusConfig(channel="bench-fleet-loop")))
     diag = Diagnostics(DiagConfig(enabled=True, vehicle_id="veh-loop", mode="client", listen=(),
                                   connect=(f"tcp/127.0.0.1:{port}",), retry_s=1.0), ctrl)
     print(f"2. one controller, diagnostics in client mode through the router: {diag.start()}")
-    phases = ("off", "healthy", "stopped", "flapping") * 2
+    phases = ("off", "healthy", "stopped", "flapping") * cycles
     lat: dict[str, list] = {p: [] for p in phases}
     puts = {p: [0, 0] for p in phases}
     flaps = 0
@@ -186,7 +178,7 @@ def loop_under_router(seconds: float, flap_s: float) -> None:
             _stop(router)
             flap = subprocess.Popen([sys.executable, __file__, "--role", "flap", "--port", str(port), "--seconds",
                                      str(seconds), "--flap-s", str(flap_s)], env=env, stdout=subprocess.PIPE, text=True)
-        time.sleep(1.0 if ph == "healthy" else 0.2)     # the session finds the router again
+        time.sleep(1.0 if ph == "healthy" else 0.1)     # the session finds the router again
         ctrl.diag = None if ph == "off" else diag
         n0, p0, e0 = ctrl.stats.ticks, diag.puts, diag.put_errors
         gc.disable()
@@ -202,13 +194,17 @@ def loop_under_router(seconds: float, flap_s: float) -> None:
     diag.close()
     ctrl.close()
     ref = np.percentile(np.concatenate(lat["healthy"]), 99)
-    print(f"   1 kHz loop, {seconds:g} s x 2 per phase, alternating; the router was started {flaps} times "
+    ref_med = np.median([np.percentile(y, 99) for y in lat["healthy"]])
+    print(f"   1 kHz loop, {seconds:g} s x {cycles} per phase, alternating; the router was started {flaps} times "
           f"while flapping (every {flap_s:g} s)")
     for ph in ("off", "healthy", "stopped", "flapping"):
         x = np.concatenate(lat[ph])
         p99 = np.percentile(x, 99)
-        print(f"   {ph:9s}: lateness p50 {np.percentile(x, 50):5.1f}  p99 {p99:6.1f}  max {x.max():7.0f} us; "
-              f"p99 / healthy {p99 / ref:.2f}; puts {puts[ph][0]}, put errors {puts[ph][1]}")
+        each = [np.percentile(y, 99) for y in lat[ph]]
+        print(f"   {ph:9s}: lateness p50 {np.percentile(x, 50):5.1f}  p99 {p99:6.1f}  max {x.max():7.0f} us, "
+              f"p99 / healthy {p99 / ref:.2f}; median of the {len(each)} phases' p99 {np.median(each):6.1f} us, "
+              f"/ healthy {np.median(each) / ref_med:.2f} (range {min(each):.1f}-{max(each):.1f}); "
+              f"puts {puts[ph][0]}, errors {puts[ph][1]}")
 
 
 def _read_record(root: pathlib.Path) -> dict:
@@ -306,8 +302,9 @@ def main(argv=None) -> int:
     ap.add_argument("--record", metavar="DIR", help="also run rt fleet watch --json and rt fleet record DIR, and "
                     "check what they saw against what was sent")
     ap.add_argument("--json", metavar="FILE", help="write part 1's figures as JSON")
-    ap.add_argument("--loop-seconds", type=float, default=5.0, help="part 2's phase length (0: skip part 2)")
-    ap.add_argument("--flap-s", type=float, default=0.5, help="part 2: the router is up, then down, this long")
+    ap.add_argument("--loop-seconds", type=float, default=2.0, help="part 2's phase length (0: skip part 2)")
+    ap.add_argument("--flap-s", type=float, default=0.25, help="part 2: the router is up, then down, this long")
+    ap.add_argument("--loop-cycles", type=int, default=8, help="part 2: times each phase comes round")
     ap.add_argument("--role", choices=("pub", "sub", "flap"), help=argparse.SUPPRESS)
     ap.add_argument("--port", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--id", help=argparse.SUPPRESS)
@@ -326,7 +323,7 @@ def main(argv=None) -> int:
     import tempfile
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     with tempfile.TemporaryDirectory() as tmp:
-        res = fleet_run(a, env, _port(), pathlib.Path(tmp))
+        res = fleet_run(a, env, free_tcp_port(), pathlib.Path(tmp))
     rate = sum(res["sent"].values()) / a.seconds
     print(f"1. Python {sys.version.split()[0]}, {os.cpu_count()} cores; {res['vehicles']} vehicles x 5 streams "
           f"(3 at 50 Hz, 2 at 1 Hz) for {a.seconds:g} s through one rt fleet router on loopback"
@@ -343,7 +340,7 @@ def main(argv=None) -> int:
     if a.json:
         pathlib.Path(a.json).write_text(json.dumps(res, indent=1) + "\n")
     if a.loop_seconds > 0:
-        loop_under_router(a.loop_seconds, a.flap_s)
+        loop_under_router(a.loop_seconds, a.flap_s, a.loop_cycles)
     return 0
 
 

@@ -93,8 +93,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     an.add_argument("--config", help="controller TOML for every drive (a calibration from rt calibrate: its "
                     "residuals are checked); default: each log's sidecar vehicle, as rt analyze")
     an.add_argument("--backend", choices=BACKENDS, default=None, help="Pipeline backend, as rt analyze")
-    an.add_argument("--retries", type=int, default=2, help="times Dask retries a task that failed for a reason "
-                    "outside the drive (a worker lost); default 2")
+    an.add_argument("--retries", type=int, default=2, help="times Dask retries a task that raised for a reason "
+                    "outside the drive (memory, the worker's environment); a task lost with its worker is run "
+                    "again anyway; default 2")
     an.add_argument("--max-error", type=float, default=3.0, metavar="PCT",
                     help="largest normal-force RMS, %% of static, before a drive's residual is flagged (default 3, "
                          "rt calibrate's)")
