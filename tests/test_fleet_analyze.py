@@ -147,3 +147,44 @@ def test_usage_errors_are_one_line_and_exit_2(fleet, args, says, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and says in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
 
+
+
+def test_a_calibration_is_validated_on_each_drive_as_rt_calibrate_validates_it(tmp_path, capsys):
+    """--calibration VEHICLE=TOML: that vehicle's drives are analysed with the calibration (as
+    rt analyze --config) and rt calibrate's own validation runs on each, with its numbers
+    and its refusal rules; a drive too short to validate on keeps its analysis."""
+    import re
+
+    import pandas as pd
+    data = Path(__file__).parent / "data"
+    cal = tmp_path / "cal.toml"
+    assert rt_main(["calibrate", str(data / "lap_30s.csv.gz"), "--validate", str(data / "urban_20s_200hz.csv.gz"),
+                    "-o", str(cal), "--force"]) == 0
+    text = capsys.readouterr().out
+    table = text[text.index("validation: urban_20s_200hz.csv.gz"):]
+    printed = {m[0]: float(m[1]) for m in re.findall(r"^  (fl|fr|rl|rr) +\d+ +\d+ +([\d.]+)$", table, re.M)[:4]}
+    assert len(printed) == 4
+    logs = [str(data / "urban_20s_200hz.csv.gz"), str(data / "fishhook.csv.gz")]
+    for max_error, refused in ((3.0, False), (1.0, True)):
+        out = tmp_path / f"rep{max_error:g}"
+        rc = rt_main(["fleet", "analyze", *logs, "--calibration", f"data={cal}", "--workers", "1", "--no-progress",
+                      "--no-plots", "--max-error", str(max_error), "-o", str(out)])
+        assert rc == 0
+        df = pd.read_parquet(out / "drives.parquet").set_index("drive")
+        u = df.loc["urban_20s_200hz.csv.gz"]
+        assert {c: round(u[f"cal_val_pct_static_{c}"], 2) for c in printed} == printed
+        assert bool(u["cal_refused"]) is refused
+        if refused:
+            worst = max(printed, key=printed.get)
+            assert f"{worst} validation RMS {printed[worst]:.2f} % of static > 1 %" in u["cal_reasons"]
+        f = df.loc["fishhook.csv.gz"]
+        assert f["status"] == "ok" and pd.isna(f["cal_val_pct_static_max"]) and "warm-up" in f["cal_reasons"]
+    # the analysis itself ran with the calibration
+    js = tmp_path / "one.json"
+    assert rt_main(["analyze", logs[0], "--config", str(cal), "--summary-json", str(js), "--no-plots",
+                    "--no-progress", "-o", str(tmp_path / "one")]) == 0
+    fleet = next(json.loads(ln) for ln in (tmp_path / "rep3" / "summaries.jsonl").read_text().splitlines()
+                 if ln and json.loads(ln)["drive"] == "urban_20s_200hz.csv.gz")
+    assert _strip(fleet["summary"]) == _strip(json.loads(js.read_text()))
+    assert rt_main(["fleet", "analyze", logs[0], "--calibration", str(data / "lap_30s.json")]) == 2
+    assert rt_main(["fleet", "analyze", logs[0], "--calibration", str(cal), "--calibration", str(cal)]) == 2

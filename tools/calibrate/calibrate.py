@@ -165,6 +165,29 @@ def errors(X: np.ndarray, Y: np.ndarray, S: np.ndarray, coef: np.ndarray) -> dic
     return {"rms_N": rms, "peak_N": np.max(np.abs(e), axis=0), "rms_pct_static": 100 * rms / static}
 
 
+def validate(log, config: ControllerConfig, coef: np.ndarray, prior: np.ndarray, max_error_pct: float = 3.0,
+             train_err: dict | None = None, every: int = 5) -> tuple[dict, dict, list[str]]:
+    """A calibration's validation on one drive: its errors, the description's (``prior``)
+    errors, and the reasons ``rt calibrate`` would refuse it for (empty: it holds).  The rules:
+    a wheel above ``max_error_pct`` % of static; more than 3x its training error (when
+    ``train_err`` is known) and above 1 %; worse than the uncalibrated description."""
+    X, Y, S, _, _ = collect(log, config, every)
+    ev, e0 = errors(X, Y, S, coef), errors(X, Y, S, prior)
+    reasons = []
+    for i, c in enumerate(CORNERS):
+        pv, p0 = ev["rms_pct_static"][i], e0["rms_pct_static"][i]
+        pt = None if train_err is None else train_err["rms_pct_static"][i]
+        if pv > max_error_pct:
+            reasons.append(f"{log.path.name}: {c} validation RMS {pv:.2f} % of static > {max_error_pct:g} %")
+        elif pt is not None and pv > 3.0 * pt and pv > 1.0:
+            reasons.append(f"{log.path.name}: {c} validation RMS {pv:.2f} % is {pv / pt:.1f}x training "
+                           f"({pt:.2f} %): the fit does not carry over")
+        if pv > p0 * 1.05 and pv > 1.0:
+            reasons.append(f"{log.path.name}: {c} validation RMS {pv:.2f} % is worse than the uncalibrated "
+                           f"description's {p0:.2f} %")
+    return ev, e0, reasons
+
+
 def excitation_table(f: Fit) -> str:
     lines = ["excitation (posterior/prior std, * = not excited: held at the vehicle description; VIF)",
              f"  {'feature':20s} " + " ".join(f"{c:>13s}" for c in CORNERS)]
@@ -286,22 +309,11 @@ def run(args: argparse.Namespace) -> int:
                 f"{n} (needs {EXCITE_HINT[n]})" for n in held))
         for v in args.validate:
             vlog = read_log(v)
-            Xv, Yv, Sv, _, _ = collect(vlog, cfg, args.every)
-            ev = errors(Xv, Yv, Sv, f.coef)
-            e0 = errors(Xv, Yv, Sv, prior)
+            ev, e0, why = validate(vlog, cfg, f.coef, prior, args.max_error, train_err, args.every)
             print(_table(f"validation: {vlog.path.name}", ev))
             print("  uncalibrated (vehicle description): RMS % static "
                   + ", ".join(f"{c} {x:.2f}" for c, x in zip(CORNERS, e0["rms_pct_static"])))
-            for i, c in enumerate(CORNERS):
-                pv, pt, p0 = ev["rms_pct_static"][i], train_err["rms_pct_static"][i], e0["rms_pct_static"][i]
-                if pv > args.max_error:
-                    reasons.append(f"{vlog.path.name}: {c} validation RMS {pv:.2f} % of static > {args.max_error:g} %")
-                elif pv > 3.0 * pt and pv > 1.0:
-                    reasons.append(f"{vlog.path.name}: {c} validation RMS {pv:.2f} % is {pv / pt:.1f}x training "
-                                   f"({pt:.2f} %): the fit does not carry over")
-                if pv > p0 * 1.05 and pv > 1.0:
-                    reasons.append(f"{vlog.path.name}: {c} validation RMS {pv:.2f} % is worse than the uncalibrated "
-                                   f"description's {p0:.2f} %")
+            reasons += why
         out = Path(args.output)
         if reasons:
             print("rt calibrate: refused:\n  " + "\n  ".join(reasons), file=sys.stderr)

@@ -18,8 +18,10 @@ Rules:
   a ``vehicle=<id>`` folder in the path (the Hive layout), else the log's folder name, and
   the file's modification time (``start_time_from`` says which);
 * the calibration residual of a drive is its worst wheel's normal-force RMS as a share of
-  the static load (from the sidecar's truth, as ``rt calibrate`` measures it), checked
-  against ``--max-error`` like ``rt calibrate``'s validation.
+  the static load (from the sidecar's truth), checked against ``--max-error``; with
+  ``--calibration [VEHICLE=]TOML`` the drives of that vehicle (or all) are analysed with it
+  and ``rt calibrate``'s own validation runs on each: its errors per wheel and the reasons
+  it would refuse the calibration on that drive.
 """
 from __future__ import annotations
 
@@ -77,11 +79,21 @@ def _meta(log) -> dict[str, Any]:
             "start_time_from": source, "drive_type": str(sc.get("maneuver") or "unknown")}
 
 
+def calibration_for(calibrations: dict[str, str] | None, vehicle_id: str) -> str | None:
+    """The calibration TOML for a vehicle: its own (``VEHICLE=TOML``), else the one for all."""
+    if not calibrations:
+        return None
+    return calibrations.get(vehicle_id) or calibrations.get("*")
+
+
 def analyze_drive(path: str, config_path: str | None = None, backend: str | None = None,
-                  every: int = 10) -> dict[str, Any]:
+                  every: int = 10, calibrations: dict[str, str] | None = None,
+                  max_error_pct: float = 3.0) -> dict[str, Any]:
     """One drive: its metadata, ``rt analyze``'s summary and the residuals as shares of the
-    static load.  Errors that lie in the drive are returned (``status = error``); others raise,
-    for Dask to retry."""
+    static load; with a calibration for its vehicle, the analysis runs with it (as
+    ``rt analyze --config``) and ``rt calibrate``'s validation of it on this drive is added.
+    Errors that lie in the drive are returned (``status = error``); others raise, for Dask
+    to retry."""
     import numpy as np
 
     from rt.config import ConfigError
@@ -99,8 +111,11 @@ def analyze_drive(path: str, config_path: str | None = None, backend: str | None
     try:
         log = read_log(path)
         out.update(_meta(log))
-        cfg, _ = drive_config(log, config_path)
+        cal = calibration_for(calibrations, out["vehicle_id"])
+        cfg, _ = drive_config(log, cal or config_path)
         s = summarize(log, cfg, every, backend)
+        if cal:
+            out["calibration"] = _validate(log, cal, max_error_pct)
     except (LogError, ConfigError, ValueError, OSError) as e:
         out.update(status="error", error=str(e))
         return out
@@ -120,6 +135,32 @@ def analyze_drive(path: str, config_path: str | None = None, backend: str | None
             ltr = np.abs((F[:, 1] + F[:, 3] - F[:, 0] - F[:, 2]) / w)
         out["true_peak_ltr"] = float(np.nanmax(ltr)) if np.isfinite(ltr).any() else None
     return out
+
+
+def _validate(log, toml: str, max_error_pct: float) -> dict[str, Any]:
+    """``rt calibrate``'s validation of the calibration in ``toml`` on this drive: the same
+    features (from the vehicle description, as ``rt calibrate`` builds them), errors and
+    refusal rules (:func:`rt.tools.calibrate.calibrate.validate`)."""
+    import numpy as np
+
+    from rt.config import ControllerConfig, load_config
+    from rt.logio import CORNERS
+    from rt.tools.calibrate import calibrate as cal
+
+    from rt.logio import LogError
+
+    cc = load_config(toml)
+    desc = ControllerConfig(vehicle=cc.vehicle)
+    try:
+        ev, e0, why = cal.validate(log, desc, np.asarray(cc.mapping.coef), np.asarray(cc.vehicle.mapping().coef),
+                                   max_error_pct)
+    except LogError as e:                        # too short, no wheel-force truth: the analysis still stands
+        return {"toml": str(toml), "validated_when_written": cc.mapping.calibrated, "rms_pct_static": None,
+                "uncalibrated_pct_static": None, "refused": [], "not_validated": str(e)}
+    return {"toml": str(toml), "validated_when_written": cc.mapping.calibrated, "not_validated": None,
+            "rms_pct_static": {c: float(ev["rms_pct_static"][i]) for i, c in enumerate(CORNERS)},
+            "uncalibrated_pct_static": {c: float(e0["rms_pct_static"][i]) for i, c in enumerate(CORNERS)},
+            "refused": why}
 
 
 def table_row(r: dict[str, Any], max_error_pct: float) -> dict[str, Any]:
@@ -155,6 +196,14 @@ def table_row(r: dict[str, Any], max_error_pct: float) -> dict[str, Any]:
         row[f"nf_rms_pct_static_{c}"] = pct[c] if pct else None
     row["nf_rms_pct_static_max"] = max(pct.values()) if pct else None
     row["residual_ok"] = None if not pct else bool(max(pct.values()) <= max_error_pct)
+    cv = r.get("calibration")
+    done = bool(cv and cv["rms_pct_static"])
+    row["calibration"] = cv["toml"] if cv else None
+    for c in CORNERS:
+        row[f"cal_val_pct_static_{c}"] = cv["rms_pct_static"][c] if done else None
+    row["cal_val_pct_static_max"] = max(cv["rms_pct_static"].values()) if done else None
+    row["cal_refused"] = bool(cv["refused"]) if done else None
+    row["cal_reasons"] = ("; ".join(cv["refused"]) if done else cv["not_validated"]) if cv else None
     row["x_realtime"] = s.get("x_realtime")
     return row
 
@@ -173,12 +222,13 @@ def client_for(scheduler: str | None, workers: int, timeout_s: float = 30.0):
 
 
 def run(paths: list[Path], client, config_path: str | None = None, backend: str | None = None,
-        retries: int = 2, progress: bool = True) -> list[dict[str, Any]]:
+        retries: int = 2, progress: bool = True, calibrations: dict[str, str] | None = None,
+        max_error_pct: float = 3.0) -> list[dict[str, Any]]:
     """Every drive as a task; results in the inputs' order, each drive exactly once."""
     from dask.distributed import as_completed
 
     futs = client.map(analyze_drive, [str(p) for p in paths], config_path=config_path, backend=backend,
-                      retries=retries, pure=False)
+                      calibrations=calibrations, max_error_pct=max_error_pct, retries=retries, pure=False)
     index = {f.key: i for i, f in enumerate(futs)}
     results: list[dict[str, Any] | None] = [None] * len(futs)
     bar = None

@@ -92,6 +92,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                     help="LocalCluster worker processes, one thread each (default: the cores, %(default)s)")
     an.add_argument("--config", help="controller TOML for every drive (a calibration from rt calibrate: its "
                     "residuals are checked); default: each log's sidecar vehicle, as rt analyze")
+    an.add_argument("--calibration", action="append", default=[], metavar="[VEHICLE=]TOML",
+                    help="a calibration from rt calibrate for one vehicle's drives (VEHICLE=TOML) or for all "
+                         "(TOML); those drives are analysed with it and rt calibrate's validation runs on each "
+                         "(repeatable)")
     an.add_argument("--backend", choices=BACKENDS, default=None, help="Pipeline backend, as rt analyze")
     an.add_argument("--retries", type=int, default=2, help="times Dask retries a task that raised for a reason "
                     "outside the drive (memory, the worker's environment); a task lost with its worker is run "
@@ -124,6 +128,7 @@ says why; nothing is dropped), 2 on a usage error.""".replace("%%", "%")
 
 def _analyze(a) -> int:
     import importlib.util
+    import tomllib
     from pathlib import Path
 
     what = "rt fleet analyze"
@@ -138,9 +143,19 @@ def _analyze(a) -> int:
             raise ValueError("--workers must be >= 1 and --retries >= 0")
         if not 0 < a.max_error <= 100:
             raise ValueError(f"--max-error {a.max_error:g}: a share of the static load in (0, 100] %")
+        from rt.config import load_config
         if a.config:
-            from rt.config import load_config
             load_config(a.config)                 # a bad TOML is one error, not one per drive
+        cals: dict[str, str] = {}
+        for item in a.calibration:
+            vid, _, toml = item.rpartition("=") if "=" in item else ("*", "", item)
+            vid = vid or "*"
+            if vid in cals:
+                raise ValueError(f"--calibration {item}: {'all drives' if vid == '*' else vid} has one already")
+            load_config(toml)
+            if "calibration" not in tomllib.loads(Path(toml).read_text()):
+                raise ValueError(f"--calibration {toml}: has no [calibration] (write one with rt calibrate)")
+            cals[vid] = str(Path(toml).resolve())
         paths = expand(a.logs)
     except Exception as e:                        # noqa: BLE001 - ConfigError, ValueError: one line
         print(f"{what}: {e}", file=sys.stderr)
@@ -157,7 +172,7 @@ def _analyze(a) -> int:
         print(f"{what}: {len(paths)} drive(s) on {nw} worker(s) "
               f"({'scheduler ' + a.scheduler if a.scheduler else 'LocalCluster'})", file=sys.stderr, flush=True)
         results = run(paths, client, a.config and str(Path(a.config).resolve()), backend, a.retries,
-                      progress=not a.no_progress)
+                      progress=not a.no_progress, calibrations=cals or None, max_error_pct=a.max_error)
     finally:
         client.close()
         if cluster is not None:
@@ -193,6 +208,14 @@ def _print_fleet(results, max_error: float) -> None:
         rtxt = "--" if not res else f"{max(res):.2f}{' > ' + format(max_error, 'g') if max(res) > max_error else ''}"
         print(f"{v[:16]:16s} {len(rs):6d} {statistics.median(m):17.1f} {(max(me) if me else float('nan')):21.2f} "
               f"{wc:9d} {fw:5d} {rtxt:>16s}")
+    cal = [r for r in results if r.get("calibration")]
+    if cal:
+        refused = [r for r in cal if r["calibration"]["refused"]]
+        held = sum(1 for r in cal if r["calibration"]["rms_pct_static"] and not r["calibration"]["refused"])
+        print(f"calibration validation (rt calibrate's rules, --max-error {max_error:g} %): {held} of {len(cal)} "
+              f"drive(s) hold it, {len(refused)} refuse it, {len(cal) - held - len(refused)} could not validate it")
+        for r in refused:
+            print(f"  {r['vehicle_id']}: " + "; ".join(r["calibration"]["refused"]))
     for r in bad:
         print(f"{r['status'].upper()}: {r['path']}: {r['error']}", file=sys.stderr)
 
