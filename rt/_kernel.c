@@ -386,7 +386,12 @@ static void est_step(Kernel *k, int frozen)
             k->Cpy[d * m + j] = s;
         }
     double Lm[64];
-    int info = chol(k->Sf, Lm, m);
+    /* decided on the matrix (as the Python step does before LAPACK's solve): a C_yy + R that
+       overflowed is a failed solve, whatever a Cholesky of infinities would return */
+    int sf_finite = 1;
+    for (int i = 0; i < m * m; i++)
+        sf_finite = sf_finite && isfinite(k->Sf[i]);
+    int info = sf_finite ? chol(k->Sf, Lm, m) : -1;
     double nis = NAN;
     if (info == 0) {
         /* solve S x = b for each of the n+1 right-hand sides (rows of C_py, and nu) */

@@ -274,9 +274,11 @@ def test_kernel_refuses_a_malformed_spec():
 def test_kernel_reaches_every_guard_branch_as_the_python_path_does():
     """Each guard of the step, reached on purpose, decided alike in C and Python step by step:
     a mean clipped at its bound, a covariance that is not positive definite, the excitation
-    test's Cholesky failing, and inputs not valid.  (The catch-all of a failed gain solve with
-    finite state and inputs is not here: with C_yy overflowing, LAPACK's solve and the C step's
-    Cholesky part ways, an open item of the one-definition work, issue 17.)"""
+    test's Cholesky failing, inputs not valid, and the catch-all of a failed gain solve with
+    finite state and inputs (C_yy overflowing: reset, then the filter runs on from its prior).
+    Only the borderline where the predicted deviations themselves reach overflow (a spread of
+    about 1e153 on this drive) is left out: there LAPACK's solve and the C step's Cholesky may
+    part ways."""
     import dataclasses
 
     log = read_log(DATA / "lap_30s.csv.gz")
@@ -308,3 +310,20 @@ def test_kernel_reaches_every_guard_branch_as_the_python_path_does():
     # 4. inputs not valid (a stale input): the level is INVALID in both, the estimates held alike
     _compare(pn, pc, U, Z, A, D, Y, dt, range(3300, 3600), inputs_valid=False)
     assert pc.result.stability.level == 7 and pn.result.stability.level == 7
+    # 5. the catch-all: state and inputs finite (a spread of 1e140 gives deviations near 1e291)
+    # but C_yy = Yc Yc^T overflows, so no gain: reset to the prior (RESET_NONFINITE), counted,
+    # and the next steps are plain updates again
+    pn, pc = Pipeline(cfg, backend="numpy"), Pipeline(cfg, backend="compiled")
+    prior = pn.estimator.coef.copy()
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(0, 3000), every_check=11)
+    for p in (pn, pc):
+        p.estimator.coef[1:, :] *= 1e140
+        assert np.isfinite(p.estimator.coef).all()
+    resets, steps = pc.result.estimate.resets, pc.result.estimate.steps
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(3000, 3001))
+    for p in (pn, pc):
+        e = p.result.estimate
+        assert e.flags & 2 and e.resets == resets + 1, "the catch-all reset did not happen"
+        assert np.array_equal(p.estimator.coef, prior), "not back at the prior"
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(3001, 3500), every_check=7)
+    assert pc.result.estimate.resets == resets + 1 and pc.result.estimate.steps >= steps + 499

@@ -508,6 +508,10 @@ class RegressionGpcEkf:
         add(self._Cyy, self._R, out=self._Sf)
         dot(self._hiT, self._Yh, out=self._K)
         np.copyto(self._w, self._nu)
+        # decided on the matrix, as the C step does: LAPACK factors a matrix of infinities
+        # without complaint (w = 0, NIS = 0) where the C step's Cholesky fails
+        if not np.isfinite(self._Sf).all():
+            return self._bad_step(-1)
         _, _, info = lapack.dposv(self._Sf, self._B, lower=1, overwrite_a=1, overwrite_b=1)
         nis = float(dot(self._nu, self._w))
         if info != 0 or not math.isfinite(nis):
