@@ -1,0 +1,158 @@
+#!/usr/bin/env python3
+"""Study (issue 12, not a product path): time-to-lift candidates on the same drives.
+
+Simulates each vehicle's drives that lift a wheel and those that must not warn (unloaded
+and +250 kg), runs the product's Pipeline once per drive and records what the stability
+monitor is given every step (mapped forces, static loads, ay, roll, CG, validity), then
+replays only the monitor with each candidate and scores it by issue 12's rule: on a lift
+(true peak |LTR| >= 0.9), first ``warning`` >= 0.75 s and ``critical`` >= 0.2 s before it;
+on a drive peaking below |LTR| 0.75, no ``warning`` or ``critical`` entry.
+
+    python tools/experiments/ttl_candidates.py --out /tmp/ttl [--vehicles defender saloon van]
+
+Candidates are :class:`rt.stability.warnings.StabilityConfig` variants (:func:`candidates`).
+Measured (issue 12's notes, README): ``linear`` fails the rule on 24 of the 60 drives, the
+``trend`` variants on 13-14; the j-turns, 80 km/h lane changes and the fishhook's last
+swing lift 0.32-0.64 s after |ay| was last below 1 m/s^2 (too fast to warn 0.75 s ahead
+from motion alone), and the van's uncalibrated mapping reads |LTR| 0.78-0.80 at its lift.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import pathlib
+import pickle
+import sys
+from concurrent.futures import ProcessPoolExecutor
+
+import numpy as np
+
+DRIVES = [("fishhook", 1), ("ramp-to-lift", 1), ("j-turn", 1), ("constant-radius-ccw", 1),
+          ("double-lane-change", 1), ("double-lane-change-70", 1), ("double-lane-change-80", 1),
+          ("dynamic-lap", 2), ("sine-sweep", 1), ("constant-radius-0.6g", 1)]
+
+
+def record(job: tuple) -> str:
+    """Simulate one drive, run the Pipeline over it, keep the monitor's inputs (a pickle)."""
+    vehicle, maneuver, seed, loaded, out = job
+    path = pathlib.Path(out) / f"{vehicle}-{maneuver}-{seed}{'-loaded' if loaded else ''}.pkl"
+    if path.exists():
+        return str(path)
+    from rt.config import ControllerConfig, vehicle_from_sidecar
+    from rt.logio import DriveLog
+    from rt.tools.analysis.analyze import _held, config_for_log
+    from rt.tools.holdout.holdout import PAYLOAD_KG, PAYLOAD_POS, _true_peak_ltr
+    from rt.tools.sim.maneuvers import MANEUVERS
+    from rt.tools.sim.simulator import simulate
+    from rt.tools.sim.vehicle import load_vehicle
+    from rt.pipeline import Pipeline
+
+    v = load_vehicle(vehicle)
+    if loaded:
+        v = v.loaded(PAYLOAD_KG, PAYLOAD_POS)
+    res = simulate(v, MANEUVERS[maneuver](seed=seed), seed=seed)
+    log = DriveLog(path=path, columns=res.columns, sidecar=res.sidecar)
+    cfg = config_for_log(log, ControllerConfig(vehicle=vehicle_from_sidecar(log.sidecar)))
+    pipe = Pipeline(cfg, backend="numpy")
+    rows = []
+    orig = pipe.monitor.step
+
+    def spy(dt, force, static, ay, roll, l_m, r_m, sigma_l, valid):
+        rows.append((dt, *force.tolist(), *static.tolist(), ay, roll, l_m, r_m, sigma_l, float(valid)))
+        return orig(dt, force, static, ay, roll, l_m, r_m, sigma_l, valid)
+
+    pipe.monitor.step = spy
+    from rt.logio import CORNERS
+    names = ([f"strut_force_{c}_N" for c in CORNERS] + [f"az_body_{c}_mps2" for c in CORNERS]
+             + ["ax_mps2", "ay_mps2"] + [f"az_unsprung_{c}_mps2" for c in CORNERS]
+             + [f"strut_disp_{c}_m" for c in CORNERS] + ["yaw_rate_radps"])
+    arr, first = _held(log, names)
+    dt = cfg.estimator.dt_s
+    for k in range(first, arr.shape[0]):
+        r = arr[k]
+        pipe.step(r[4:10], r[0:4], r[10:14], r[14:18], dt, yaw_rate=float(r[18]))
+    lifts = [t for t in (res.lift_times_s or {}).values() if t is not None]
+    data = {"t": log.t_s[first:], "x": np.array(rows), "track_m": cfg.vehicle.track_m,
+            "stability": cfg.stability, "lift_s": min(lifts) if lifts else None,
+            "peak_ltr": _true_peak_ltr(log), "name": path.stem}
+    path.write_bytes(pickle.dumps(data))
+    return str(path)
+
+
+def replay(data: dict, cfg) -> dict:
+    from rt.stability.warnings import Level, StabilityMonitor
+
+    mon = StabilityMonitor(cfg, data["track_m"])
+    x = data["x"]
+    t = data["t"]
+    first = {}
+    for k in range(x.shape[0]):
+        row = x[k]
+        r = mon.step(row[0], row[1:5], row[5:9], row[9], row[10], row[11], row[12], row[13], bool(row[14]))
+        lv = r.level
+        if lv != int(Level.INVALID):
+            for name, L in (("warning", Level.WARNING), ("critical", Level.CRITICAL)):
+                if lv >= int(L) and name not in first:
+                    first[name] = float(t[k])
+    out = {"drive": data["name"], "peak_ltr": round(data["peak_ltr"], 3), "lift_s": data["lift_s"],
+           "first_warning_s": first.get("warning"), "first_critical_s": first.get("critical")}
+    for name in ("warning", "critical"):
+        tw = first.get(name)
+        out[f"{name}_lead_s"] = None if (tw is None or data["lift_s"] is None) else round(data["lift_s"] - tw, 3)
+    return out
+
+
+def verdict(r: dict) -> str:
+    from rt.tools.holdout.holdout import verdict as v
+    return v({**r, "peak_ltr_true": r["peak_ltr"]})
+
+
+def candidates(base):
+    rep = dataclasses.replace
+    out = {"linear": rep(base, ttl_model="linear")}
+    for tau in (0.25, 0.4, 0.5, 0.6):
+        for crit in (0.3, 0.4, 0.5):
+            out[f"trend tau {tau:g} crit {crit:g}"] = rep(base, ttl_model="trend", ttl_tau_s=tau, critical_ttl_s=crit)
+    return out
+
+
+def score(job: tuple) -> tuple[str, list]:
+    name, paths = job
+    datas = [pickle.loads(pathlib.Path(p).read_bytes()) for p in paths]
+    cfg = candidates(datas[0]["stability"])[name]
+    return name, [replay(d, cfg) for d in datas]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--vehicles", nargs="+", default=["defender", "saloon", "van"])
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--only", nargs="*", help="candidate names to score (default all)")
+    a = ap.parse_args(argv)
+    out = pathlib.Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = [(v, m, s, ld, str(out)) for v in a.vehicles for m, s in DRIVES for ld in (False, True)]
+    with ProcessPoolExecutor(a.jobs) as ex:
+        paths = list(ex.map(record, jobs))
+    base = pickle.loads(pathlib.Path(paths[0]).read_bytes())["stability"]
+    names = [n for n in candidates(base) if not a.only or n in a.only]
+    table = {}
+    with ProcessPoolExecutor(a.jobs) as ex:
+        scored = list(ex.map(score, [(n, paths) for n in names]))
+    for name, rows in scored:
+        bad = [(r["drive"], verdict(r)) for r in rows if verdict(r) != "ok"]
+        lifts = [r for r in rows if r["lift_s"] is not None and r["peak_ltr"] >= 0.9]
+        table[name] = rows
+        wl = [r["warning_lead_s"] for r in lifts]
+        print(f"{name:24s} failures {len(bad):2d}/{len(rows)}; lift drives {len(lifts)}: warning lead min "
+              f"{min((x for x in wl if x is not None), default=math.nan):.2f} s; "
+              + "; ".join(f"{d}: {v}" for d, v in bad), flush=True)
+    (out / "ttl_candidates.json").write_text(json.dumps(table, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
