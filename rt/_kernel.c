@@ -66,6 +66,8 @@ typedef struct {
     /* mapping */
     double mc[4][NF];
     double h_s, unsprung[4];
+    double lever[6];                    /* ImuLever.as_array: on, x, y, z, front and rear accelerometer spacing */
+    double acc_cg[2];                   /* the last step's ax, ay at the CG (NormalForceMapping.acc_cg) */
     double *force, *band_std;           /* shared (4) */
     int have_prev;
     double prev_d[4], vel[4];
@@ -668,6 +670,21 @@ static void mapping_map(Kernel *k, const double *azu, const double *disp, double
     }
     double L = k->L, B = k->B, ax = k->u[4], ay = k->u[5];
     double m = k->ms, a = k->a_m, l = k->l_m;
+    if (k->lever[0] != 0.0) {           /* the IMU's ax, ay at the CG (mapping.acc_at_cg) */
+        const double *lv = k->lever, *azb = k->u;
+        double rx = a - lv[1], ry = lv[2] - (0.5 * B - l), rz = lv[3];
+        double phidd = 0.5 * ((azb[0] - azb[1]) / lv[4] + (azb[2] - azb[3]) / lv[5]);
+        double thdd = ((azb[2] + azb[3]) - (azb[0] + azb[1])) / (2.0 * L);
+        ax = ax - thdd * rz;
+        ay = ay + phidd * rz;
+        if (yaw == yaw) {
+            double r2 = yaw * yaw;
+            ax += r2 * rx + racc * ry;
+            ay += r2 * ry - racc * rx;
+        }
+    }
+    k->acc_cg[0] = ax;
+    k->acc_cg[1] = ay;
     double b = L - a, r = B - l, kk = m / (L * B);
     double share[4] = {-b * kk, b * kk, -a * kk, a * kk};
     double pitch[4] = {-r * kk * ax, -l * kk * ax, r * kk * ax, l * kk * ax};
@@ -1025,6 +1042,8 @@ static int Kernel_init(Kernel *k, PyObject *args, PyObject *kw)
     mc = p;
     if (spec_buf(k, spec, "unsprung", 4, 8, 0, &p)) return -1;
     unspr = p;
+    if (spec_buf(k, spec, "imu_lever", 6, 8, 0, &p)) return -1;
+    memcpy(k->lever, p, sizeof(double) * 6);
     for (int i = 0; i < 4; i++) {
         for (int f = 0; f < NF; f++)
             k->mc[i][f] = mc[i * NF + f];
@@ -1278,10 +1297,10 @@ static PyObject *Kernel_state(Kernel *k, PyObject *unused)
         return NULL;
     for (int d = 0; d < k->n; d++)
         PyTuple_SET_ITEM(gate, d, PyFloat_FromDouble(k->gate[d]));
-    return Py_BuildValue("{s:L,s:d,s:O,s:N,s:i,s:(dddd),s:d,s:i,s:d,s:L,s:i}", "steps_since_start", k->k_est,
+    return Py_BuildValue("{s:L,s:d,s:O,s:N,s:i,s:(dddd),s:d,s:(dd),s:i,s:d,s:L,s:i}", "steps_since_start", k->k_est,
                          "jw", k->jw, "gates_open", k->gates_open ? Py_True : Py_False, "gate", gate,
                          "bound_flag", k->bound_flag, "strut_vel_mps", k->vel[0], k->vel[1], k->vel[2], k->vel[3],
-                         "yaw_acc", k->racc, "level", k->level, "since_s", k->since, "pipeline_steps", k->k_pipe,
+                         "yaw_acc", k->racc, "acc_cg", k->acc_cg[0], k->acc_cg[1], "level", k->level, "since_s", k->since, "pipeline_steps", k->k_pipe,
                          "latched", k->latched);
 }
 

@@ -15,7 +15,7 @@ from . import kernel as _kn
 from .config import ControllerConfig
 from .estimation import EstimateResult, Hfltm, RegressionGpcEkf, derived_geometry
 from .layout import REC
-from .stability.mapping import NormalForceMapping, static_loads
+from .stability.mapping import ImuLever, NormalForceMapping, static_loads
 from .stability.warnings import StabilityMonitor, StabilityResult
 
 # run_rows' record row, by name (rt/layout.py; the kernel fills the same row in C)
@@ -63,7 +63,8 @@ class Pipeline:
         veh = config.vehicle
         self.model = Hfltm(wheelbase_m=veh.wheelbase_m, track_m=veh.track_m)
         self.estimator = RegressionGpcEkf(self.model, config.estimator)
-        self.mapping = NormalForceMapping(config.mapping, veh.wheelbase_m, veh.track_m, veh.unsprung_mass_kg)
+        self.mapping = NormalForceMapping(config.mapping, veh.wheelbase_m, veh.track_m, veh.unsprung_mass_kg,
+                                          ImuLever.of(veh.chassis, veh.track_m))
         self.monitor = StabilityMonitor(config.stability, veh.track_m)
         self._u = self.estimator.u              # write straight into the filter's buffers
         self._z = self.estimator.z
@@ -97,14 +98,14 @@ class Pipeline:
         """The state each part carries from one step to the next beyond its results, the same
         keys in both backends (the compiled kernel keeps these in C): estimator
         (``steps_since_start``, ``jw``, ``gates_open``, ``gate``, ``bound_flag``), mapping
-        (``strut_vel_mps``, ``yaw_acc``), monitor (``level``, ``since_s``), pipeline
+        (``strut_vel_mps``, ``yaw_acc``, and ``acc_cg``: the last step's ax, ay at the CG), monitor (``level``, ``since_s``), pipeline
         (``pipeline_steps``, ``latched``)."""
         if self._kern is not None:
             k = self._kern.state()
             k["gate"] = tuple(k["gate"])
             pick = lambda *names: {n: k[n] for n in names}                         # noqa: E731
             return {"estimator": pick("steps_since_start", "jw", "gates_open", "gate", "bound_flag"),
-                    "mapping": pick("strut_vel_mps", "yaw_acc"), "monitor": pick("level", "since_s"),
+                    "mapping": pick("strut_vel_mps", "yaw_acc", "acc_cg"), "monitor": pick("level", "since_s"),
                     "pipeline": {"pipeline_steps": k["pipeline_steps"], "latched": bool(k["latched"])}}
         return {"estimator": self.estimator.state(), "mapping": self.mapping.state(), "monitor": self.monitor.state(),
                 "pipeline": {"pipeline_steps": self._k, "latched": self._latched}}
@@ -173,7 +174,7 @@ class Pipeline:
         azu = self._g if az_unsprung is None else az_unsprung
         dt = dt_s if dt_s is not None else self._dt
         force = self.mapping.map(self._z, azu, disp, ax, ay, ms, a_m, l_m, dt, yaw_rate,
-                                 self._u_az if az_unsprung is not None else None)
+                                 self._u_az if az_unsprung is not None else None, self._u_az)
         roll = 0.0
         if disp is not None:
             # body roll from the strut displacements: left side up compresses the right struts

@@ -17,6 +17,7 @@ from rt.config import ControllerConfig, load_config, vehicle_from_sidecar
 from rt.estimation import hfltm_config
 from rt.logio import read_log
 from rt.pipeline import Pipeline
+from rt.stability.mapping import Chassis
 from rt.tools.analysis.analyze import analyze
 
 DATA = pathlib.Path(__file__).parent / "data"
@@ -39,9 +40,17 @@ def _rows(log):
 SHIPPED = pathlib.Path(__file__).parent.parent / "config" / "defender110.toml"
 
 
-def _config(log, mode="sqrt", shipped=False):
+#: the IMU's position on the simulated Defender (tools/sim/vehicle.py): the mapping's lever arm on
+IMU = (("imu_x_m", 1.15), ("imu_y_m", 0.053), ("imu_z_m", -0.15))
+
+
+def _config(log, mode="sqrt", shipped=False, imu=False):
     # shipped: the calibrated mapping (every feature weighted) and its converged prior
     cfg = load_config(SHIPPED) if shipped else ControllerConfig(vehicle=vehicle_from_sidecar(log.sidecar))
+    if imu:
+        veh = cfg.vehicle
+        chassis = Chassis(tuple(kv for kv in veh.chassis.values if not kv[0].startswith("imu_")) + IMU)
+        cfg = dataclasses.replace(cfg, vehicle=dataclasses.replace(veh, chassis=chassis))
     if mode != "sqrt":
         cfg = dataclasses.replace(cfg, estimator=hfltm_config(mode))
     dt = float(np.median(np.diff(log.t_s)))
@@ -136,18 +145,20 @@ def test_state_is_public_in_both_backends_and_the_estimator_resets_in_both():
     _compare(pn, pc, U, Z, A, D, Y, dt, range(8000, 12000), every_check=13)
 
 
-@pytest.mark.parametrize("name, mode, shipped, ttl", [("lap_30s", "sqrt", False, "trend"),
-                                                      ("lap_30s", "sqrt", True, "trend"),
-                                                      ("fishhook", "sqrt", True, "trend"),
-                                                      ("fishhook", "sqrt", True, "linear"),
-                                                      ("fishhook", "seed", False, "trend"),
-                                                      ("urban_20s_200hz", "sqrt", False, "trend")])
-def test_kernel_equals_the_python_path_step_by_step(name, mode, shipped, ttl):
+@pytest.mark.parametrize("name, mode, shipped, ttl, imu", [("lap_30s", "sqrt", False, "trend", False),
+                                                           ("lap_30s", "sqrt", True, "trend", False),
+                                                           ("lap_30s", "sqrt", False, "trend", True),
+                                                           ("fishhook", "sqrt", True, "trend", False),
+                                                           ("fishhook", "sqrt", True, "linear", True),
+                                                           ("fishhook", "seed", False, "trend", False),
+                                                           ("urban_20s_200hz", "sqrt", False, "trend", True)])
+def test_kernel_equals_the_python_path_step_by_step(name, mode, shipped, ttl, imu):
     log = read_log(DATA / f"{name}.csv.gz")
-    cfg, dt = _config(log, mode, shipped)
+    cfg, dt = _config(log, mode, shipped, imu)
     cfg = dataclasses.replace(cfg, stability=dataclasses.replace(cfg.stability, ttl_model=ttl))
     pn, pc = Pipeline(cfg, backend="numpy"), Pipeline(cfg, backend="compiled")
     assert (pn.backend, pc.backend) == ("numpy", "compiled")
+    assert pn.mapping.lever.on == imu
     U, Z, A, D, Y = _rows(log)
     decisions = _compare(pn, pc, U, Z, A, D, Y, dt, range(log.n_rows), every_check=7)
     # the drive exercised the decisions compared (gating, outliers, warning levels)
@@ -156,9 +167,10 @@ def test_kernel_equals_the_python_path_step_by_step(name, mode, shipped, ttl):
         assert pc.monitor.result.entries["critical"] + pc.monitor.result.entries["warning"] >= 1
 
 
-def test_kernel_without_wheel_accelerometers_displacements_or_gyro():
+@pytest.mark.parametrize("imu", [False, True])
+def test_kernel_without_wheel_accelerometers_displacements_or_gyro(imu):
     log = read_log(DATA / "lap_30s.csv.gz")
-    cfg, dt = _config(log, shipped=True)
+    cfg, dt = _config(log, shipped=True, imu=imu)
     pn, pc = Pipeline(cfg, backend="numpy"), Pipeline(cfg, backend="compiled")
     U, Z, A, D, Y = _rows(log)
     _compare(pn, pc, U, Z, A, D, Y, dt, range(12000), drop_aux=True, every_check=11)

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from rt.estimation.models import G_MPS2
-from rt.stability.mapping import FEATURES, MappingConfig, NormalForceMapping, features, static_loads
+from rt.stability.mapping import (FEATURES, Chassis, ImuLever, MappingConfig, NormalForceMapping, acc_at_cg,
+                                  features, static_loads)
 from rt.stability.warnings import Level, StabilityConfig, StabilityMonitor
 
 L, B, MU = 2.794, 1.486, (125.0, 125.0, 125.0, 125.0)
@@ -39,6 +40,59 @@ def test_fast_map_equals_feature_product():
         ax, ay, r = rng.normal(0, 2), rng.normal(0, 3), rng.normal(0, 0.3)
         got = m.map(sf, azu, d, ax, ay, 1900.0, 1.3, 0.75, 0.001, r).copy()
         features(sf, azu, d, ax, ay, 1900.0, 1.3, 0.75, L, B, cfg.h_s_m, phi, m._vel, m._racc, MU)
+        np.testing.assert_allclose(got, (phi * coef).sum(axis=1), rtol=1e-12)
+
+
+def _rigid_body_readings(rng, a_m, l_m, lever):
+    """A rigid body turning about z at yaw rate r with angular acceleration alpha: what an IMU
+    at the lever's position and the four strut-top accelerometers read (exact kinematics)."""
+    acc_cg = rng.normal(0, 3, 3)
+    alpha = rng.normal(0, 2, 3)                       # roll, pitch, yaw accelerations (rad/s^2)
+    omega = np.array([0.0, 0.0, rng.normal(0, 0.5)])  # yaw rate only: omega x (omega x r) is then exact
+    def at(p):
+        return acc_cg + np.cross(alpha, p) + np.cross(omega, np.cross(omega, p))
+    y_cg = B / 2 - l_m                                # the CG left of the centre line
+    imu = at(np.array([a_m - lever.x_m, lever.y_m - y_cg, lever.z_m]))
+    tops = [at(np.array([x, y - y_cg, 0.3]))[2] for x, y in
+            ((a_m, lever.track_front_m / 2), (a_m, -lever.track_front_m / 2),
+             (a_m - L, lever.track_rear_m / 2), (a_m - L, -lever.track_rear_m / 2))]
+    return acc_cg, imu, omega[2], alpha[2], np.array(tops)
+
+
+def test_imu_ax_ay_moved_to_the_cg_as_a_rigid_body_moves():
+    rng = np.random.default_rng(3)
+    ch = Chassis((("suspension_rear", "beam"), ("spring_track_rear_m", 1.2), ("imu_x_m", 1.15),
+                  ("imu_y_m", 0.05), ("imu_z_m", -0.15)))
+    lever = ImuLever.of(ch, B)
+    assert lever.on and (lever.track_front_m, lever.track_rear_m) == (B, 1.2)
+    for a_m, l_m in ((1.35, 0.74), (1.52, 0.70)):     # the lever arm follows the estimated CG
+        for _ in range(20):
+            acc_cg, imu, r, rdot, tops = _rigid_body_readings(rng, a_m, l_m, lever)
+            ax, ay = acc_at_cg(imu[0], imu[1], r, rdot, tops, a_m, l_m, L, B, lever)
+            assert (ax, ay) == pytest.approx((acc_cg[0], acc_cg[1]), abs=1e-9)
+            assert abs(imu[1] - acc_cg[1]) > 1e-3 or abs(imu[0] - acc_cg[0]) > 1e-3
+    # no position given: the IMU is taken to be at the CG, and its keys are reported defaulted
+    off = ImuLever.of(Chassis(), B)
+    assert not off.on and acc_at_cg(1.0, 2.0, 0.3, 1.0, tops, 1.35, 0.74, L, B, off) == (1.0, 2.0)
+    assert "imu_x_m" in Chassis().defaulted and "imu_z_m" not in Chassis().defaulted
+    assert "imu_x_m" not in ch.defaulted
+
+
+def test_fast_map_with_the_lever_arm_equals_the_feature_product_at_the_cg():
+    rng = np.random.default_rng(1)
+    coef = rng.normal(size=(4, len(FEATURES)))
+    cfg = MappingConfig(coef=tuple(map(tuple, coef)))
+    lever = ImuLever(True, 1.15, 0.05, -0.15, 1.2, 1.2)
+    m = NormalForceMapping(cfg, L, B, MU, lever)
+    phi = np.zeros((4, len(FEATURES)))
+    for _ in range(20):
+        sf, azu, d = rng.normal(5000, 500, 4), rng.normal(9.8, 1, 4), rng.normal(0, 0.02, 4)
+        azb = rng.normal(9.8, 2, 4)
+        ax, ay, r = rng.normal(0, 2), rng.normal(0, 3), rng.normal(0, 0.3)
+        got = m.map(sf, azu, d, ax, ay, 1900.0, 1.3, 0.75, 0.001, r, azb, azb).copy()
+        axc, ayc = acc_at_cg(ax, ay, r, m._racc, azb, 1.3, 0.75, L, B, lever)
+        assert m.state()["acc_cg"] == (axc, ayc) and (axc, ayc) != (ax, ay)
+        features(sf, azu, d, axc, ayc, 1900.0, 1.3, 0.75, L, B, cfg.h_s_m, phi, m._vel, m._racc, MU)
         np.testing.assert_allclose(got, (phi * coef).sum(axis=1), rtol=1e-12)
 
 

@@ -103,6 +103,12 @@ CHASSIS_KEYS: dict[str, tuple[str, Any, str]] = {
     "strut_friction_rear_N": ("N", 0.0, "as strut_friction_front_N"),
     "yaw_inertia_kgm2": ("kg m^2", 0.0, "sprung body's yaw inertia about its CG (roughly 0.3 m_s (L^2 + B^2) / 2); "
                          "0 leaves the yaw-acceleration term out"),
+    "imu_x_m": ("m", None, "IMU (the ax/ay accelerometer) behind the front axle centre line, measured along the "
+                "body: with imu_y_m and imu_z_m its lever arm from the CG; not given = the IMU is taken to "
+                "be at the CG and its ax/ay are used as they are"),
+    "imu_y_m": ("m", 0.0, "IMU left of the vehicle's centre line (right is negative)"),
+    "imu_z_m": ("m", 0.0, "IMU above the sprung CG (below is negative): its height above the ground minus "
+                "the CG height of the vehicle described"),
 }
 
 
@@ -124,12 +130,77 @@ class Chassis:
         return tuple(k for k in CHASSIS_KEYS if k not in self.given and not self._irrelevant(k))
 
     def _irrelevant(self, key: str) -> bool:
+        if key in ("imu_y_m", "imu_z_m"):
+            return self.get("imu_x_m") is None      # no lever arm without the IMU's position
         # spring track and axle inertia describe beam axles only
         for axle in ("front", "rear"):
             if key in (f"spring_track_{axle}_m", f"axle_roll_inertia_{axle}_kgm2", f"panhard_slope_{axle}",
                        f"panhard_axle_end_{axle}_m"):
                 return self.get(f"suspension_{axle}") != "beam"
         return False
+
+
+@dataclass(frozen=True)
+class ImuLever:
+    """Where the IMU sits, for moving its ax/ay to the sprung CG (:func:`acc_at_cg`).
+
+    ``x_m`` behind the front axle, ``y_m`` left of the centre line, ``z_m`` above the CG;
+    ``track_front_m``/``track_rear_m`` the lateral spacing of the strut-top accelerometers
+    (the spring track of a beam axle, the track otherwise) that give the body's roll
+    acceleration.  ``on`` False: the IMU is taken to be at the CG.
+    """
+
+    on: bool = False
+    x_m: float = 0.0
+    y_m: float = 0.0
+    z_m: float = 0.0
+    track_front_m: float = 1.0
+    track_rear_m: float = 1.0
+
+    @staticmethod
+    def of(chassis: Chassis, track_m: float) -> "ImuLever":
+        x = chassis.get("imu_x_m")
+        spacing = []
+        for axle in ("front", "rear"):
+            s = chassis.get(f"spring_track_{axle}_m") if chassis.get(f"suspension_{axle}") == "beam" else None
+            spacing.append(track_m if s is None else float(s))
+        if x is None:
+            return ImuLever(track_front_m=spacing[0], track_rear_m=spacing[1])
+        return ImuLever(True, float(x), float(chassis.get("imu_y_m")), float(chassis.get("imu_z_m")), *spacing)
+
+    def as_array(self) -> np.ndarray:
+        """The kernel's ``imu_lever`` spec: on, x, y, z, front and rear accelerometer spacing."""
+        return np.array([float(self.on), self.x_m, self.y_m, self.z_m, self.track_front_m, self.track_rear_m])
+
+
+def acc_at_cg(ax_mps2: float, ay_mps2: float, yaw_rate_radps: float, yaw_acc_radps2: float,
+              az_body_mps2, a_m: float, l_m: float, wheelbase_m: float, track_m: float,
+              lever: ImuLever) -> tuple[float, float]:
+    """The IMU's ax, ay moved to the sprung CG (rigid body, small angles).
+
+    An accelerometer ``r = (r_x, r_y, r_z)`` from the CG reads, besides the CG's own
+    acceleration, ``-r_x r^2 - r_y r'`` + ``r_z theta''`` (ax) and ``-r_y r^2 + r_x r'``
+    ``- r_z phi''`` (ay): yaw rate ``r`` and its rate ``r'`` from the gyro, the roll and pitch
+    accelerations ``phi''``, ``theta''`` from the strut-top accelerometers (their
+    left-right and front-rear differences).  ``r_x = a - x``, ``r_y = y - (B/2 - l)`` follow
+    the estimated CG, so the lever arm moves with a payload.  The line of reasoning is
+    the simulator's sensor model turned round; ``yaw_rate`` NaN leaves out the yaw terms.
+    """
+    if not lever.on:
+        return ax_mps2, ay_mps2
+    rx = a_m - lever.x_m
+    ry = lever.y_m - (0.5 * track_m - l_m)
+    rz = lever.z_m
+    az = az_body_mps2
+    phidd = 0.5 * ((az[0] - az[1]) / lever.track_front_m + (az[2] - az[3]) / lever.track_rear_m)
+    thdd = ((az[2] + az[3]) - (az[0] + az[1])) / (2.0 * wheelbase_m)
+    ax = ax_mps2 - thdd * rz
+    ay = ay_mps2 + phidd * rz
+    if yaw_rate_radps == yaw_rate_radps:
+        r2 = yaw_rate_radps * yaw_rate_radps
+        ax += r2 * rx + yaw_acc_radps2 * ry
+        ay += r2 * ry - yaw_acc_radps2 * rx
+    return ax, ay
 
 
 def physical_coefficients(chassis: Chassis, wheelbase_m: float, track_m: float,
@@ -263,8 +334,10 @@ class NormalForceMapping:
     """``map(...)`` -> per-wheel normal force; ``band(samples)`` -> its spread over gPC samples."""
 
     def __init__(self, config: MappingConfig, wheelbase_m: float, track_m: float,
-                 unsprung_mass_kg: tuple[float, float, float, float]) -> None:
+                 unsprung_mass_kg: tuple[float, float, float, float], lever: ImuLever = ImuLever()) -> None:
         self.config = config.validate()
+        self.lever = lever
+        self.acc_cg = (0.0, 0.0)       # the last step's ax, ay at the CG (acc_at_cg)
         self.coef = np.asarray(config.coef, dtype=float)
         self.L, self.B = wheelbase_m, track_m
         self.unsprung = tuple(float(m) for m in unsprung_mass_kg)
@@ -284,7 +357,8 @@ class NormalForceMapping:
 
     def state(self) -> dict:
         """The filter states the next step starts from (the numpy path's)."""
-        return {"strut_vel_mps": tuple(float(v) for v in self._vel), "yaw_acc": float(self._racc)}
+        return {"strut_vel_mps": tuple(float(v) for v in self._vel), "yaw_acc": float(self._racc),
+                "acc_cg": tuple(float(v) for v in self.acc_cg)}
 
     def strut_velocity(self, disp_m: np.ndarray | None, dt_s: float,
                        az_body_mps2: np.ndarray | None = None,
@@ -341,14 +415,21 @@ class NormalForceMapping:
 
     def map(self, sf_N, az_unsprung_mps2, disp_m, ax_mps2, ay_mps2, sprung_mass_kg, a_m, l_m,
             dt_s: float = 0.001, yaw_rate_radps: float | None = None,
-            az_body_mps2: np.ndarray | None = None) -> np.ndarray:
+            az_body_mps2: np.ndarray | None = None, body_acc_mps2: np.ndarray | None = None) -> np.ndarray:
         """Normal forces (N, 4) into ``self.result.force_N``.
 
-        The same sum as ``features(...) @ coef`` per wheel (tested equal), written with
-        Python floats: for four wheels that is three times faster than numpy calls.
+        The same sum as ``features(...) @ coef`` per wheel, with ax, ay moved to the CG by
+        :func:`acc_at_cg` (tested equal), written with Python floats: for four wheels that
+        is three times faster than numpy calls.  ``az_body_mps2`` selects the strut-velocity
+        filter that uses both accelerometers; ``body_acc_mps2`` (the strut-top
+        accelerometers, always read) gives the lever arm's roll and pitch accelerations.
         """
         vel = self.strut_velocity(disp_m, dt_s, az_body_mps2, az_unsprung_mps2)
         racc = self.yaw_acceleration(yaw_rate_radps, dt_s)
+        if self.lever.on and body_acc_mps2 is not None:
+            ax_mps2, ay_mps2 = acc_at_cg(ax_mps2, ay_mps2, math.nan if yaw_rate_radps is None else yaw_rate_radps,
+                                         racc, body_acc_mps2.tolist(), a_m, l_m, self.L, self.B, self.lever)
+        self.acc_cg = (ax_mps2, ay_mps2)
         sf = sf_N.tolist()
         azu = az_unsprung_mps2.tolist()
         L, B = self.L, self.B

@@ -54,7 +54,8 @@ def collect(log, config: ControllerConfig, every: int = 5):
         if (k - first) % every or t[k] - t[first] < WARMUP_S or not np.isfinite(truth[k]).all():
             continue
         ms = pipe.state()["mapping"]
-        features(row[0:4], row[10:14], row[14:18], float(row[8]), float(row[9]),
+        ax, ay = ms["acc_cg"]           # the IMU's ax, ay at the CG, as the step mapped them
+        features(row[0:4], row[10:14], row[14:18], ax, ay,
                  res.sprung_mass_kg, res.a_m, res.l_m, veh.wheelbase_m,
                  veh.track_m, h_s, phi, np.asarray(ms["strut_vel_mps"]), ms["yaw_acc"], veh.unsprung_mass_kg)
         X.append(phi.copy())

@@ -135,10 +135,13 @@ class Vehicle:
         roll = self.roll_inertia_kgm2 + m0 * (dy ** 2 + dz ** 2) + payload_kg * ((yp - dy) ** 2 + (zp - dz) ** 2)
         pitch = self.pitch_inertia_kgm2 + m0 * (dx ** 2 + dz ** 2) + payload_kg * ((xp - dx) ** 2 + (zp - dz) ** 2)
         yaw = self.yaw_inertia_kgm2 + payload_kg * (xp ** 2 + yp ** 2)
+        # the IMU stays where it is bolted: its offset from the moved CG changes
+        ox, oy, oz = self.sensors.imu_offset_m
+        sensors = dataclasses.replace(self.sensors, imu_offset_m=(ox - dx, oy - dy, oz - dz))
         return dataclasses.replace(
             self, name=f"{self.name} +{payload_kg:g} kg", sprung_mass_kg=m, a_m=self.a_m - dx, l_m=self.l_m - dy,
             cg_height_m=self.cg_height_m + dz, roll_inertia_kgm2=roll, pitch_inertia_kgm2=pitch,
-            yaw_inertia_kgm2=yaw)
+            yaw_inertia_kgm2=yaw, sensors=sensors)
 
     def with_suspension(self, setting: str) -> "Vehicle":
         if setting not in ("soft", "hard"):
@@ -210,6 +213,11 @@ def _description(v: Vehicle) -> dict[str, Any]:
         d[f"pitch_centre_{axle}_m"] = v.wheelbase_m * tan_pc * share * M / ms      # anti-dive / anti-lift, braking
         d[f"anti_roll_bar_{axle}_Npm"] = arb
         d[f"strut_friction_{axle}_N"] = sp.friction_N * (1.0 + sp.friction_asym / 2)
+    # the IMU's position, as its mounting drawing gives it: behind the front axle, left of centre, above the CG
+    ox, oy, oz = v.sensors.imu_offset_m
+    d["imu_x_m"] = v.a_m - ox
+    d["imu_y_m"] = (v.track_m / 2 - v.l_m) + oy
+    d["imu_z_m"] = oz
     return d
 
 
