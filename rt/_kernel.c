@@ -592,7 +592,7 @@ static void refresh_band(Kernel *k, const double *disp)
     if (disp) {
         eh = sgn * (disp[0] + disp[1] + disp[2] + disp[3]) / k->h_s;
         er = sgn * (disp[2] - disp[3]) / B;
-        phi_g = G_MPS2 * (disp[1] + disp[3] - disp[0] - disp[2]) / (2.0 * B);
+        phi_g = G_MPS2 * 0.5 * ((disp[1] - disp[0]) / k->lever[4] + (disp[3] - disp[2]) / k->lever[5]);
     }
     for (int s = 0; s < N; s++) {
         double m = k->Pm[s], kk = m / (L * B);
@@ -697,7 +697,7 @@ static void mapping_map(Kernel *k, const double *azu, const double *disp, double
             fr[i] = tanh(k->vel[i] / FRICTION_VEL_MPS);
             tw[i] = disp[i] - disp[PARTNER[i]];
         }
-        phi_g = G_MPS2 * (disp[1] + disp[3] - disp[0] - disp[2]) / (2.0 * B);
+        phi_g = G_MPS2 * 0.5 * ((disp[1] - disp[0]) / k->lever[4] + (disp[3] - disp[2]) / k->lever[5]);
     }
     static const double SY[4] = {-1.0, 1.0, -1.0, 1.0};
     for (int i = 0; i < 4; i++) {
@@ -919,7 +919,7 @@ static int pipeline_step(Kernel *k, const double *azu, const double *disp, doubl
     mapping_map(k, azu, disp, dt, yaw, azu != NULL);
     double roll = 0.0;
     if (disp)
-        roll = ((disp[1] + disp[3]) - (disp[0] + disp[2])) / (2.0 * k->B);
+        roll = 0.5 * ((disp[1] - disp[0]) / k->lever[4] + (disp[3] - disp[2]) / k->lever[5]);  /* body_roll_rad */
     if (k->resets != k->resets_seen) {
         k->resets_seen = k->resets;
         k->latched = 0;

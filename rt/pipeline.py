@@ -15,7 +15,7 @@ from . import kernel as _kn
 from .config import ControllerConfig
 from .estimation import EstimateResult, Hfltm, RegressionGpcEkf, derived_geometry
 from .layout import REC
-from .stability.mapping import ImuLever, NormalForceMapping, static_loads
+from .stability.mapping import ImuLever, NormalForceMapping, body_roll_rad, static_loads
 from .stability.warnings import StabilityMonitor, StabilityResult
 
 # run_rows' record row, by name (rt/layout.py; the kernel fills the same row in C)
@@ -178,8 +178,7 @@ class Pipeline:
         roll = 0.0
         if disp is not None:
             # body roll from the strut displacements: left side up compresses the right struts
-            d0, d1, d2, d3 = disp.tolist()
-            roll = ((d1 + d3) - (d0 + d2)) / (2.0 * B)
+            roll = body_roll_rad(disp.tolist(), *self.mapping.strut_track)
         # Valid once all corner masses have converged, and until the estimator resets,
         # a mass spread grows past twice its convergence bound, or an input goes stale:
         # a latch, so the warning output does not flicker with the converged flags.

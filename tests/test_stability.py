@@ -6,7 +6,7 @@ import pytest
 
 from rt.estimation.models import G_MPS2
 from rt.stability.mapping import (FEATURES, Chassis, ImuLever, MappingConfig, NormalForceMapping, acc_at_cg,
-                                  features, static_loads)
+                                  body_roll_rad, features, static_loads)
 from rt.stability.warnings import Level, StabilityConfig, StabilityMonitor
 
 L, B, MU = 2.794, 1.486, (125.0, 125.0, 125.0, 125.0)
@@ -78,6 +78,19 @@ def test_imu_ax_ay_moved_to_the_cg_as_a_rigid_body_moves():
     assert "imu_x_m" not in ch.defaulted
 
 
+def test_body_roll_from_the_displacements_over_each_axles_strut_spacing():
+    # a body rolled 0.05 rad (left up) over beam axles whose struts sit 1.2 m (front) and 1.1 m
+    # (rear) apart: the right struts compress by phi s / 2, the left extend by as much
+    phi = 0.05
+    d = [-phi * 0.6, phi * 0.6, -phi * 0.55, phi * 0.55]
+    assert body_roll_rad(d, 1.2, 1.1) == pytest.approx(phi)
+    ch = Chassis((("suspension_front", "beam"), ("spring_track_front_m", 1.2), ("suspension_rear", "beam"),
+                  ("spring_track_rear_m", 1.1)))
+    assert NormalForceMapping(MappingConfig.physical(ch, L, B, MU), L, B, MU,
+                              ImuLever.of(ch, B)).strut_track == (1.2, 1.1)
+    assert NormalForceMapping(MappingConfig.physical(Chassis(), L, B, MU), L, B, MU).strut_track == (B, B)
+
+
 def test_fast_map_with_the_lever_arm_equals_the_feature_product_at_the_cg():
     rng = np.random.default_rng(1)
     coef = rng.normal(size=(4, len(FEATURES)))
@@ -92,7 +105,7 @@ def test_fast_map_with_the_lever_arm_equals_the_feature_product_at_the_cg():
         got = m.map(sf, azu, d, ax, ay, 1900.0, 1.3, 0.75, 0.001, r, azb, azb).copy()
         axc, ayc = acc_at_cg(ax, ay, r, m._racc, azb, 1.3, 0.75, L, B, lever)
         assert m.state()["acc_cg"] == (axc, ayc) and (axc, ayc) != (ax, ay)
-        features(sf, azu, d, axc, ayc, 1900.0, 1.3, 0.75, L, B, cfg.h_s_m, phi, m._vel, m._racc, MU)
+        features(sf, azu, d, axc, ayc, 1900.0, 1.3, 0.75, L, B, cfg.h_s_m, phi, m._vel, m._racc, MU, (1.2, 1.2))
         np.testing.assert_allclose(got, (phi * coef).sum(axis=1), rtol=1e-12)
 
 

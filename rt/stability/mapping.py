@@ -21,7 +21,8 @@ We fit it as a linear map with one coefficient vector per wheel, of features
     eta_height, eta_roll       roll x sign(ay) sum(D)/h_s and roll x sign(ay) (D_rl - D_rr)/B [149]
     friction                   tanh(v / 0.02 m/s) of the strut compression velocity
     yaw_acc                    yaw acceleration (rad/s^2)
-    body_roll                  s_y share/(L B) m_s g phi: the gravity share of the measured ay
+    body_roll                  s_y share/(L B) m_s g phi: the gravity share of the measured ay (phi from
+                               the displacements over each axle's strut spacing, body_roll_rad)
     arb                        D_i - D_partner, the anti-roll bar's twist at this axle (m)
     unsprung_lat               s_y (m_u,i + m_u,partner) ay / B: the unsprung masses' lateral force / B (N/m)
     const                      1 (N)
@@ -173,6 +174,12 @@ class ImuLever:
         return np.array([float(self.on), self.x_m, self.y_m, self.z_m, self.track_front_m, self.track_rear_m])
 
 
+def body_roll_rad(disp_m, strut_track_front_m: float, strut_track_rear_m: float) -> float:
+    """The body's roll relative to the axles from the strut displacements (rad, left up +):
+    each axle's right-minus-left compression over the spacing of its struts, averaged."""
+    return 0.5 * ((disp_m[1] - disp_m[0]) / strut_track_front_m + (disp_m[3] - disp_m[2]) / strut_track_rear_m)
+
+
 def acc_at_cg(ax_mps2: float, ay_mps2: float, yaw_rate_radps: float, yaw_acc_radps2: float,
               az_body_mps2, a_m: float, l_m: float, wheelbase_m: float, track_m: float,
               lever: ImuLever) -> tuple[float, float]:
@@ -286,8 +293,10 @@ def features(sf_N: np.ndarray, az_unsprung_mps2: np.ndarray, disp_m: np.ndarray,
              ay_mps2: float, sprung_mass_kg: float, a_m: float, l_m: float, wheelbase_m: float,
              track_m: float, h_s_m: float, out: np.ndarray, strut_vel_mps: np.ndarray | None = None,
              yaw_acc_radps2: float = 0.0,
-             unsprung_mass_kg: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)) -> np.ndarray:
-    """Feature matrix (4 x N_FEATURES) for the current sample, written into ``out``."""
+             unsprung_mass_kg: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0),
+             strut_track_m: tuple[float, float] | None = None) -> np.ndarray:
+    """Feature matrix (4 x N_FEATURES) for the current sample, written into ``out``;
+    ``strut_track_m`` (front, rear) is the struts' spacing (default the track)."""
     L, B = wheelbase_m, track_m
     b, r = L - a_m, B - l_m
     m = sprung_mass_kg
@@ -296,8 +305,8 @@ def features(sf_N: np.ndarray, az_unsprung_mps2: np.ndarray, disp_m: np.ndarray,
     sgn = 1.0 if ay_mps2 > 0 else (-1.0 if ay_mps2 < 0 else 0.0)
     d_sum = float(disp_m[0] + disp_m[1] + disp_m[2] + disp_m[3]) if disp_m is not None else 0.0
     d_roll = float(disp_m[2] - disp_m[3]) if disp_m is not None else 0.0
-    phi_d = (float(disp_m[1] + disp_m[3] - disp_m[0] - disp_m[2]) / (2.0 * track_m)
-             if disp_m is not None else 0.0)
+    s_f, s_r = (track_m, track_m) if strut_track_m is None else strut_track_m
+    phi_d = float(body_roll_rad(disp_m, s_f, s_r)) if disp_m is not None else 0.0
     for i in range(4):
         roll = SIGN_Y[i] * roll_share[i] / (L * B) * m * ay_mps2
         row = out[i]
@@ -334,9 +343,11 @@ class NormalForceMapping:
     """``map(...)`` -> per-wheel normal force; ``band(samples)`` -> its spread over gPC samples."""
 
     def __init__(self, config: MappingConfig, wheelbase_m: float, track_m: float,
-                 unsprung_mass_kg: tuple[float, float, float, float], lever: ImuLever = ImuLever()) -> None:
+                 unsprung_mass_kg: tuple[float, float, float, float], lever: ImuLever | None = None) -> None:
         self.config = config.validate()
-        self.lever = lever
+        self.lever = ImuLever(track_front_m=track_m, track_rear_m=track_m) if lever is None else lever
+        #: the struts' (and strut-top accelerometers') spacing per axle: body roll from the displacements
+        self.strut_track = (self.lever.track_front_m, self.lever.track_rear_m)
         self.acc_cg = (0.0, 0.0)       # the last step's ax, ay at the CG (acc_at_cg)
         self.coef = np.asarray(config.coef, dtype=float)
         self.L, self.B = wheelbase_m, track_m
@@ -446,7 +457,7 @@ class NormalForceMapping:
             er = sgn * (d[2] - d[3]) / B
             v = vel.tolist()
             fr = [math.tanh(x / FRICTION_VEL_MPS) for x in v]
-            phi_g = G_MPS2 * (d[1] + d[3] - d[0] - d[2]) / (2.0 * B)
+            phi_g = G_MPS2 * body_roll_rad(d, *self.strut_track)
             tw = (d[0] - d[1], d[1] - d[0], d[2] - d[3], d[3] - d[2])
         else:
             eh = er = phi_g = 0.0
@@ -483,7 +494,7 @@ class NormalForceMapping:
         if disp_m is not None:
             eh = sgn * float(np.sum(disp_m)) / self.config.h_s_m
             er = sgn * float(disp_m[2] - disp_m[3]) / B
-            phi_g = G_MPS2 * float(disp_m[1] + disp_m[3] - disp_m[0] - disp_m[2]) / (2.0 * B)
+            phi_g = G_MPS2 * float(body_roll_rad(disp_m, *self.strut_track))
         c = self.coef
         F = roll * (c[:, 4] + c[:, 6] * eh + c[:, 7] * er) + pitch * c[:, 5] + share * (phi_g * c[:, 10])
         coef = A_pinv @ F

@@ -57,7 +57,8 @@ def collect(log, config: ControllerConfig, every: int = 5):
         ax, ay = ms["acc_cg"]           # the IMU's ax, ay at the CG, as the step mapped them
         features(row[0:4], row[10:14], row[14:18], ax, ay,
                  res.sprung_mass_kg, res.a_m, res.l_m, veh.wheelbase_m,
-                 veh.track_m, h_s, phi, np.asarray(ms["strut_vel_mps"]), ms["yaw_acc"], veh.unsprung_mass_kg)
+                 veh.track_m, h_s, phi, np.asarray(ms["strut_vel_mps"]), ms["yaw_acc"], veh.unsprung_mass_kg,
+                 pipe.mapping.strut_track)
         X.append(phi.copy())
         Y.append(truth[k])
         S.append(res.static_N.copy())
