@@ -47,19 +47,35 @@ def _pct_static(log, cfg, record_property, name):
 
 
 @pytest.mark.parametrize("maneuver,seed", [("dynamic-lap", 2), ("constant-radius-ccw", 1), ("urban", 1),
-                                           ("rural", 1)])
+                                           ("rural", 1), ("sine-sweep", 1)])
 def test_normal_force_within_2_percent_of_static(calibrated, maneuver, seed, record_property):
+    # the sine sweep's rear wheels were at 2.4-2.5 % until the IMU's lever arm, the body roll over
+    # the strut spacing and yaw_acc held at the description (issue 12); now 1.6 %
     pct = _pct_static(_log(maneuver, seed), calibrated, record_property, maneuver)
     assert np.all(pct <= 2.0)
 
 
-@pytest.mark.parametrize("maneuver,bound", [("sine-sweep", 3.0)])
-def test_normal_force_where_2_percent_is_not_reached(calibrated, maneuver, bound, record_property):
-    # Measured: sine sweep 0.8-0.9 % front but 2.4-2.5 % rear after calibrating on the lap
-    # alone.  Guard the level reached; the 2 % target is open for the rear wheels in
-    # the sweep (closing note).
-    pct = _pct_static(_log(maneuver, 1), calibrated, record_property, maneuver)
-    assert np.all(pct <= bound)
+@pytest.mark.parametrize("vehicle", ["saloon", "van"])
+def test_vehicles_unlike_the_defender_hold_out(vehicle, tmp_path, record_property):
+    """Issue 12 hold-out on the other simulated vehicles: calibrated on one unloaded lap, within 2 %
+    of static on drives it never saw (a payload among them); the description alone within 5 % on a
+    ramp to lift. These seeds informed holding yaw_acc (tools/calibrate): a regression guard; the
+    fresh-seed figures are in the README."""
+    from rt.tools.holdout import holdout as ho
+
+    train = ho._log(vehicle, *ho.TRAIN, loaded=False)
+    desc = ControllerConfig(vehicle=vehicle_from_sidecar(train.sidecar))
+    X, Y, S, _, pipe = collect(train, desc)
+    path = tmp_path / f"{vehicle}.toml"
+    write_toml(path, desc, fit(X, Y, np.asarray(desc.mapping.coef)).coef, pipe, train.path.name)
+    cal = load_config(path)
+    for maneuver, loaded in (("sine-sweep", True), ("double-lane-change-70", False)):
+        r = ho.score_drive(ho._log(vehicle, maneuver, 1, loaded), cal)
+        record_property(f"{maneuver}{'_loaded' if loaded else ''}_nf_rms_pct", r["nf_rms_pct"])
+        assert max(r["nf_rms_pct"]) <= 2.0, (maneuver, loaded, r["nf_rms_pct"])
+    r = ho.score_drive(ho._log(vehicle, "ramp-to-lift", 1, False), desc)
+    record_property("ramp_uncalibrated_nf_rms_pct", r["nf_rms_pct"])
+    assert max(r["nf_rms_pct"]) <= 5.0, r["nf_rms_pct"]
 
 
 @pytest.mark.parametrize("maneuver", ["fishhook", "constant-radius-ccw", "constant-radius-cw"])

@@ -40,6 +40,11 @@ def test_the_fit_keeps_unexcited_features_at_the_prior_and_has_no_free_constant(
     assert f.excited[:, j].all()
     np.testing.assert_allclose(f.coef[:, j], true[:, j], atol=2e-3)
     assert "pitch" in not_excited(f)
+    # yaw_acc is excited in these data and still held at the description (NOT_FITTED), and not
+    # reported as "not excited"
+    jy = FEATURES.index("yaw_acc")
+    np.testing.assert_array_equal(f.coef[:, jy], prior[:, jy])
+    assert "yaw_acc" not in not_excited(f) and "const" not in not_excited(f)
 
 
 def test_a_steady_cornering_calibration_is_refused_with_the_reason(tmp_path, capsys):

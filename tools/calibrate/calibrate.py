@@ -73,8 +73,18 @@ def collect(log, config: ControllerConfig, every: int = 5):
 #: ``const`` has none: a free constant would carry the static load and break with payload.
 PRIOR_STD = {"sf_own": (0.0, 0.05), "sf_partner": (0.0, 0.05), "az_unsprung": (0.3, 10.0),
              "az_unsprung_partner": (0.3, 10.0), "roll": (0.0, 0.15), "pitch": (0.0, 0.15),
-             "eta_height": (0.0, 0.3), "eta_roll": (0.0, 0.3), "friction": (0.5, 60.0), "yaw_acc": (0.5, 100.0),
+             "eta_height": (0.0, 0.3), "eta_roll": (0.0, 0.3), "friction": (0.5, 60.0), "yaw_acc": (0.0, 0.0),
              "body_roll": (0.0, 0.15), "arb": (0.3, 4000.0), "unsprung_lat": (0.0, 0.15), "const": (0.0, 0.0)}
+#: Features never fitted (prior std 0 above), and why: they stay at the vehicle description.
+NOT_FITTED = {
+    "const": "a free constant would carry the static load and break with payload",
+    # Fitted on a dynamic lap, yaw_acc came out at half its described value (Defender 440 -> 171 N s^2,
+    # van 508 -> 242) while the van's transient drives fit it at 475-511: on the lap it absorbs a
+    # speed-dependent term the model lacks (the residual follows speed x yaw acceleration). Held at the
+    # description, the worst held-out wheel went 3.2 -> 2.5 % (Defender), 2.3 -> 2.1 % (van), 1.5 -> 1.4 %
+    # (saloon) on seeds the choice was not made on (README, Stability).
+    "yaw_acc": "h_rc I_z / (L B) from the description; a fit on a lap absorbs a speed-dependent term into it",
+}
 #: What drive excites each feature: said when the training drives leave one at its prior.
 EXCITE_HINT = {"sf_own": "load moving through the struts (cornering both ways, braking)",
                "sf_partner": "cornering both ways", "az_unsprung": "road input (a rough road, speed bumps)",
@@ -194,7 +204,8 @@ def excitation_table(f: Fit) -> str:
     lines = ["excitation (posterior/prior std, * = not excited: held at the vehicle description; VIF)",
              f"  {'feature':20s} " + " ".join(f"{c:>13s}" for c in CORNERS)]
     for j, name in enumerate(FEATURES):
-        if name == "const":
+        if name in NOT_FITTED:
+            lines.append(f"  {name:20s} not fitted: {NOT_FITTED[name]}")
             continue
         cells = []
         for i in range(4):
@@ -207,7 +218,7 @@ def excitation_table(f: Fit) -> str:
 
 
 def not_excited(f: Fit, names=FEATURES) -> list[str]:
-    return [n for j, n in enumerate(FEATURES) if n in names and n != "const" and not f.excited[:, j].all()]
+    return [n for j, n in enumerate(FEATURES) if n in names and n not in NOT_FITTED and not f.excited[:, j].all()]
 
 
 def _table(name: str, err: dict) -> str:
