@@ -122,11 +122,9 @@ def test_a_drive_that_cannot_be_read_is_a_row_that_says_why(fleet, tmp_path):
     bad.parent.mkdir()
     bad.write_bytes(logs[0].read_bytes()[:5000])                 # a gzip stream cut short
     out = tmp_path / "report"
-    t0 = time.monotonic()
     r = subprocess.run([str(BIN / "rt"), "fleet", "analyze", *map(str, logs), str(bad), "--workers", "1",
                         "-o", str(out), "--no-progress", "--no-plots"], capture_output=True, text=True, timeout=600)
     assert r.returncode == 1, r.stderr[-2000:]
-    assert time.monotonic() - t0 < 600
     import pandas as pd
     df = pd.read_parquet(out / "drives.parquet").set_index("drive")
     assert len(df) == 3
