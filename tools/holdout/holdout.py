@@ -76,7 +76,7 @@ def score_drive(log, cfg) -> dict:
     pct = 100 * np.sqrt(np.mean(e ** 2, axis=0)) / static
     w = s["warnings"]
     out = {"nf_rms_pct": [round(float(x), 2) for x in pct], "peak_ltr_true": round(_true_peak_ltr(log), 3),
-           "lift_s": min(lifts) if lifts else None, "first_caution_s": w["first_caution_s"],
+           "lift_s": round(float(min(lifts)), 3) if lifts else None, "first_caution_s": w["first_caution_s"],
            "first_warning_s": w["first_warning_s"], "first_critical_s": w["first_critical_s"],
            "valid_from_s": w.get("valid_from_s"),
            "mass_err_pct": round(100 * (float(run.geometry["sprung_mass_kg"][-1]) / tr["sprung_mass_kg"] - 1), 2),
@@ -97,12 +97,15 @@ def _vehicle(vehicle: str, out_dir: pathlib.Path, ttl_model: str) -> dict:
     stab = dataclasses.replace(ControllerConfig().stability, ttl_model=ttl_model)
     desc = ControllerConfig(vehicle=vehicle_from_sidecar(train.sidecar), stability=stab)
     X, Y, S, _, pipe = cal.collect(train, desc)
-    f = cal.fit(X, Y, np.asarray(desc.mapping.coef))
-    Xv, Yv, Sv, _, _ = cal.collect(val, desc)
-    ev = cal.errors(Xv, Yv, Sv, f.coef)
+    prior = np.asarray(desc.mapping.coef)
+    f = cal.fit(X, Y, prior)
+    # rt calibrate's own refusal rules (identified; validation within 3 %, not far above training,
+    # not worse than the description); the calibration is scored either way, and the table says
+    refused = [f"not identified: {n}" for n in cal.not_excited(f, cal.REQUIRED)]
+    ev, _, why = cal.validate(val, desc, f.coef, prior, 3.0, cal.errors(X, Y, S, f.coef))
+    refused += why
+    validated = not refused
     path = out_dir / f"{vehicle}.toml"
-    # the refusal rules of rt calibrate that need no second fit: identified, and within 3 % on validation
-    validated = not cal.not_excited(f, cal.REQUIRED) and bool(np.all(ev["rms_pct_static"] <= 3.0))
     cal.write_toml(path, desc, f.coef, pipe, train.path.name, validated=validated)
     calibrated = dataclasses.replace(load_config(path), stability=stab)
     rows = []
@@ -113,7 +116,8 @@ def _vehicle(vehicle: str, out_dir: pathlib.Path, ttl_model: str) -> dict:
                          "calibrated": score_drive(log, calibrated), "uncalibrated": score_drive(log, desc)})
             print(f"{vehicle:9s} {rows[-1]['drive']:32s} cal {rows[-1]['calibrated']['nf_rms_pct']} "
                   f"uncal {rows[-1]['uncalibrated']['nf_rms_pct']}", file=sys.stderr, flush=True)
-    return {"vehicle": vehicle, "train": train.path.name, "validated": validated, "validation_pct": [round(float(x), 2) for x in ev["rms_pct_static"]],
+    return {"vehicle": vehicle, "train": train.path.name, "validated": validated, "refused": refused,
+            "validation_pct": [round(float(x), 2) for x in ev["rms_pct_static"]],
             "not_excited": cal.not_excited(f), "rows": rows}
 
 
@@ -136,7 +140,8 @@ def markdown(results: list[dict]) -> str:
     lines = []
     for v in results:
         lines += [f"#### {v['vehicle']}: calibrated on `{v['train']}` (validation {v['validation_pct']} % of static)",
-                  "", "| drive | true peak \\|LTR\\| | lift (s) | NF RMS % static, calibrated (fl fr rl rr) | uncalibrated "
+                  "", ("rt calibrate would write it." if v["validated"] else
+                       "rt calibrate would refuse it (scored here all the same): " + "; ".join(v["refused"])), "", "| drive | true peak \\|LTR\\| | lift (s) | NF RMS % static, calibrated (fl fr rl rr) | uncalibrated "
                   "| warning / critical lead (s) | warnings | mass % / a cm / l cm |",
                   "|---|---|---|---|---|---|---|---|"]
         for row in v["rows"]:
