@@ -44,12 +44,14 @@ SHIPPED = pathlib.Path(__file__).parent.parent / "config" / "defender110.toml"
 IMU = (("imu_x_m", 1.15), ("imu_y_m", 0.053), ("imu_z_m", -0.15))
 
 
-def _config(log, mode="sqrt", shipped=False, imu=False):
+def _config(log, mode="sqrt", shipped=False, imu=None):
     # shipped: the calibrated mapping (every feature weighted) and its converged prior
+    # imu: None where the config puts the IMU (the shipped one places it, the drives' sidecars
+    # at the CG); True off the CG (IMU); False at the CG (no imu_ keys)
     cfg = load_config(SHIPPED) if shipped else ControllerConfig(vehicle=vehicle_from_sidecar(log.sidecar))
-    if imu:
+    if imu is not None:
         veh = cfg.vehicle
-        chassis = Chassis(tuple(kv for kv in veh.chassis.values if not kv[0].startswith("imu_")) + IMU)
+        chassis = Chassis(tuple(kv for kv in veh.chassis.values if not kv[0].startswith("imu_")) + (IMU if imu else ()))
         cfg = dataclasses.replace(cfg, vehicle=dataclasses.replace(veh, chassis=chassis))
     if mode != "sqrt":
         cfg = dataclasses.replace(cfg, estimator=hfltm_config(mode))
