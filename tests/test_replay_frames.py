@@ -2,6 +2,7 @@
 options, and a bad input is one line naming the file (and line), a non-zero exit, no traceback."""
 from __future__ import annotations
 
+import copy
 import io
 import itertools
 import subprocess
@@ -33,6 +34,12 @@ def _kinds(t0: float = 1700000000.0) -> list[can.Message]:
         can.Message(timestamp=t0 + 0.006, arbitration_id=0x80, is_extended_id=True, is_error_frame=True,
                     data=bytes([0, 0, 0, 0, 0, 0, 0, 0]), channel="can0"),
     ]
+
+
+def _at(m: can.Message, t: float) -> can.Message:
+    c = copy.copy(m)
+    c.timestamp = t
+    return c
 
 
 def _same(a: can.Message, b: can.Message, channel: bool = True) -> bool:
@@ -269,9 +276,16 @@ def test_record_writes_any_format_and_it_reads_back(tmp_path, rec, capsys):
     capsys.readouterr()
     got, _ = read_messages(out)
     assert len(got) == len(kinds)
-    for a, b in zip(kinds, got):                   # a live recording: receive times, not the log's
-        b.timestamp = a.timestamp
-        assert _same(a, b, channel=False), (a, b)
+    # a live recording: receive times, not the log's; and two buses are two sockets, so frames
+    # 1 ms apart on can0 and can1 may be read in either order (as candump -L can0 can1 would):
+    # every frame once, each bus's in its order
+    left, order = list(range(len(got))), {}
+    for a in kinds:
+        j = next((j for j in left if _same(a, _at(got[j], a.timestamp), channel=False)), None)
+        assert j is not None, (a, [got[i] for i in left])
+        left.remove(j)
+        order.setdefault(a.channel, []).append(j)
+    assert all(v == sorted(v) for v in order.values()), order
 
 
 @pytest.mark.parametrize("fmt", [".trc.gz", ".csv.gz"])
