@@ -284,7 +284,7 @@ class Diagnostics:
                              "rejected_frames": sum(g.n_rejected for g in c.groups),
                              "stale_mask": c.stale_mask, "diag_puts": self.puts, "diag_put_errors": self.put_errors,
                              "diag_slow_puts": self.slow_puts, **{f"bus_{k}": v for k, v in
-                                                                  c.link.stats.as_dict().items() if k != "last_error"}},
+                                                                  c.link.report().items() if k != "last_error"}},
                 "keys": [f"{self.base}/{v[0]}" for v in KINDS.values()]}
 
     # --- payload fillers (Python floats, no numpy in the hot path but the ring slices) ----

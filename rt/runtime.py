@@ -483,7 +483,7 @@ class Controller:
             "tx_due": st.tx_due, "tick_errors": st.tick_errors, "first_tick_error": self.first_tick_error,
             "gc_collections": st.gc_collections, "cpu_percent": round(st.cpu_percent, 1), "stale_mask": self.stale_mask,
             **st.percentiles(),
-            "bus": self.link.stats.as_dict(),
+            "bus": self.link.report(),
             "inputs": {g.name: g.counts() for g in self.groups},
             "estimates": {"sprung_mass_kg": r.sprung_mass_kg, "a_m": r.a_m, "l_m": r.l_m,
                           "valid": bool(r.valid), "resets": est.resets,

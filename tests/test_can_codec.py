@@ -5,13 +5,15 @@ import errno
 import pathlib
 import math
 import re
+import socket
+import time
 
 import can
 import numpy as np
 import pytest
 
 from rt.config import BusConfig, ConfigError, load_config
-from rt.drivers.bus import BusLink
+from rt.drivers.bus import BusLink, set_rcvbuf, socket_drops
 from rt.drivers.busload import frame_bits_worst, total_load
 from rt.drivers.codec import Codec, RxStatus, crc8_j1850
 from rt.drivers.inputs import InputFault, InputGroup
@@ -289,6 +291,67 @@ def test_error_frames_are_counted_and_bus_off_told_apart():
     assert link.stats.rx_error_frames == 2 and link.stats.rx_bus_off == 1
     assert link.recv_nowait() is None
     link.close()
+
+
+def _overflowed_socket(n: int = 200):
+    """A loopback UDP socket with the smallest receive buffer, sent ``n`` datagrams it cannot all
+    hold (the kernel's drop count is the same ``sk_drops`` a SocketCAN raw socket keeps)."""
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    set_rcvbuf(rx, 1)
+    rx.bind(("127.0.0.1", 0))
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+        for _ in range(n):
+            tx.sendto(bytes(16), rx.getsockname())
+    time.sleep(0.05)                       # loopback delivery runs in softirq: let it finish
+    return rx
+
+
+def _queued(sock) -> int:
+    sock.setblocking(False)
+    k = 0
+    while True:
+        try:
+            sock.recv(64)
+        except BlockingIOError:
+            return k
+        k += 1
+
+
+def test_socket_drops_counts_what_a_full_receive_buffer_lost():
+    rx = _overflowed_socket(200)
+    try:
+        d = socket_drops(rx)
+        q = _queued(rx)
+        assert d is not None and d > 0 and d + q == 200, (d, q)
+        assert set_rcvbuf(rx, 1 << 16) > 2 * 2304        # the granted size is what is reported
+    finally:
+        rx.close()
+    assert socket_drops(object()) is None                # not a socket: the kernel does not say
+
+
+def test_link_reports_the_kernels_drops_summed_over_reconnects(monkeypatch):
+    """Drops on the socket a reconnect closed still count, and the count survives close()."""
+    a, b = _overflowed_socket(200), _overflowed_socket(100)
+    try:
+        da, db = socket_drops(a), socket_drops(b)
+        bus = _FlakyBus([can.CanOperationError("Failed to transmit: [Errno 100] Network is down", errno.ENETDOWN)])
+        bus.socket = a
+        link = BusLink(BusConfig(interface="virtual", reconnect_min_s=0.0), bus=bus)
+        assert link.report()["rx_kernel_dropped"] == da
+        second = _FlakyBus()
+        second.socket = b
+        monkeypatch.setattr("rt.drivers.bus.make_bus", lambda cfg, rx_ids: second)
+        assert not link.send(can.Message(arbitration_id=0x80, data=bytes(8), is_extended_id=False))
+        link.service()
+        link.settle()
+        link.service()
+        assert link.bus is second
+        assert link.report()["rx_kernel_dropped"] == da + db
+        link.close()
+        assert link.report()["rx_kernel_dropped"] == da + db
+    finally:
+        a.close()
+        b.close()
 
 
 # --- config -------------------------------------------------------------------------------

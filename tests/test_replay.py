@@ -159,6 +159,51 @@ def test_after_a_stall_each_policy_does_what_it_says_against_the_logs_own_timing
         assert np.median(st.lateness_us[60:st.sent]) < 5000            # on time on the moved schedule
 
 
+class _Mirror(can.BusABC):
+    """A recording socket: every frame the player sends lands in its queue; the deepest the
+    queue got between drains is what a kernel receive buffer would have had to hold."""
+
+    def __init__(self):
+        super().__init__(channel="mirror")
+        self.q: list = []
+        self.deepest = 0
+
+    def send(self, msg, timeout=None):
+        raise AssertionError("the recorder never sends")
+
+    def _recv_internal(self, timeout):
+        return (self.q.pop(0), False) if self.q else (None, False)
+
+
+def test_a_catch_up_burst_is_recorded_as_it_goes_not_after_it():
+    """An 80 ms stall in a 1 kHz log leaves 80 frames to send back to back, with no time
+    between them: the recording socket is drained every 32nd of them, so it never has to
+    hold the whole backlog (a SocketCAN socket that cannot drops frames, and the recording
+    shows counter gaps the controller never made)."""
+    rec = _Mirror()
+
+    class _Sender(_StallingBus):
+        def send(self, msg, timeout=None):
+            super().send(msg, timeout)
+            rec.q.append(msg)
+            rec.deepest = max(rec.deepest, len(rec.q))
+
+    t = np.arange(400) * 0.001
+    bus = _Sender(stall_at=50, stall_s=0.08)
+    got = []
+
+    class _W:
+        def on_message_received(self, m):
+            got.append(m)
+
+    st = play(t, [0x100] * 400, [bytes(8)] * 400, bus, stall_policy="catchup", stall_s=0.01,
+              record_bus=rec, record_writer=_W())
+    bus.shutdown()
+    rec.shutdown()
+    assert st.stalls == 1 and st.sent == 400 and st.recorded == 400 and len(got) == 400
+    assert rec.deepest <= 33, rec.deepest            # 80 without the drain inside the burst
+
+
 @pytest.mark.parametrize("content, match", [
     ("(1000.0) can0 123#00\n(1000.1) can0 12G#00\n", "bad.log:2: not a candump -L line"),
     ("(1000.0) can0 123#0\n", "bad.log:1: data '0' is not whole hex bytes"),

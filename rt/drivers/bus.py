@@ -22,6 +22,10 @@ python-can and SocketCAN set (issue 5):
   Neither the old bus's ``shutdown()`` nor ``make_bus()`` runs in a tick (both can block
   on a socket or a driver): each runs on a short-lived helper thread, and the tick only
   looks whether an attempt has finished (``service``).
+- A full socket receive buffer drops frames silently: ``recv`` never says so.  The
+  kernel counts them (``sk_drops``, what candump prints as DROPCOUNT); ``socket_drops``
+  reads that count (``SO_MEMINFO``) and the link reports it, summed over reconnects,
+  as ``rx_kernel_dropped``.
 - The ``virtual`` bus deep-copies every frame into every other receiver's unbounded
   queue: a sender that outruns its receiver grows memory instead of dropping.  The
   loop drains every tick, so this only matters for senders (the replay tool paces).
@@ -30,6 +34,7 @@ from __future__ import annotations
 
 import errno
 import socket
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -38,11 +43,40 @@ import can
 
 from ..config import INTERFACES, BusConfig
 
-__all__ = ["BusConfig", "BusLink", "BusStats", "make_bus", "INTERFACES"]
+__all__ = ["BusConfig", "BusLink", "BusStats", "make_bus", "set_rcvbuf", "socket_drops", "INTERFACES"]
 
 CAN_ERR_BUSOFF = 0x040          # linux/can/error.h: error class in the error frame's ID
 _CAN_EFF_FLAG, _CAN_RTR_FLAG, _CAN_ERR_FLAG = 0x80000000, 0x40000000, 0x20000000   # linux/can.h
 _DOWN_ERRNOS = {errno.ENETDOWN, errno.ENODEV, errno.ENXIO, errno.EBADF, errno.ENETUNREACH}
+_SO_MEMINFO, _SK_MEMINFO_DROPS, _SK_MEMINFO_VARS = 55, 8, 9     # asm-generic/socket.h, linux/sock_diag.h
+_SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
+
+
+def socket_drops(sock) -> int | None:
+    """Frames the kernel dropped on ``sock`` because its receive buffer was full (``sk_drops``:
+    candump's DROPCOUNT), or None where the kernel does not say (not Linux, before 4.12)."""
+    try:
+        raw = sock.getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, 4 * _SK_MEMINFO_VARS)
+    except (OSError, AttributeError, TypeError):
+        return None
+    i = 4 * _SK_MEMINFO_DROPS
+    return int.from_bytes(raw[i:i + 4], sys.byteorder) if len(raw) >= i + 4 else None
+
+
+def set_rcvbuf(sock, nbytes: int, force: bool = False) -> int:
+    """Ask for an ``nbytes`` receive buffer; returns what the kernel granted (it doubles the
+    request for its own bookkeeping and caps it at ``net.core.rmem_max``).  ``force``: as
+    candump ``-r``, when the cap leaves less, ``SO_RCVBUFFORCE`` (granted with CAP_NET_ADMIN)."""
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, nbytes)
+        if force and sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) < nbytes:
+            sock.setsockopt(socket.SOL_SOCKET, _SO_RCVBUFFORCE, nbytes)
+    except OSError:
+        pass                               # capped or not permitted: the granted size is reported
+    try:
+        return sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+    except OSError:
+        return 0
 
 
 def make_bus(cfg: BusConfig, rx_ids: list[int] | None = None) -> can.BusABC:
@@ -56,10 +90,7 @@ def make_bus(cfg: BusConfig, rx_ids: list[int] | None = None) -> can.BusABC:
                       receive_own_messages=False)
         sock = getattr(bus, "socket", None)
         if sock is not None and cfg.receive_buffer_bytes:
-            try:
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, cfg.receive_buffer_bytes)
-            except OSError:
-                pass                      # capped by net.core.rmem_max; the actual size is reported
+            set_rcvbuf(sock, cfg.receive_buffer_bytes)     # capped by net.core.rmem_max; the granted size is reported
         return bus
     if cfg.interface == "virtual":
         return can.Bus(interface="virtual", channel=cfg.channel, receive_own_messages=False)
@@ -86,6 +117,7 @@ class BusStats:
     reconnects: int = 0
     last_error: str = ""
     rcvbuf_bytes: int = 0
+    rx_kernel_dropped: int = 0            # dropped by the kernel, receive buffer full (socketcan; see socket_drops)
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -136,6 +168,7 @@ class BusLink:
         # wall -> monotonic offset, measured once (see module docstring)
         self._wall_minus_mono = time.time() - time.monotonic()
         self.last_rx_mono = 0.0
+        self._drops_before = 0                  # kernel drops on the sockets closed by reconnects
         if self.bus is None:
             self.bus = make_bus(self.cfg, self.rx_ids)     # start-up: errors propagate to the user
         self._attach()
@@ -255,10 +288,22 @@ class BusLink:
         self.stats.tx_dropped += 1
         return False
 
+    def report(self) -> dict:
+        """The counters, with the kernel's drops read now (any thread: one getsockopt)."""
+        sock = getattr(self.bus, "socket", None)
+        d = socket_drops(sock) if sock is not None else None
+        self.stats.rx_kernel_dropped = self._drops_before + (d or 0)
+        return self.stats.as_dict()
+
+    def _keep_drops(self, bus) -> None:
+        sock = getattr(bus, "socket", None)
+        self._drops_before += (socket_drops(sock) or 0) if sock is not None else 0
+
     def _down(self, e: BaseException) -> None:
         self.stats.down_events += 1
         self.stats.last_error = str(e)[:120]
         old, self.bus = self.bus, None
+        self._keep_drops(old)
         self._raw = None
         self._recv = None
         self._retry_at = self._clock() + self._backoff
@@ -308,6 +353,7 @@ class BusLink:
             if att.bus is not None:
                 _quiet(att.bus.shutdown)()
         if self.bus is not None:
+            self._keep_drops(self.bus)             # the last socket's drops, before it closes
             try:
                 self.bus.shutdown()
             finally:

@@ -64,10 +64,16 @@ def test_controller_on_vcan_receives_everything_through_kernel_filters(vcan_run)
     assert s["unknown_ids"] == 0 and s["own_echo"] == 0     # the kernel filters pass only the sensor IDs
     assert s["bus"]["rcvbuf_bytes"] > 212992                 # enlarged past the kernel default
     assert s["bus"]["tx_dropped"] == 0 and s["bus"]["tx_frames"] > 100
+    assert s["bus"]["rx_kernel_dropped"] == 0                # and the kernel says so too
+    # the recorder's socket (rt replay --record) lost nothing either: a frame it missed
+    # would read as a counter gap in the controller's outputs
+    assert rep["record_kernel_dropped"] == 0 and rep["record_rcvbuf_bytes"] > 212992, rep
 
 
 def test_warnings_estimates_e2e_and_stale_handling_on_vcan(vcan_run):
     rec = analyse_recording(vcan_run / "bus.log", DATA / "fishhook.csv.gz")
+    rep = json.loads((vcan_run / "replay.json").read_text())
+    assert rec.n_sensor_frames == rep["sent"]             # the recording is whole: a gap below is the controller's
     assert fishhook_drop_problems(rec, (4.0, 5.0)) == []
 
 

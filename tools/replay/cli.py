@@ -204,6 +204,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                     help="fault injection: do not send hex ID from FROM s (to TO s), e.g. 102@5-8")
     pl.add_argument("--record", help="capture everything on the sent-to buses (replayed frames and the controller's "
                                      "outputs) to this log (.log candump -L, or any format convert writes)")
+    pl.add_argument("--record-rcvbuf", type=int, default=8 << 20, metavar="BYTES",
+                    help="the recording socket's receive buffer on socketcan, as candump -r: SO_RCVBUF, then "
+                         "SO_RCVBUFFORCE past net.core.rmem_max when permitted (default 8 MiB: a few seconds of "
+                         "traffic, for when this process is descheduled); frames the kernel still drops are "
+                         "counted (record_kernel_dropped) and make the exit status 1")
     pl.add_argument("--dry-run", action="store_true", help="print candump -L lines to stdout instead of sending")
     pl.add_argument("--report-json", help="write the timing report to this file")
     pl.add_argument("--no-progress", action="store_true")
@@ -230,7 +235,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 _TAKES_VALUE = {"-I", "--infile", "--interface", "--channel", "--bus-kwarg", "--data-bitrate", "--map", "--filter",
                 "-l", "--loop", "-n", "--count", "-g", "--gap", "-s", "--skip-gaps", "--start", "--end", "--speed",
-                "--stall-policy", "--stall-ms", "--catchup-gap-us", "--max-lag-s", "--dbc", "--drop", "--record", "--report-json"}
+                "--stall-policy", "--stall-ms", "--catchup-gap-us", "--max-lag-s", "--dbc", "--drop", "--record", "--record-rcvbuf", "--report-json"}
 
 
 def fix_argv(argv: list[str]) -> list[str]:
@@ -304,6 +309,8 @@ def _speed(v: float) -> float:
 
 def _play(a: argparse.Namespace) -> int:
     import can
+
+    from rt.drivers.bus import set_rcvbuf, socket_drops
 
     from .frames import candump_line
     from .player import RecordWriter, play
@@ -422,6 +429,8 @@ def _play(a: argparse.Namespace) -> int:
                 rb = can.Bus(interface=a.interface, channel=_group(a.interface, ch), receive_own_messages=False,
                              **kwargs)
                 rb.rt_channel = ch
+                if getattr(rb, "socket", None) is not None:
+                    rb.rt_rcvbuf = set_rcvbuf(rb.socket, a.record_rcvbuf, force=True)
                 rec_buses.append(rb)
             rec_writer = RecordWriter(open_writer(a.record, targets[0] if targets else "vcan0"))
     except Exception as e:  # noqa: BLE001 - CanInitializationError, OSError, TypeError (a bad kwarg): say which
@@ -462,6 +471,7 @@ def _play(a: argparse.Namespace) -> int:
     finally:
         if bar is not None:
             bar.close()
+        rec_drops = [socket_drops(rb.socket) for rb in rec_buses if getattr(rb, "socket", None) is not None]
         for b in list(buses.values()) + rec_buses:
             b.shutdown()
         if rec_writer is not None:
@@ -474,7 +484,16 @@ def _play(a: argparse.Namespace) -> int:
     if unassigned:
         rep["not_assigned"] = unassigned
     record_failed = rec_writer is not None and rec_writer.error
-    if record_failed:
+    if rec_drops:
+        rep["record_rcvbuf_bytes"] = min(getattr(rb, "rt_rcvbuf", 0) for rb in rec_buses)
+        rep["record_kernel_dropped"] = sum(d or 0 for d in rec_drops)
+        if rep["record_kernel_dropped"]:
+            record_failed = True
+            print(f"rt replay: --record {a.record}: the kernel dropped {rep['record_kernel_dropped']} frames on the "
+                  f"recording socket (receive buffer {rep['record_rcvbuf_bytes']} B full while this process was "
+                  "descheduled): the recording is incomplete; a larger --record-rcvbuf (root, or a higher "
+                  "net.core.rmem_max) keeps them", file=sys.stderr)
+    if rec_writer is not None and rec_writer.error:
         rep = dict(rep, record_error=rec_writer.error, record_lost=rec_writer.lost)
         print(f"rt replay: --record {a.record}: {rec_writer.error}; the recording stopped at the first failed "
               f"write: {rec_writer.lost} frames after it were not recorded, and what was still buffered may be "

@@ -17,8 +17,9 @@ Every send's lateness is kept twice: against the schedule it was sent on, and ag
 log's own timing (``behind_log``: what a re-anchor leaves for the rest of the replay).
 
 ``--record``: a second bus on the same channel is drained between sends (no thread:
-it would take the GIL from the sender) and written in candump ``-L`` format, so the
-log holds the replayed frames and the controller's outputs.
+it would take the GIL from the sender), and every 32nd send of a catch-up burst, and
+written in candump ``-L`` format, so the log holds the replayed frames and the
+controller's outputs.
 """
 from __future__ import annotations
 
@@ -106,7 +107,9 @@ def play(times_s, ids, payloads, bus: can.BusABC, speed: float = 1.0, stall_poli
         if stop is not None and (i & 1023) == 0 and stop():
             break
         due = anchor + (t_rel[i] - base) * inv
-        if rec and due - mono() > spin:
+        # drained while there is time before the frame, and every 32nd frame of a catch-up
+        # burst (which leaves none): the recording socket must not fill while the backlog goes out
+        if rec and (due - mono() > spin or (behind and (i & 31) == 0)):
             for rb in rec:
                 st.recorded += _drain(rb, record_writer)
         # catching up: no closer than the gap (a bounded burst), never before the frame is due
