@@ -66,6 +66,9 @@ from ..estimation.models import G_MPS2
 FEATURES = ("sf_own", "sf_partner", "az_unsprung", "az_unsprung_partner", "roll", "pitch", "eta_height",
             "eta_roll", "friction", "yaw_acc", "body_roll", "arb", "unsprung_lat", "const")
 N_FEATURES = len(FEATURES)
+# a calibration whose validation RMS on any wheel is above this share of the static load
+# is refused (rt calibrate --max-error, its validate(), rt fleet analyze, the hold-out tool)
+VALIDATION_MAX_ERROR_PCT = 3.0
 FRICTION_VEL_MPS = 0.02          # tanh scale of the strut-velocity friction feature
 PARTNER = (1, 0, 3, 2)
 SIGN_Y = np.array([-1.0, 1.0, -1.0, 1.0])

@@ -22,7 +22,7 @@ import numpy as np
 from rt.config import ConfigError, ControllerConfig, load_config, vehicle_from_sidecar
 from rt.logio import CORNERS, LogError, read_log
 from rt.pipeline import Pipeline
-from rt.stability.mapping import FEATURES, N_FEATURES, MappingConfig, features
+from rt.stability.mapping import FEATURES, N_FEATURES, VALIDATION_MAX_ERROR_PCT, MappingConfig, features
 
 WARMUP_S = 10.0
 
@@ -177,7 +177,8 @@ def errors(X: np.ndarray, Y: np.ndarray, S: np.ndarray, coef: np.ndarray) -> dic
     return {"rms_N": rms, "peak_N": np.max(np.abs(e), axis=0), "rms_pct_static": 100 * rms / static}
 
 
-def validate(log, config: ControllerConfig, coef: np.ndarray, prior: np.ndarray, max_error_pct: float = 3.0,
+def validate(log, config: ControllerConfig, coef: np.ndarray, prior: np.ndarray,
+             max_error_pct: float = VALIDATION_MAX_ERROR_PCT,
              train_err: dict | None = None, every: int = 5) -> tuple[dict, dict, list[str]]:
     """A calibration's validation on one drive: its errors, the description's (``prior``)
     errors, and the reasons ``rt calibrate`` would refuse it for (empty: it holds).  The rules:
@@ -270,8 +271,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                     "validate it on other drives and write a controller TOML. Refused (exit 1, nothing "
                     "written) when the drives do not identify the map or validation fails.",
         epilog="Example: rt calibrate lap1.csv.gz --validate lap2.csv.gz -o vehicle.toml.  "
-               "Refusal rules: a wheel's validation RMS above --max-error %% of its static load; validation "
-               "more than 3x training (and above 1 %%); validation worse than the uncalibrated description; "
+               "Refusal rules: a wheel's validation RMS above --max-error % of its static load; validation "
+               "more than 3x training (and above 1 %); validation worse than the uncalibrated description; "
                "sf_own, roll or pitch not excited on every wheel.  --force writes anyway, marked "
                "validated = false (the output stays flagged uncalibrated).")
     p.add_argument("train", nargs="+", help="training log(s) with true_tire_fz_{fl,fr,rl,rr}_N")
@@ -280,8 +281,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("-o", "--output", required=True, help="controller TOML to write")
     p.add_argument("--config", help="start from this controller TOML (default: the first log's sidecar vehicle)")
     p.add_argument("--every", type=int, default=5, help="use every N-th row (default 5)")
-    p.add_argument("--max-error", type=float, default=3.0, metavar="PCT",
-                   help="largest validation RMS allowed, %% of the static load (default 3)")
+    p.add_argument("--max-error", type=float, default=VALIDATION_MAX_ERROR_PCT, metavar="PCT",
+                   help="largest validation RMS allowed, %% of the static load (default %(default)g)")
     p.add_argument("--force", action="store_true", help="write even when refused (marked validated = false)")
     p.set_defaults(func=run)
 

@@ -31,6 +31,8 @@ import os
 from pathlib import Path
 from typing import Any, Iterable
 
+from rt.stability.mapping import VALIDATION_MAX_ERROR_PCT
+
 __all__ = ["expand", "analyze_drive", "table_row", "run", "write_report"]
 
 LOG_SUFFIXES = (".csv", ".csv.gz")
@@ -88,7 +90,7 @@ def calibration_for(calibrations: dict[str, str] | None, vehicle_id: str) -> str
 
 def analyze_drive(path: str, config_path: str | None = None, backend: str | None = None,
                   every: int = 10, calibrations: dict[str, str] | None = None,
-                  max_error_pct: float = 3.0) -> dict[str, Any]:
+                  max_error_pct: float = VALIDATION_MAX_ERROR_PCT) -> dict[str, Any]:
     """One drive: its metadata, ``rt analyze``'s summary and the residuals as shares of the
     static load; with a calibration for its vehicle, the analysis runs with it (as
     ``rt analyze --config``) and ``rt calibrate``'s validation of it on this drive is added.
@@ -223,7 +225,7 @@ def client_for(scheduler: str | None, workers: int, timeout_s: float = 30.0):
 
 def run(paths: list[Path], client, config_path: str | None = None, backend: str | None = None,
         retries: int = 2, progress: bool = True, calibrations: dict[str, str] | None = None,
-        max_error_pct: float = 3.0) -> list[dict[str, Any]]:
+        max_error_pct: float = VALIDATION_MAX_ERROR_PCT) -> list[dict[str, Any]]:
     """Every drive as a task; results in the inputs' order, each drive exactly once."""
     from dask.distributed import as_completed
 
@@ -255,7 +257,7 @@ def run(paths: list[Path], client, config_path: str | None = None, backend: str 
     return results                                        # type: ignore[return-value]
 
 
-def write_report(results: list[dict[str, Any]], out_dir: Path, max_error_pct: float = 3.0,
+def write_report(results: list[dict[str, Any]], out_dir: Path, max_error_pct: float = VALIDATION_MAX_ERROR_PCT,
                  plots: bool = True) -> list[Path]:
     """``drives.parquet`` and ``drives.csv`` (one row per drive), ``summaries.jsonl`` (each
     drive's whole result), and the figures."""

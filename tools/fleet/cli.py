@@ -31,6 +31,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("fleet", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     s = p.add_subparsers(dest="fleet_command", metavar="{router,watch,record,analyze}")
     from rt.kernel import BACKENDS
+    from rt.stability.mapping import VALIDATION_MAX_ERROR_PCT
 
     from ..diag.cli import auth_args
 
@@ -100,9 +101,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     an.add_argument("--retries", type=int, default=2, help="times Dask retries a task that raised for a reason "
                     "outside the drive (memory, the worker's environment); a task lost with its worker is run "
                     "again anyway; default 2")
-    an.add_argument("--max-error", type=float, default=3.0, metavar="PCT",
-                    help="largest normal-force RMS, %% of static, before a drive's residual is flagged (default 3, "
-                         "rt calibrate's)")
+    an.add_argument("--max-error", type=float, default=VALIDATION_MAX_ERROR_PCT, metavar="PCT",
+                    help="largest normal-force RMS, %% of static, before a drive's residual is flagged (default "
+                         "%(default)g, rt calibrate's)")
     an.add_argument("-o", "--out-dir", default="fleet_report", help="report folder (default %(default)s)")
     an.add_argument("--no-plots", action="store_true", help="no figures")
     an.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -102,7 +102,7 @@ def _vehicle(vehicle: str, out_dir: pathlib.Path, ttl_model: str) -> dict:
     # rt calibrate's own refusal rules (identified; validation within 3 %, not far above training,
     # not worse than the description); the calibration is scored either way, and the table says
     refused = [f"not identified: {n}" for n in cal.not_excited(f, cal.REQUIRED)]
-    ev, _, why = cal.validate(val, desc, f.coef, prior, 3.0, cal.errors(X, Y, S, f.coef))
+    ev, _, why = cal.validate(val, desc, f.coef, prior, train_err=cal.errors(X, Y, S, f.coef))
     refused += why
     validated = not refused
     path = out_dir / f"{vehicle}.toml"
