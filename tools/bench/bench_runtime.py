@@ -98,6 +98,9 @@ def compute_lockstep(backend: str) -> dict:
         def service(self, now):
             pass
 
+        def report(self):
+            return self.stats.as_dict()
+
         def close(self):
             pass
 

@@ -58,6 +58,9 @@ class FeedLink:
     def service(self, now_s):
         pass
 
+    def report(self) -> dict:
+        return self.stats.as_dict()
+
     def recv_nowait(self):
         return self.rx.popleft() if self.rx else None
 
