@@ -218,8 +218,27 @@ def _read_record(root: pathlib.Path) -> dict:
     return out
 
 
+def _result(name: str, out: str) -> dict:
+    """The JSON result a child printed last, or an error that names the child and shows its output."""
+    try:
+        return json.loads(out.strip().splitlines()[-1])
+    except (IndexError, ValueError):
+        raise RuntimeError(f"{name} printed no JSON result; its output ends: {out[-400:]!r}") from None
+
+
 def fleet_run(a, env, port: int, tmp: pathlib.Path) -> dict:
-    """Part 1: the router, the fleet, a subscriber, and with --acl/--record the fleet tools."""
+    """Part 1: the router, the fleet, a subscriber, and with --acl/--record the fleet tools.
+    Every child is killed on the way out, whatever happened: a router left running holds
+    this process's stdout open, and whoever waits for it would wait forever."""
+    children: list[subprocess.Popen] = []
+    try:
+        return _fleet_run(a, env, port, tmp, children)
+    finally:
+        for p in children:
+            _stop(p)
+
+
+def _fleet_run(a, env, port: int, tmp: pathlib.Path, children: list) -> dict:
     router_args = []
     sub_user = ""
     ids = [f"veh-{i:03d}" for i in range(a.vehicles)]
@@ -231,6 +250,7 @@ def fleet_run(a, env, port: int, tmp: pathlib.Path) -> dict:
         router_args = ["--users", str(users), "--readers", "eng,rec"]
         sub_user = "eng"
     router = _start_router(env, port, router_args)
+    children.append(router)
     tools = {}
     if a.record:
         login = lambda u: ["--user", u, "--password-file", str(tmp / f"{u}.pw")] if a.acl else []  # noqa: E731
@@ -241,12 +261,14 @@ def fleet_run(a, env, port: int, tmp: pathlib.Path) -> dict:
         tools["record"] = subprocess.Popen([sys.executable, "-m", "rt.cli", "fleet", "record", str(a.record), *ep,
                                             *login("rec"), "--batch-s", "1"], env=env, stdout=subprocess.DEVNULL,
                                            stderr=subprocess.PIPE, text=True)
+        children += tools.values()
         for p in tools.values():
             line = p.stderr.readline()
             assert "listening" in line, line
     me = [sys.executable, __file__, "--port", str(port), "--seconds"]
     sub = subprocess.Popen(me + [str(a.seconds + 6.0), "--role", "sub"] + (["--user", sub_user] if sub_user else []),
                            env=dict(env, RT_ZENOH_PASSWORD="pw-eng"), stdout=subprocess.PIPE, text=True)
+    children.append(sub)
     assert sub.stdout.readline().strip() == "ready"
     time.sleep(1.0)
     cpu0, w0 = _cpu_s(router.pid), time.monotonic()
@@ -257,15 +279,16 @@ def fleet_run(a, env, port: int, tmp: pathlib.Path) -> dict:
             extra += ["--intrude", ids[0]]
         pubs.append(subprocess.Popen(me + [str(a.seconds), "--role", "pub", "--id", v, *extra],
                                      env=dict(env, RT_ZENOH_PASSWORD=f"pw-{v}"), stdout=subprocess.PIPE, text=True))
+        children.append(pubs[-1])
     sent: dict[str, int] = {}
     sent_per: dict[tuple, int] = {}
     for v, p in zip(ids + ["veh-rogue"], pubs):
         out, _ = p.communicate(timeout=a.seconds + 120)
-        for k, n in json.loads(out.strip().splitlines()[-1]).items():
+        for k, n in _result(f"publisher {v}", out).items():
             sent_per[(v, k)] = n
             sent[k] = sent.get(k, 0) + n
     cpu1, w1 = _cpu_s(router.pid), time.monotonic()
-    rep = json.loads(sub.communicate(timeout=a.seconds + 120)[0].strip().splitlines()[-1])
+    rep = _result("the subscriber", sub.communicate(timeout=a.seconds + 120)[0])
     res = {"vehicles": len(pubs), "seconds": a.seconds, "sent": sent, "received": rep["received"],
            "gaps": rep["gaps"], "lat_p50_us": rep["lat_p50_us"], "lat_p99_us": rep["lat_p99_us"],
            "router_cpu_pct": 100 * (cpu1 - cpu0) / (w1 - w0)}
@@ -275,7 +298,7 @@ def fleet_run(a, env, port: int, tmp: pathlib.Path) -> dict:
             p.terminate()
         w_out, _ = tools["watch"].communicate(timeout=60)
         tools["record"].communicate(timeout=60)
-        snaps = [json.loads(x) for x in w_out.splitlines() if x.strip()]
+        snaps = [_result("rt fleet watch --json", x) for x in w_out.splitlines() if x.strip()]
         last = snaps[-1]["vehicles"] if snaps else []
         res["watch"] = {"seen": sorted(r["vehicle"] for r in last),
                         "mass": {r["vehicle"]: r["sprung_mass_kg"] for r in last},
