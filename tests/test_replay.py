@@ -222,6 +222,8 @@ def test_bad_options_are_clear_errors(capsys):
     assert main(["replay", "nope.csv.gz", "--dry-run"]) == 2
     assert "no such file" in capsys.readouterr().err
     assert main(["replay", str(LOG), "--speed", "0", "--dry-run"]) == 2
+    assert main(["replay", str(LOG), "--record-rcvbuf", "-5", "--dry-run"]) == 2
+    assert "--record-rcvbuf -5: bytes in [4096, 2^30]" in capsys.readouterr().err
     assert parse_filter("7E0~7F0") == (0x7E0, 0x7F0, True)
 
 

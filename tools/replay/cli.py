@@ -331,6 +331,8 @@ def _play(a: argparse.Namespace) -> int:
             raise ValueError(f"--catchup-gap-us {a.catchup_gap_us}: microseconds in [0, 1e6]")
         if not (a.max_lag_s > 0 and math.isfinite(a.max_lag_s)):
             raise ValueError(f"--max-lag-s {a.max_lag_s}: seconds > 0")
+        if not (4096 <= a.record_rcvbuf <= 1 << 30):
+            raise ValueError(f"--record-rcvbuf {a.record_rcvbuf}: bytes in [4096, 2^30]")
         if not (0 <= a.gap <= 60_000):
             raise ValueError(f"--gap {a.gap}: milliseconds in [0, 60000]")
         if a.skip_gaps is not None and not (a.skip_gaps > 0 and math.isfinite(a.skip_gaps)):
