@@ -854,9 +854,9 @@ static int monitor_step(Kernel *k, double dt, double ay, double roll, double l_m
     }
     k->min_frac = min_frac;
     double a = fabs(k->ltr), min_frac_r, ttl_r;
-    if (a < k->ltr_context) {
+    if (a < k->ltr_context) {            /* the trend's lift counts at any LTR (StabilityMonitor.step) */
         min_frac_r = 1.0;
-        ttl_r = INFINITY;
+        ttl_r = trend ? ttl_min : INFINITY;
     } else {
         min_frac_r = min_frac;
         ttl_r = ttl_min;

@@ -317,3 +317,35 @@ def test_the_physical_mapping_comes_from_the_description():
     assert c[0, 0] == pytest.approx((1 + 1.2 / B) / 2) and c[0, 1] == pytest.approx((1 - 1.2 / B) / 2)
     assert c[0, 0] + c[0, 1] == pytest.approx(1.0) and c[2, 0] == 1.0
     assert "roll_centre_rear_m" in beam.defaulted and "spring_track_rear_m" not in beam.defaulted
+
+
+def test_the_trends_lift_counts_while_the_ltr_passes_through_zero():
+    """Issue 12, a fishhook's reversal: ay swings from one side to the other at 25 m/s^3, so
+    |LTR| is below ltr_context (0.5) while the lift the trend predicts is under 0.3 s away.
+    The trend's prediction comes from the lateral acceleration, not from one wheel's load,
+    so it must raise the level there; linear's wheel-load slope stays gated by the context."""
+    static = np.full(4, 6000.0)
+    gain = 2 * 0.84 / (B * G_MPS2)                              # the static LTR / ay gain
+
+    def swing(mon):
+        seen = []
+        for k in range(480):                                    # ay -6 -> +6 m/s^2 in 0.48 s
+            ay = -6.0 + 25.0 * k * 0.001
+            ltr = ay * gain
+            f = np.array([6000 * (1 - ltr), 6000 * (1 + ltr)] * 2)
+            r = mon.step(0.001, f, static, ay, 0.0, 0.74, 0.746, 0.01, True)
+            seen.append((abs(r.ltr), r.level, float(r.ttl_s.min())))
+        return seen
+
+    for model in ("trend", "linear"):
+        mon = _monitor(ttl_model=model, enter_s=0.02, hold_s=0.0)
+        for _ in range(300):                                    # settled in a right turn first
+            mon.step(0.001, np.array([6000 * (1 + 6 * gain), 6000 * (1 - 6 * gain)] * 2), static,
+                     -6.0, 0.0, 0.74, 0.746, 0.01, True)
+        seen = swing(mon)
+        raised = [lv for a, lv, _ in seen if a < 0.5 and lv >= Level.WARNING]
+        if model == "trend":
+            assert min(t for a, _, t in seen if a < 0.5) <= 0.3   # a lift predicted within critical_ttl_s
+            assert raised, "the trend's predicted lift was gated by |LTR| < ltr_context"
+        else:
+            assert not raised

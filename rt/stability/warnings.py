@@ -20,14 +20,25 @@ Indices, from the mapped normal forces ``F`` (low-passed at ``force_filter_hz``)
   until cornering has shown it).  The lift comes when that predicted LTR reaches 1;
   if its asymptote stays below 1 (the driver has stopped winding on, or the tyres
   would slide first) no lift is predicted.  The wheels of the unloading side get it.
+  The prediction comes from the lateral acceleration, not from one wheel's load, so it
+  counts toward rollover at any LTR (``ltr_context`` gates only the wheel-load
+  conditions): in a fishhook's reversal |LTR| passes through 0 while the lift ahead
+  is 0.3 s away.
 
   ``linear`` (the default): the smoothed wheel force over its smoothed rate of fall,
-  counted once the wheel is below ``ttl_load_frac`` of its static share.  It cries
-  wolf when a fast load swing stops by itself (lane changes); ``trend`` does not, but
-  warns later on a fast fishhook: measured against each other by
-  ``python -m rt.tools.holdout.holdout --ttl-model {linear,trend}`` (README), neither
-  meets issue 12's lead times everywhere yet, and a late warning on a real lift is
-  the worse failure, so the default stays ``linear``.
+  counted once the wheel is below ``ttl_load_frac`` of its static share and |LTR| >=
+  ``ltr_context``.  It cries wolf when a fast load swing stops by itself (lane
+  changes, laps).
+
+  Measured against each other on the same 60 drives, three vehicles unloaded and
+  +250 kg, uncalibrated (``tools/experiments/ttl_candidates.py``, README), scored by
+  issue 12's rule: ``linear`` fails it on 24 (14 of them false warnings on drives that
+  lift nothing), ``trend`` on 10 (none false: j-turns too fast to warn from motion,
+  lifts before the estimator has converged, and the van's front-axle lift on a slow
+  ramp); on a seed that set nothing, 25 and 10.  The default stays ``linear`` for one
+  drive: on the calibrated Defender's fishhook ``trend`` warns 0.27 s before the lift
+  (``linear`` 0.98 s, on the first swing), and a late warning on a real lift is the
+  worse failure.
 
 Defaults are the issue's (caution at |LTR| >= 0.6 or lift predicted within 1.5 s,
 warning at 0.75 or 0.75 s, critical at 0.9 or any wheel below 5 % of its static
@@ -262,8 +273,11 @@ class StabilityMonitor:
         a = abs(r.ltr)
         # A wheel unloading counts toward rollover only together with a lateral load
         # transfer: a wheel hopping over a pothole is a traction event, not a rollover.
+        # The trend's lift comes from the lateral acceleration, not from one wheel's load,
+        # so it counts at any LTR: in a fishhook's reversal |LTR| passes through 0 while
+        # the lift it predicts is 0.3 s away.
         if a < cfg.ltr_context:
-            min_frac_r, ttl_r = 1.0, math.inf
+            min_frac_r, ttl_r = 1.0, (ttl_min if trend else math.inf)
         else:
             min_frac_r, ttl_r = min_frac, ttl_min
         if not valid:

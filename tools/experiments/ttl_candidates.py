@@ -8,13 +8,17 @@ replays only the monitor with each candidate and scores it by issue 12's rule: o
 (true peak |LTR| >= 0.9), first ``warning`` >= 0.75 s and ``critical`` >= 0.2 s before it;
 on a drive peaking below |LTR| 0.75, no ``warning`` or ``critical`` entry.
 
-    python tools/experiments/ttl_candidates.py --out /tmp/ttl [--vehicles defender saloon van]
+    python tools/experiments/ttl_candidates.py --out /tmp/ttl [--vehicles defender saloon van] [--seed N]
 
+``--seed`` gives every drive that seed instead of the list's, for a held-out run.
 Candidates are :class:`rt.stability.warnings.StabilityConfig` variants (:func:`candidates`).
-Measured (issue 12's notes, README): ``linear`` fails the rule on 24 of the 60 drives, the
-``trend`` variants on 13-14; the j-turns, 80 km/h lane changes and the fishhook's last
+Measured (README): ``linear`` fails the rule on 24 of the 60 drives (25 on seed 7, which
+set nothing), ``trend`` on 10 (10), none of them false warnings, since its predicted lift
+counts at any |LTR| (12 before); the j-turns, 80 km/h lane changes and the fishhook's last
 swing lift 0.32-0.64 s after |ay| was last below 1 m/s^2 (too fast to warn 0.75 s ahead
-from motion alone), and the van's uncalibrated mapping reads |LTR| 0.78-0.80 at its lift.
+from motion alone), three 80 km/h lane changes lift before the estimator has converged,
+and the van lifts a front wheel when its front axle's LTR reaches 1 with the overall
+|LTR| at 0.75-0.84.
 """
 from __future__ import annotations
 
@@ -131,10 +135,12 @@ def main(argv=None) -> int:
     ap.add_argument("--vehicles", nargs="+", default=["defender", "saloon", "van"])
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--only", nargs="*", help="candidate names to score (default all)")
+    ap.add_argument("--seed", type=int, help="one seed for every drive instead of the list's (held-out runs)")
     a = ap.parse_args(argv)
     out = pathlib.Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    jobs = [(v, m, s, ld, str(out)) for v in a.vehicles for m, s in DRIVES for ld in (False, True)]
+    jobs = [(v, m, s if a.seed is None else a.seed, ld, str(out))
+            for v in a.vehicles for m, s in DRIVES for ld in (False, True)]
     with ProcessPoolExecutor(a.jobs) as ex:
         paths = list(ex.map(record, jobs))
     base = pickle.loads(pathlib.Path(paths[0]).read_bytes())["stability"]
