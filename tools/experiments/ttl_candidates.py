@@ -116,7 +116,7 @@ def verdict(r: dict) -> str:
 def candidates(base):
     rep = dataclasses.replace
     out = {"linear": rep(base, ttl_model="linear")}
-    for tau in (0.25, 0.4, 0.5, 0.6):
+    for tau in (0.25, 0.3, 0.35, 0.4, 0.5, 0.6):
         for crit in (0.3, 0.4, 0.5):
             out[f"trend tau {tau:g} crit {crit:g}"] = rep(base, ttl_model="trend", ttl_tau_s=tau, critical_ttl_s=crit)
     return out
