@@ -11,25 +11,19 @@ from __future__ import annotations
 import json
 import os
 import pathlib
-import shutil
 import subprocess
 import sys
 
 import pytest
 
 from rt.tools.hil.check import analyse_recording, fishhook_drop_problems
+from rt.tools.ports import can_unshare_net
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 DATA = ROOT / "tests" / "data"
 
 
-def _can_unshare() -> bool:
-    if shutil.which("unshare") is None:
-        return False
-    return subprocess.run(["unshare", "-n", "true"], capture_output=True).returncode == 0
-
-
-pytestmark = pytest.mark.skipif(not _can_unshare(),
+pytestmark = pytest.mark.skipif(not can_unshare_net(),
                                 reason="'unshare -n' is not permitted here (needs root or user namespaces); "
                                        "udp_multicast is never run in the machine's own network namespace")
 

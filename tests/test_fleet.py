@@ -13,7 +13,7 @@ import pytest
 
 from rt.diag_schema import KINDS, encode
 from rt.tools.fleet.view import FleetView
-from rt.tools.ports import free_tcp_port
+from rt.tools.ports import can_unshare_net, free_tcp_port
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 ENV = dict(os.environ, PYTHONPATH=str(ROOT))
@@ -402,13 +402,7 @@ def test_a_controller_through_an_access_controlled_router_to_rt_diag_watch_and_f
     assert [r["vehicle"] for r in last] == ["truck-7"] and last[0]["sprung_mass_kg"] is not None
 
 
-def _can_unshare() -> bool:
-    import shutil
-    return shutil.which("unshare") is not None and shutil.which("ip") is not None and \
-        subprocess.run(["unshare", "-n", "true"], capture_output=True).returncode == 0
-
-
-@pytest.mark.skipif(not _can_unshare(), reason="'unshare -n' is not permitted here (needs root or user namespaces); "
+@pytest.mark.skipif(not can_unshare_net(), reason="'unshare -n' is not permitted here (needs root or user namespaces); "
                     ".ci/run runs as root")
 def test_twenty_vehicles_through_an_access_controlled_router_in_a_private_network_namespace(tmp_path):
     """Issue 16's fleet test: a router with access control, 20 vehicles (one process each, at the

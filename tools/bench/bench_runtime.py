@@ -39,6 +39,7 @@ from rt.config import BusConfig, ControllerConfig, vehicle_from_sidecar  # noqa:
 from rt.drivers.codec import Codec  # noqa: E402
 from rt.logio import read_log  # noqa: E402
 from rt.pipeline import Pipeline  # noqa: E402
+from rt.tools.ports import can_unshare_net  # noqa: E402
 from rt.runtime import Controller  # noqa: E402
 from rt.tools.replay.encode import encode_log  # noqa: E402
 from rt.tools.replay.lockstep import run_lockstep  # noqa: E402
@@ -182,8 +183,8 @@ def realtime(seconds: float, busy: bool) -> dict:
 
 
 def udp(seconds: float) -> dict | None:
-    if subprocess.run(["unshare", "-n", "true"], capture_output=True).returncode != 0:
-        print("3. skipped: 'unshare -n' not permitted")
+    if not can_unshare_net():
+        print("3. skipped: 'unshare -n' not permitted (or no 'ip')")
         return None
     with tempfile.TemporaryDirectory() as d:
         script = f"""
