@@ -105,7 +105,7 @@ class View:
         sys.stdout.flush()
 
 
-def _score(view: View, log, run_summary: dict | None, analysis) -> None:
+def _score(view: View, log, run_summary: dict | None, analysis, ttl_model: str) -> None:
     from rt.stability.warnings import Level
 
     truth = log.truth()
@@ -145,6 +145,10 @@ def _score(view: View, log, run_summary: dict | None, analysis) -> None:
     episodes = [(t, lv) for t, lv in view.level_t if lv in (int(Level.WARNING), int(Level.CRITICAL))]
     print(f"  wheel lifts in the drive: {len(lifts)}; warning/critical entries on the bus: {len(episodes)}"
           + (f" (first at {episodes[0][0]:.1f} s)" if episodes else ""))
+    if episodes and not lifts:
+        print(f"  no wheel lifted, so these are false warnings (time to lift: ttl_model = \"{ttl_model}\"); "
+              "README, 'Time to lift', compares the two models on 60 drives and says why the one that "
+              "cries wolf in fast load swings (\"linear\") is still the default")
     if run_summary:
         s = run_summary
         print(f"  controller loop: {s['ticks']} ticks, compute p50 {s.get('compute_p50_us', 0):.0f} us "
@@ -223,9 +227,10 @@ def main(argv=None) -> int:
     from rt.config import load_config
     from rt.tools.analysis.analyze import analyze, summary_json
 
-    an = summary_json(analyze(log, load_config(a.config)))
+    cfg = load_config(a.config)
+    an = summary_json(analyze(log, cfg))
     (out / "summary.json").write_text(json.dumps(an, indent=1, default=float))
-    _score(view, log, run_summary, an)
+    _score(view, log, run_summary, an, cfg.stability.ttl_model)
     print(f"\nfiles: {out}/ (lap log, controller and replay reports, rt analyze summary)")
     return 0
 
