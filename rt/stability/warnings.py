@@ -37,7 +37,7 @@ Indices, from the mapped normal forces ``F`` (low-passed at ``force_filter_hz``)
   lifts before the estimator has converged, and the van's front-axle lift on a slow
   ramp); on a seed that set nothing, 25 and 10.  The default stays ``linear`` for one
   drive: on the calibrated Defender's fishhook ``trend`` warns 0.27 s before the lift
-  (``linear`` 0.98 s, on the first swing), and a late warning on a real lift is the
+  (``linear`` 0.96 s, on the first swing), and a late warning on a real lift is the
   worse failure.
 
 Defaults are the issue's (caution at |LTR| >= 0.6 or lift predicted within 1.5 s,
