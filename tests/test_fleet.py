@@ -416,6 +416,7 @@ def test_twenty_vehicles_through_an_access_controlled_router_in_a_private_networ
     d = json.loads((tmp_path / "fleet.json").read_text())
     ids = [f"veh-{i:03d}" for i in range(20)] + ["veh-rogue"]
     w = d["watch"]
+    assert w["snapshots"] >= 3, w                                    # one a second, read as they came
     assert w["seen"] == sorted(ids)                                  # every vehicle, silent ones kept
     assert all(w["mass"][f"veh-{i:03d}"] == 1000.0 + i for i in range(20))   # each its own numbers
     rec = d["record"]

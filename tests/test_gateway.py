@@ -244,7 +244,7 @@ def test_rt_run_notifies_systemd_and_a_stopped_process_stops_pinging(tmp_path):
     """The real controller process: READY, WATCHDOG while on time, none while SIGSTOPped, STOPPING."""
     ns = NotifySocket(tmp_path / "notify")
     env = dict(os.environ, NOTIFY_SOCKET=ns.path, WATCHDOG_USEC="600000")   # ping interval 0.2 s
-    p = subprocess.Popen([RT, "run", "--interface", "virtual", "--no-diag", "--duration", "6", "--status-every", "1",
+    p = subprocess.Popen([RT, "run", "--interface", "virtual", "--no-diag", "--duration", "10", "--status-every", "1",
                           "--summary-json", str(tmp_path / "s.json")], env=env, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 20

@@ -23,6 +23,7 @@ import os
 import pathlib
 import subprocess
 import sys
+import threading
 import time
 from rt.tools.ports import free_tcp_port
 
@@ -265,6 +266,12 @@ def _fleet_run(a, env, port: int, tmp: pathlib.Path, children: list) -> dict:
         for p in tools.values():
             line = p.stderr.readline()
             assert "listening" in line, line
+        # read the watcher's snapshots as they come, as a consumer of a JSON-lines stream does: a
+        # pipe left unread fills (a 20-vehicle snapshot is ~5 kB a second) and blocks its writes
+        w_lines: list[str] = []
+        w_reader = threading.Thread(target=lambda: w_lines.extend(iter(tools["watch"].stdout.readline, "")),
+                                    daemon=True)
+        w_reader.start()
     me = [sys.executable, __file__, "--port", str(port), "--seconds"]
     sub = subprocess.Popen(me + [str(a.seconds + 6.0), "--role", "sub"] + (["--user", sub_user] if sub_user else []),
                            env=dict(env, RT_ZENOH_PASSWORD="pw-eng"), stdout=subprocess.PIPE, text=True)
@@ -296,11 +303,15 @@ def _fleet_run(a, env, port: int, tmp: pathlib.Path, children: list) -> dict:
         time.sleep(2.0)                              # the last batch and a last snapshot
         for p in tools.values():
             p.terminate()
-        w_out, _ = tools["watch"].communicate(timeout=60)
+        tools["watch"].wait(timeout=60)
+        w_reader.join(timeout=30)
         tools["record"].communicate(timeout=60)
-        snaps = [_result("rt fleet watch --json", x) for x in w_out.splitlines() if x.strip()]
+        # every snapshot is one whole line; a last one without its newline was cut by the stop and
+        # is counted, any other that does not parse fails the run (naming the child)
+        cut = 1 if w_lines and not w_lines[-1].endswith("\n") else 0
+        snaps = [_result("rt fleet watch --json", x) for x in w_lines[:len(w_lines) - cut] if x.strip()]
         last = snaps[-1]["vehicles"] if snaps else []
-        res["watch"] = {"seen": sorted(r["vehicle"] for r in last),
+        res["watch"] = {"seen": sorted(r["vehicle"] for r in last), "snapshots": len(snaps), "cut_last_line": cut,
                         "mass": {r["vehicle"]: r["sprung_mass_kg"] for r in last},
                         "states": sorted({r["state"] for r in last})}
         rec = _read_record(pathlib.Path(a.record))
