@@ -78,6 +78,38 @@ def test_payload_step_shows_in_truth_and_in_strut_forces():
     assert res.sidecar["truth"]["after_payload"]["sprung_mass_kg"] == v.sprung_mass_kg + 150
 
 
+def test_each_struts_friction_truth_is_its_own_and_what_the_load_cell_misses():
+    """Every corner's true friction is logged (issue 17 scores the friction estimates per
+    corner): Coulomb at the configured level, 1 + asym times more in compression, and it is
+    the force the strut exerts that its load cell does not read, so the body's heave balance
+    closes only with it."""
+    from rt.tools.sim.maneuvers import Road
+
+    v = load_vehicle()
+    sp = v.suspension
+    quiet = dataclasses.replace(v, sensors=dataclasses.replace(
+        v.sensors, strut_force_noise_N=0.0, strut_force_quant_N=0.0, accel_noise_mps2=0.0, accel_bias_mps2=0.0))
+    # straight at a steady 15 m/s over a rough road: the struts move, no lateral force, and the
+    # longitudinal one (rolling resistance, drag) is nearly constant
+    m = Maneuver(name="rough", duration_s=4.0, speed_ref=lambda t, s: 15.0, steer=lambda t, s: 0.0,
+                 road=Road(80.0, "C", seed=3), initial_speed_mps=15.0)
+    c = simulate(quiet, m, seed=3).columns
+    fr = np.column_stack([c[f"true_strut_friction_{k}_N"] for k in C4])
+    for i in range(4):
+        assert fr[:, i].max() == pytest.approx(sp.friction_N * (1 + sp.friction_asym), rel=0.02)
+        assert fr[:, i].min() == pytest.approx(-sp.friction_N, rel=0.02)
+    assert not np.allclose(fr[:, 0], fr[:, 1], atol=1.0) and not np.allclose(fr[:, 0], fr[:, 2], atol=1.0)
+    # heave balance of the sprung body, m az = sum of the struts' forces (az: the specific force
+    # at the strut tops, their mean the CG's); the bump stops are not reached on this road
+    F = np.column_stack([c[f"strut_force_{k}_N"] for k in C4]).sum(axis=1)
+    Ff = fr.sum(axis=1)
+    az = np.column_stack([c[f"az_body_{k}_mps2"] for k in C4]).mean(axis=1)
+    late = c["t_s"] > 1.5                                       # past the road's fade-in
+    with_friction = np.std((F + Ff - v.sprung_mass_kg * az)[late])
+    without = np.std((F - v.sprung_mass_kg * az)[late])
+    assert with_friction < 0.2 * without, (with_friction, without)
+
+
 def test_simulator_never_uses_the_estimator_models():
     from test_architecture import imported_modules
 

@@ -116,8 +116,8 @@ def simulate(vehicle: Vehicle, maneuver: Maneuver, seed: int = 0, dt_s: float = 
              + ["ax_mps2", "ay_mps2", "az_mps2", "roll_rate_radps", "pitch_rate_radps", "yaw_rate_radps",
                 "speed_mps", "steer_rad"]
              + [f"true_tire_fz_{c}_N" for c in CORNERS]
-             + ["true_roll_rad", "true_pitch_rad", "true_ax_mps2", "true_ay_mps2", "true_sprung_mass_kg",
-                "true_strut_friction_fl_N"])
+             + ["true_roll_rad", "true_pitch_rad", "true_ax_mps2", "true_ay_mps2", "true_sprung_mass_kg"]
+             + [f"true_strut_friction_{c}_N" for c in CORNERS])
     out = {k: np.full(n, np.nan) for k in names}
 
     # state
@@ -312,7 +312,8 @@ def simulate(vehicle: Vehicle, maneuver: Maneuver, seed: int = 0, dt_s: float = 
             out["true_ax_mps2"][k] = ax_cg
             out["true_ay_mps2"][k] = ay_cg
             out["true_sprung_mass_kg"][k] = ms_now
-            out["true_strut_friction_fl_N"][k] = fric[0]
+            for i, c in enumerate(CORNERS):
+                out[f"true_strut_friction_{c}_N"][k] = fric[i]
         for i, c in enumerate(CORNERS):
             if lift[c] is None and Ft[i] <= 0.0 and t > 0.5:
                 lift[c] = t
