@@ -184,24 +184,35 @@ static int chol(const double *a, double *l, int n)
 }
 
 /* ------------------------------------------------------------------ HFLTM, one sample row */
-static inline void hfltm_row(const double *p, const double *c_own, const double *croll,
-                             const double *cpitch, double *y)
+/* the per-step coefficients of the model's rows: own mass, roll and pitch transfer, and (with
+   body inertia, n = N_PARAMS_INERTIA) the regressors of the roll and pitch inertia terms */
+typedef struct {
+    double own[4], roll[4], pitch[4], qroll[4], qpitch[4];
+    int inertia;
+} Rows;
+
+static inline void hfltm_row(const double *p, const Rows *rc, double *y)
 {
     for (int c = 0; c < 4; c++) {
         double axle = p[ROW_AXLE[c][0]] + p[ROW_AXLE[c][1]];
         double side = p[ROW_SIDE[c][0]] + p[ROW_SIDE[c][1]];
-        y[c] = c_own[c] * p[c] + croll[c] * (axle * p[ROW_HR[c]]) + cpitch[c] * (side * p[ROW_HP[c]]);
+        y[c] = rc->own[c] * p[c] + rc->roll[c] * (axle * p[ROW_HR[c]]) + rc->pitch[c] * (side * p[ROW_HP[c]]);
+        if (rc->inertia)
+            y[c] += rc->qroll[c] * p[ROW_Q[c][0]] + rc->qpitch[c] * p[ROW_Q[c][2]];
     }
 }
 
-static void hfltm_coefs(const Kernel *k, double *c_own, double *croll, double *cpitch)
+static void hfltm_coefs(const Kernel *k, Rows *rc)
 {
     const double *u = k->u;
     double zdd = 0.25 * u[0] + 0.25 * u[1] + 0.25 * u[2] + 0.25 * u[3];     /* [117] */
+    rc->inertia = k->n == N_PARAMS_INERTIA;
     for (int c = 0; c < 4; c++) {
-        c_own[c] = u[c];
-        croll[c] = ROW_SR[c] / (k->B * G_MPS2) * u[5] * zdd;                 /* sign zdd Ay / B */
-        cpitch[c] = ROW_SP[c] / (k->L * G_MPS2) * u[4] * zdd;                /* sign zdd Ax / L */
+        rc->own[c] = u[c];
+        rc->roll[c] = ROW_SR[c] / (k->B * G_MPS2) * u[5] * zdd;              /* sign zdd Ay / B */
+        rc->pitch[c] = ROW_SP[c] / (k->L * G_MPS2) * u[4] * zdd;             /* sign zdd Ax / L */
+        rc->qroll[c] = 0.5 * (u[c] - u[ROW_Q[c][1]]);                        /* (az_c - az_partner) / 2 */
+        rc->qpitch[c] = 0.5 * (u[c] - u[ROW_Q[c][3]]);                       /* (az_c - az_side) / 2 */
     }
 }
 
@@ -331,19 +342,23 @@ static void est_step(Kernel *k, int frozen)
     double *coef = k->coef, *mean = k->coef, *hi = k->coef + n;
     k->k_est++;
     int sample = (k->k_est % k->decim) == 0;
-    double c_own[4], croll[4], cpitch[4];
-    hfltm_coefs(k, c_own, croll, cpitch);
+    Rows rc;
+    hfltm_coefs(k, &rc);
     /* 1.-2. samples P = A coef (+ improvement 2) and outputs Y = G(u; P) */
+    /* in sqrt mode the factor rows are triangular (coef row r is 0 in columns d < r - 1: the
+       prior's diagonal, then chol's transpose), so the sum stops at row d + 1; the terms left
+       out are exact zeros */
     for (int i = 0; i < N; i++) {
         double *p = k->P + i * n;
         const double *a = k->A + i * S;
         for (int d = 0; d < n; d++) {
             double s = 0.0;
-            for (int r = 0; r < S; r++)
+            int rmax = k->sqrt_mode && d + 2 < S ? d + 2 : S;
+            for (int r = 0; r < rmax; r++)
                 s += a[r] * coef[r * n + d];
             p[d] = k->add_on ? s + k->add[i * n + d] : s;
         }
-        hfltm_row(p, c_own, croll, cpitch, k->Y + i * m);
+        hfltm_row(p, &rc, k->Y + i * m);
     }
     if (sample) {
         /* the mean row and mean + delta_d e_d rows, for the sensitivities */
@@ -353,7 +368,7 @@ static void est_step(Kernel *k, int frozen)
                 p[d] = mean[d];
             if (r > 0)
                 p[r - 1] += k->scale[r - 1];
-            hfltm_row(p, c_own, croll, cpitch, k->Ytail + r * m);
+            hfltm_row(p, &rc, k->Ytail + r * m);
         }
     }
     /* 3. projections Ycoef = A# Y, innovation; coef += A# add */
@@ -995,7 +1010,7 @@ static int Kernel_init(Kernel *k, PyObject *args, PyObject *kw)
         spec_i(spec, "ttl_model", &k->ttl_model))
         return -1;
     int n = k->n, m = k->m, S = k->S, N = k->N;
-    if (n != 9 || m != 4 || S < 1 || N < S || k->decim < 1 || k->every < 1 || (k->sqrt_mode && S - 1 != n)) {
+    if ((n != N_PARAMS_BASE && n != N_PARAMS_INERTIA) || m != 4 || S < 1 || N < S || k->decim < 1 || k->every < 1 || (k->sqrt_mode && S - 1 != n)) {
         PyErr_Format(PyExc_ValueError, "kernel: unsupported dimensions n=%d m=%d S=%d N=%d", n, m, S, N);
         return -1;
     }

@@ -3,7 +3,9 @@
 Every error names the key, the bad value and what is allowed.  Sections:
 
 ``[vehicle]``    geometry the user knows before driving (wheelbase, track, unsprung masses);
-``[estimator]``  HFLTM gPC-EKF tuning: ``mode`` and any :class:`GpcEkfConfig` field;
+``[estimator]``  HFLTM gPC-EKF tuning: ``mode``, ``body_inertia`` (the 12-parameter model with
+                 body-inertia terms; default true for ``sqrt``, false for ``seed``) and any
+                 :class:`GpcEkfConfig` field (per-parameter vectors then have 12 values);
                  unset fields take :func:`rt.estimation.hfltm_config`'s defaults.
 ``[stability]``  warning thresholds (:class:`StabilityConfig`).
 ``[calibration.fl|fr|rl|rr]`` the normal-force mapping (``rt calibrate`` writes it).
@@ -30,6 +32,9 @@ from .stability.mapping import CHASSIS_KEYS, FEATURES, Chassis, MappingConfig
 from .stability.warnings import StabilityConfig
 
 CORNERS = ("fl", "fr", "rl", "rr")
+#: ``[estimator] body_inertia`` when unset, per mode: the shipped ``sqrt`` filter estimates the
+#: body-inertia terms (issue 17; README "Body inertia"), the dissertation's ``seed`` update does not
+BODY_INERTIA = {"sqrt": True, "seed": False}
 
 
 class ConfigError(ValueError):
@@ -181,7 +186,7 @@ class DiagConfig:
 @dataclass(frozen=True)
 class ControllerConfig:
     vehicle: VehicleConfig = field(default_factory=VehicleConfig)
-    estimator: GpcEkfConfig = field(default_factory=lambda: hfltm_config("sqrt"))
+    estimator: GpcEkfConfig = field(default_factory=lambda: hfltm_config("sqrt", body_inertia=BODY_INERTIA["sqrt"]))
     mapping: MappingConfig = field(default_factory=MappingConfig)      # empty: Table 9.1 defaults
     stability: StabilityConfig = field(default_factory=StabilityConfig)
     bus: BusConfig = field(default_factory=BusConfig)
@@ -289,12 +294,15 @@ def _estimator_from(table: dict[str, Any], where: str) -> GpcEkfConfig:
     mode = table.pop("mode", "sqrt")
     if mode not in ("seed", "sqrt"):
         raise ConfigError(f"{where}.mode = {mode!r}: must be 'seed' or 'sqrt'")
+    inertia = table.pop("body_inertia", BODY_INERTIA[mode])
+    if not isinstance(inertia, bool):
+        raise ConfigError(f"{where}.body_inertia = {inertia!r}: must be true or false")
     known = {f.name for f in dataclasses.fields(GpcEkfConfig)}
     for k in table:
         if k not in known:
-            raise _unknown(where, k, known | {"mode"})
+            raise _unknown(where, k, known | {"mode", "body_inertia"})
     try:
-        return hfltm_config(mode, **table)
+        return hfltm_config(mode, body_inertia=inertia, **table)
     except (ValueError, TypeError) as e:
         raise ConfigError(f"{where}: {e}") from None
 

@@ -19,13 +19,16 @@ import re
 import struct
 from typing import Any
 
+from .estimation.models import HfltmInertia
+
 __all__ = ["SCHEMA_VERSION", "KINDS", "encode", "decode", "KEYS", "HEADER", "field_codes"]
 
-SCHEMA_VERSION = 2                # 2: health carries the NIS gated fraction and the model-adequacy flag
+SCHEMA_VERSION = 3                # 2: health carries the NIS gated fraction and the model-adequacy flag;
+                                  # 3: estimates carry the body-inertia terms (NaN when not estimated)
 HEADER = struct.Struct("<2sBBIq")
 MAGIC = b"RT"
 
-PARAMS = ("m_fl", "m_fr", "m_rl", "m_rr", "h_rfl", "h_rfr", "h_rr", "h_pf", "h_pr")
+PARAMS = HfltmInertia.params             # the most an estimator has; a 9-parameter one sends NaN for the rest
 CORNERS = ("fl", "fr", "rl", "rr")
 GROUPS = ("STRUT_FL", "STRUT_FR", "STRUT_RL", "STRUT_RR", "IMU_MOTION", "IMU_AUX", "VEHICLE_SPEED")
 
@@ -35,7 +38,7 @@ KINDS: dict[int, tuple[str, tuple[str, ...], str]] = {
         tuple(f"{p}_mean" for p in PARAMS) + tuple(f"{p}_std" for p in PARAMS)
         + ("sprung_mass_kg", "a_m", "l_m", "sprung_mass_std_kg", "a_std_m", "l_std_m", "converged_mask", "valid",
            "frozen", "resets", "nis"),
-        "<18f6fHBBHf"),
+        f"<{2 * len(PARAMS)}f6fHBBHf"),
     2: ("normal_forces",
         tuple(f"fz_{c}_N" for c in CORNERS) + tuple(f"fz_std_{c}_N" for c in CORNERS)
         + tuple(f"static_{c}_N" for c in CORNERS) + ("valid_mask",),

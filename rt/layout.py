@@ -19,7 +19,13 @@ defined here and nowhere else:
 """
 from __future__ import annotations
 
-__all__ = ["REC", "SC", "Layout", "header"]
+from .estimation.models import HfltmInertia
+
+__all__ = ["REC", "SC", "Layout", "header", "N_PARAMS_MAX"]
+
+# the record's parameter groups hold the most any HFLTM has (12, with body inertia); a
+# 9-parameter filter leaves the last three as they were given (NaN in rt analyze's rows)
+N_PARAMS_MAX = len(HfltmInertia.params)
 
 
 class Layout:
@@ -67,7 +73,8 @@ SC = Layout("SC", (
 
 # one record row of Pipeline.run_rows (rt analyze): the estimate every `every` steps
 REC = Layout("REC", (
-    ("mean", 9), ("std", 9), ("nis", 1), ("excited", 9), ("converged", 9),
+    ("mean", N_PARAMS_MAX), ("std", N_PARAMS_MAX), ("nis", 1), ("excited", N_PARAMS_MAX),
+    ("converged", N_PARAMS_MAX),
     ("sprung_mass_kg", 1), ("a_m", 1), ("l_m", 1), ("sigma_m_kg", 1), ("sigma_a_m", 1), ("sigma_l_m", 1),
     ("nf_std", 4), ("ltr", 1), ("ltr_front", 1), ("ltr_rear", 1), ("margin", 1), ("threshold_low_g", 1),
     ("min_ttl_s", 1), ("steps", 1), ("outliers", 1),            # cumulative: the NIS health (estimation.health)
@@ -113,6 +120,7 @@ def _constants() -> list[str]:
     from .stability import mapping
 
     rows = Hfltm._ROWS
+    qrows = HfltmInertia._INERTIA
     ints = lambda xs: ", ".join(str(int(x)) for x in xs)                  # noqa: E731
     dbls = lambda xs: ", ".join(f"{float(x):.1f}" for x in xs)            # noqa: E731
     return [
@@ -135,6 +143,12 @@ def _constants() -> list[str]:
         f"static const int ROW_HP[4] = {{{ints(r[4] for r in rows)}}};",
         f"static const double ROW_SP[4] = {{{dbls(r[5] for r in rows)}}};",
         f"static const int PARTNER[4] = {{{ints(mapping.PARTNER)}}};",
+        "",
+        "/* body-inertia terms (HfltmInertia._INERTIA), with 12 parameters: per corner (roll-term index,",
+        "   axle partner, pitch-term index, side corner) */",
+        f"#define N_PARAMS_BASE {len(Hfltm.params)}",
+        f"#define N_PARAMS_INERTIA {len(HfltmInertia.params)}",
+        "static const int ROW_Q[4][4] = {" + ", ".join("{" + ints(r) + "}" for r in qrows) + "};",
     ]
 
 

@@ -13,13 +13,14 @@ import numpy as np
 
 from . import kernel as _kn
 from .config import ControllerConfig
-from .estimation import EstimateResult, Hfltm, RegressionGpcEkf, derived_geometry
+from .estimation import EstimateResult, RegressionGpcEkf, derived_geometry, hfltm_for
 from .layout import REC
 from .stability.mapping import ImuLever, NormalForceMapping, body_roll_rad, static_loads
 from .stability.warnings import StabilityMonitor, StabilityResult
 
 # run_rows' record row, by name (rt/layout.py; the kernel fills the same row in C)
-_R_MEAN, _R_STD, _R_EXC, _R_CONV, _R_NF = (REC.slice(k) for k in ("mean", "std", "excited", "converged", "nf_std"))
+_R_MEAN, _R_STD, _R_EXC, _R_CONV = (REC.offset[k] for k in ("mean", "std", "excited", "converged"))
+_R_NF = REC.slice("nf_std")
 _R_NIS, _R_TTL, _R_STEPS, _R_OUTL = (REC.index(k) for k in ("nis", "min_ttl_s", "steps", "outliers"))
 _R_SCALARS = ("sprung_mass_kg", "a_m", "l_m", "sigma_m_kg", "sigma_a_m", "sigma_l_m")
 _R_STAB = ("ltr", "ltr_front", "ltr_rear", "margin", "threshold_low_g")
@@ -61,7 +62,7 @@ class Pipeline:
     def __init__(self, config: ControllerConfig, backend: str | None = None) -> None:
         self.config = config
         veh = config.vehicle
-        self.model = Hfltm(wheelbase_m=veh.wheelbase_m, track_m=veh.track_m)
+        self.model = hfltm_for(config.estimator.n_params, veh.wheelbase_m, veh.track_m)
         self.estimator = RegressionGpcEkf(self.model, config.estimator)
         self.mapping = NormalForceMapping(config.mapping, veh.wheelbase_m, veh.track_m, veh.unsprung_mass_kg,
                                           ImuLever.of(veh.chassis, veh.track_m))
@@ -215,6 +216,8 @@ class Pipeline:
         r, st, nf = self.estimator.result, self.monitor.result, self.mapping.result.force_N
         yr = YR.tolist() if YR is not None else None
         dts = DT.tolist()
+        n = self.estimator.n              # the record's parameter groups hold up to N_PARAMS_MAX
+        r_mean, r_std, r_exc, r_conv = (slice(o, o + n) for o in (_R_MEAN, _R_STD, _R_EXC, _R_CONV))
         for k in range(k0, k1):
             u[:] = U[k]
             z[:] = Z[k]
@@ -227,8 +230,8 @@ class Pipeline:
             level[k] = st.level
             if k >= first and (k - first) % every == 0 and (k - first) // every < rec.shape[0]:
                 o = rec[(k - first) // every]
-                o[_R_MEAN], o[_R_STD], o[_R_NIS] = r.mean, r.std, r.nis
-                o[_R_EXC], o[_R_CONV] = r.excited, r.converged
+                o[r_mean], o[r_std], o[_R_NIS] = r.mean, r.std, r.nis
+                o[r_exc], o[r_conv] = r.excited, r.converged
                 for name in _R_SCALARS:
                     o[REC.index(name)] = getattr(res, name)
                 o[_R_NF] = res.normal_force_std_N

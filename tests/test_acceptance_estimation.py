@@ -52,7 +52,11 @@ def test_general_driving_cg(maneuver, record_property):
     record_property("l_err_cm", s["l_err_cm"])
     print(maneuver, s["a_err_cm"], s["l_err_cm"], s["sprung_mass_err_pct"])
     assert abs(s["a_err_cm"]) < 3.0 and abs(s["l_err_cm"]) < 3.0
-    # A regression guard on the wander over the drive, looser than the final-value target:
-    # rural wanders 3.3 cm RMS in a (README: the corner-mass model's dynamic index of 1).
-    assert s["error_rms"]["a_cm"] < 4.0 and s["error_rms"]["l_cm"] < 3.0, s["error_rms"]
+    # Issue 17's bounds on the wander over the drive (with the body-inertia terms; without them
+    # rural wandered 3.3 cm RMS in a, 8.1 cm worst): a and l RMS <= 1 cm, worst <= 3 cm, mass
+    # RMS <= 0.5 %.  Seeds no test uses are in the README ("Body inertia").
+    e = s["error_rms"]
+    assert e["a_cm"] <= 1.0 and e["l_cm"] <= 1.0, e
+    assert e["a_max_abs_cm"] <= 3.0 and e["l_max_abs_cm"] <= 3.0, e
+    assert e["sprung_mass_pct"] <= 0.5, e
     assert abs(s["sprung_mass_err_pct"]) < 2.0

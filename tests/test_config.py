@@ -64,3 +64,35 @@ def test_the_gil_switch_interval_is_set_from_loop_config():
         sys.setswitchinterval(before)
     with pytest.raises(ConfigError, match="gil_switch_us"):
         LoopConfig(gil_switch_us=1.0).validate()
+
+
+def test_body_inertia_is_on_for_the_shipped_filter_and_a_nine_value_vector_still_loads(tmp_path):
+    """[estimator] body_inertia: true by default in sqrt mode (12 parameters), false in seed
+    mode; a per-parameter vector of HFLTM's nine (a config written before the terms) keeps the
+    terms' defaults; any other length, or a non-boolean, is an error naming the key."""
+    from rt.config import ControllerConfig
+    from rt.pipeline import Pipeline
+
+    p = tmp_path / "c.toml"
+    p.write_text("")
+    assert load_config(p).estimator.n_params == 12 and ControllerConfig().estimator.n_params == 12
+    p.write_text("[estimator]\nmode = 'seed'\n")
+    assert load_config(p).estimator.n_params == 9
+    p.write_text("[estimator]\nbody_inertia = false\n")
+    cfg = load_config(p)
+    assert cfg.estimator.n_params == 9 and Pipeline(cfg, backend="numpy").model.params[-1] == "h_pr"
+    p.write_text("[estimator]\nprior_std = [30.0, 30.0, 30.0, 30.0, 0.3, 0.3, 0.3, 0.3, 0.3]\n")
+    cfg = load_config(p)
+    assert cfg.estimator.prior_std == (30.0,) * 4 + (0.3,) * 5 + (100.0,) * 3
+    assert Pipeline(cfg, backend="numpy").model.params[-1] == "q_pitch"
+    p.write_text("[estimator]\nprior_std = [30.0, 30.0, 30.0, 30.0, 0.3, 0.3, 0.3, 0.3, 0.3, 50, 50, 50]\n")
+    assert load_config(p).estimator.prior_std[9:] == (50.0,) * 3
+    p.write_text("[estimator]\nprior_std = [30.0, 30.0, 30.0]\n")
+    with pytest.raises(ConfigError, match="estimator: prior_std: expected 12 values, got 3"):
+        load_config(p)
+    p.write_text("[estimator]\nbody_inertia = 1\n")
+    with pytest.raises(ConfigError, match="estimator.body_inertia = 1: must be true or false"):
+        load_config(p)
+    p.write_text("[estimator]\nbody_inertai = true\n")
+    with pytest.raises(ConfigError, match="did you mean 'body_inertia'"):
+        load_config(p)

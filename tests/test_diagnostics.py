@@ -195,7 +195,9 @@ def test_record_receives_every_stream_at_its_rate_in_drive_time(published):
     last = [r for r in recs if r["kind"] == "estimates"][-1]
     ctrl = published["ctrl"]
     assert last["sprung_mass_kg"] == pytest.approx(ctrl.pipe.result.sprung_mass_kg, rel=1e-3)
-    assert last["valid"] == 1 and 0 <= last["converged_mask"] < 512
+    assert last["valid"] == 1 and 0 <= last["converged_mask"] < 1 << ctrl.pipe.estimator.n   # one bit per parameter
+    # the body-inertia terms (schema 3), as the filter has them
+    assert last["q_pitch_mean"] == pytest.approx(ctrl.pipe.result.estimate.mean[11], abs=1.0)
     hs = [r for r in recs if r["kind"] == "health"]
     h = hs[-1]
     assert h["strut_fl_ok"] > 25_000 and h["diag_put_errors"] == 0 and h["stale_mask"] == 0

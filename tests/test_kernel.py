@@ -285,7 +285,8 @@ def test_kernel_refuses_a_malformed_spec():
 
 
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")
-def test_kernel_reaches_every_guard_branch_as_the_python_path_does():
+@pytest.mark.parametrize("inertia", [True, False], ids=["12 parameters", "9 parameters"])
+def test_kernel_reaches_every_guard_branch_as_the_python_path_does(inertia):
     """Each guard of the step, reached on purpose, decided alike in C and Python step by step:
     a mean clipped at its bound, a covariance that is not positive definite, the excitation
     test's Cholesky failing, inputs not valid, and the catch-all of a failed gain solve with
@@ -297,6 +298,8 @@ def test_kernel_reaches_every_guard_branch_as_the_python_path_does():
 
     log = read_log(DATA / "lap_30s.csv.gz")
     cfg, dt = _config(log)
+    cfg = dataclasses.replace(cfg, estimator=hfltm_config("sqrt", body_inertia=inertia))
+    n = cfg.estimator.n_params
     U, Z, A, D, Y = _rows(log)
     # 1. bound hit: the corner masses may not pass 420 kg (they head for ~470)
     est = dataclasses.replace(cfg.estimator, upper=(420.0,) * 4 + cfg.estimator.upper[4:])
@@ -305,7 +308,7 @@ def test_kernel_reaches_every_guard_branch_as_the_python_path_does():
     _compare(pn, pc, U, Z, A, D, Y, dt, range(0, 12000), every_check=13)
     assert _compare.flags & 16, "BOUND_HIT never reached"
     # 2. not positive definite: the square-root factor collapsed and no random walk to refill it
-    est = dataclasses.replace(cfg.estimator, rw_rate=(0.0,) * 9)
+    est = dataclasses.replace(cfg.estimator, rw_rate=(0.0,) * n)
     c2 = dataclasses.replace(cfg, estimator=est)
     pn, pc = Pipeline(c2, backend="numpy"), Pipeline(c2, backend="compiled")
     _compare(pn, pc, U, Z, A, D, Y, dt, range(0, 3000), every_check=7)

@@ -86,3 +86,42 @@ def test_roll_plane_equations():
     assert y[0] == pytest.approx(100.0 / m)
     assert y[1] == pytest.approx((rp.l_m * 130.0 - rp.r_m * -30.0 + m * h * 2.0) / jr)
     assert y[2] == pytest.approx((-rp.a_m * 50.0 + rp.b_m * 50.0 + m * h * 1.0) / jp)
+
+
+def test_hfltm_inertia_adds_the_rotational_terms_and_nothing_else():
+    """HfltmInertia (issue 17): HFLTM's nine plus q_roll_f q_roll_r q_pitch, each times half the
+    difference of a corner's acceleration and its axle partner's (roll) or its side neighbour's
+    (pitch); its in-place evaluator and scalar loop are the formula."""
+    from rt.estimation.models import HfltmInertia, hfltm_for
+
+    rng = np.random.default_rng(4)
+    model = HfltmInertia()
+    assert model.params[:9] == Hfltm.params and model.params[9:] == ("q_roll_f", "q_roll_r", "q_pitch")
+    for _ in range(10):
+        P9, u = _random_case(rng)
+        P = np.column_stack([P9, rng.uniform(-300, 300, (P9.shape[0], 3))])
+        out = np.empty((P.shape[0], 4))
+        Pb, ub = P.copy(), u.copy()
+        run = model.bind(Pb, ub, out)
+        run()
+        ref = model.predict(P, u)
+        np.testing.assert_allclose(out, ref, rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(ref, np.array([model.predict_scalar(p, u) for p in P]), rtol=1e-12, atol=1e-9)
+        # the terms written out, corner by corner
+        az = u[:4]
+        qf, qr, qp = P[:, 9], P[:, 10], P[:, 11]
+        want = Hfltm().predict(P9, u) + np.column_stack([
+            qf * (az[0] - az[1]) / 2 + qp * (az[0] - az[2]) / 2, qf * (az[1] - az[0]) / 2 + qp * (az[1] - az[3]) / 2,
+            qr * (az[2] - az[3]) / 2 + qp * (az[2] - az[0]) / 2, qr * (az[3] - az[2]) / 2 + qp * (az[3] - az[1]) / 2])
+        np.testing.assert_allclose(ref, want, rtol=1e-12, atol=1e-9)
+        # the evaluator reads the buffers it was bound to
+        ub[:] = u[::-1]
+        run()
+        np.testing.assert_allclose(out, model.predict(P, ub), rtol=1e-12, atol=1e-9)
+    # a body in pure heave (every corner alike) sees no inertia term
+    P = np.array([[500.0, 480, 450, 470, 0.5, 0.6, 0.5, 0.9, 1.0, 200.0, -150.0, 90.0]])
+    u = np.array([G_MPS2 + 1.0] * 4 + [0.3, -0.4])
+    np.testing.assert_allclose(model.predict(P, u), Hfltm().predict(P[:, :9], u), rtol=1e-14)
+    assert type(hfltm_for(9, 2.8, 1.5)) is Hfltm and type(hfltm_for(12, 2.8, 1.5)) is HfltmInertia
+    with pytest.raises(ValueError, match="9 parameters, or 12"):
+        hfltm_for(10, 2.8, 1.5)

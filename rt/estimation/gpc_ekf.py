@@ -172,8 +172,10 @@ class GpcEkfConfig:
         return GpcEkfConfig(**kw)
 
 
-def hfltm_config(mode: str = "seed", **overrides: Any) -> GpcEkfConfig:
-    """Default HFLTM tuning.
+def hfltm_config(mode: str = "seed", body_inertia: bool = False, **overrides: Any) -> GpcEkfConfig:
+    """Default HFLTM tuning; ``body_inertia`` gives the 12 parameters of
+    :class:`~rt.estimation.models.HfltmInertia` (the model follows from the count), and then a
+    per-parameter override of nine values is HFLTM's nine, the inertia terms keeping their defaults.
 
     ``seed``: Table 8.1 of the dissertation: PO 1, c = 1e-8 for the masses and
     1e-6 for the centre heights, R = 10 N^2 per strut; initial coefficients
@@ -217,6 +219,19 @@ def hfltm_config(mode: str = "seed", **overrides: Any) -> GpcEkfConfig:
         conv_drift=(2.0,) * 4 + (0.05,) * 5,
         conv_std=(25.0,) * 4 + (0.25,) * 5,
     )
+    if body_inertia:
+        # q_roll_f q_roll_r q_pitch (kg): prior 0 +- 100 kg, bounds +-1000 kg, a random walk of
+        # 1 kg^2/s (they take up more than inertia and move with the drive), excited by 0.05 N/kg
+        # (a rotational acceleration of about 0.1 m/s^2 between corners); Hammersley points
+        # with Q = 2 are singular beyond 9 parameters, seeded random ones are not (cond 3.1)
+        extra = dict(prior_mean=0.0, prior_std=100.0, c_add=1e-8, rw_rate=1.0, lower=-1000.0, upper=1000.0,
+                     excite_rms_min=0.05, excite_inv_vif_min=0.0, conv_drift=10.0, conv_std=40.0)
+        for k, v in extra.items():
+            base[k] = tuple(base[k]) + (v,) * 3
+            # a vector of HFLTM's nine (a configuration written before the terms) keeps the terms' defaults
+            if k in overrides and not np.isscalar(overrides[k]) and len(overrides[k]) == len(Hfltm.params):
+                overrides = {**overrides, k: tuple(overrides[k]) + (v,) * 3}
+        base.update(points="random", seed=1)
     base.update(overrides)
     return GpcEkfConfig(**base)
 

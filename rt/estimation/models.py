@@ -35,6 +35,8 @@ __all__ = [
     "G_MPS2",
     "CORNERS",
     "Hfltm",
+    "HfltmInertia",
+    "hfltm_for",
     "Mltm",
     "Ltm",
     "RollPlane",
@@ -179,6 +181,84 @@ class Hfltm:
             dot(D12T, prod, out=outT)         # m_i az_i + load transfers, per corner
             np.copyto(out, outT.T)
         return run
+
+
+@dataclass(frozen=True)
+class HfltmInertia(Hfltm):
+    """HFLTM with body-inertia terms (issue 17): n = 12, the nine of :class:`Hfltm` and
+    ``q_roll_f q_roll_r q_pitch`` (kg)::
+
+        F_c = HFLTM_c + q_roll,axle(c) (az_c - az_partner(c))/2 + q_pitch (az_c - az_side(c))/2
+
+    with the partner the other corner of the axle and the side corner the other corner of the
+    same side.  HFLTM's corner masses alone make the body's roll and pitch inertia about the
+    strut tops ``sum m_c y_c^2`` and ``m a b`` (a dynamic index of 1); these terms carry the
+    difference, from the rotational accelerations the corner accelerometers already give.  A
+    rigid body needs ``q_pitch = (I_yy - m a b) / L^2``, but the estimates also take up what
+    else follows the body's rotation (beam-axle and linkage dynamics): on the simulator's
+    Defender they come out at -100...-300 kg where the inertia alone asks about -50, so they
+    are estimated, not configured (README, "Body inertia").
+    """
+
+    params = Hfltm.params + ("q_roll_f", "q_roll_r", "q_pitch")
+    param_units = Hfltm.param_units + ("kg", "kg", "kg")
+    # per corner: (roll-term index, axle partner, pitch-term index, side corner)
+    _INERTIA = (
+        (9, 1, 11, 2),
+        (9, 0, 11, 3),
+        (10, 3, 11, 0),
+        (10, 2, 11, 1),
+    )
+
+    def _terms(self, az: np.ndarray) -> np.ndarray:
+        """(3, 4): per corner, the regressor of each inertia parameter."""
+        T = np.zeros((3, 4))
+        for c, (qr, partner, qp, side) in enumerate(self._INERTIA):
+            T[qr - 9, c] = 0.5 * (az[c] - az[partner])
+            T[qp - 9, c] = 0.5 * (az[c] - az[side])
+        return T
+
+    def predict(self, P: np.ndarray, u: np.ndarray) -> np.ndarray:
+        P = np.atleast_2d(P)
+        return super().predict(P[:, :9], u) + P[:, 9:12] @ self._terms(u[0:4])
+
+    def predict_scalar(self, p: np.ndarray, u: np.ndarray) -> list[float]:
+        y = super().predict_scalar(p[:9], u)
+        for c, (qr, partner, qp, side) in enumerate(self._INERTIA):
+            y[c] += float(p[qr]) * 0.5 * (float(u[c]) - float(u[partner])) \
+                + float(p[qp]) * 0.5 * (float(u[c]) - float(u[side]))
+        return y
+
+    def bind(self, P: np.ndarray, u: np.ndarray, out: np.ndarray) -> Callable[[], None]:
+        """:meth:`Hfltm.bind` on the first nine columns, then one product adds the terms."""
+        base = super().bind(P[:, :9], u, out)
+        Tq = np.zeros((12, 4))                # vec(T) = Tq az
+        for c, (qr, partner, qp, side) in enumerate(self._INERTIA):
+            for row, other in ((qr - 9, partner), (qp - 9, side)):
+                Tq[4 * row + c, c] += 0.5
+                Tq[4 * row + c, other] -= 0.5
+        az = u[0:4]
+        T = np.zeros((3, 4))
+        Tf = T.reshape(12)
+        Pq = P[:, 9:12]
+        extra = np.empty_like(out)
+        dot, add = np.dot, np.add
+
+        def run() -> None:
+            base()
+            dot(Tq, az, out=Tf)
+            dot(Pq, T, out=extra)
+            add(out, extra, out=out)
+        return run
+
+
+def hfltm_for(n_params: int, wheelbase_m: float, track_m: float) -> Hfltm:
+    """The HFLTM a filter configuration of ``n_params`` parameters is for (9 or 12)."""
+    for cls in (Hfltm, HfltmInertia):
+        if n_params == len(cls.params):
+            return cls(wheelbase_m=wheelbase_m, track_m=track_m)
+    raise ValueError(f"an HFLTM has {len(Hfltm.params)} parameters, or {len(HfltmInertia.params)} with "
+                     f"body inertia; the estimator configuration has {n_params}")
 
 
 @dataclass(frozen=True)

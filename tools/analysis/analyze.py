@@ -28,22 +28,22 @@ from typing import Any
 import numpy as np
 
 from rt.config import ConfigError, ControllerConfig, load_config, vehicle_from_sidecar
-from rt.estimation import Hfltm
+from rt.estimation import Hfltm, HfltmInertia
 from rt.estimation.rls import HfltmRls
 from rt.logio import CORNERS, DriveLog, LogError, read_log, sidecar_path, write_log
 from rt.kernel import BACKENDS
 from rt.layout import REC
 from rt.pipeline import Pipeline
 
-PARAMS = Hfltm.params
+PARAMS = HfltmInertia.params          # an estimator without the body-inertia terms leaves their columns NaN
 
 
 @dataclass
 class EstimatorRun:
     name: str
     t_s: np.ndarray                       # decimated times
-    mean: np.ndarray                      # (k, 9)
-    std: np.ndarray | None                # (k, 9)
+    mean: np.ndarray                      # (k, 9), or (k, 12): the record's columns, NaN where not estimated
+    std: np.ndarray | None                # the same
     geometry: dict[str, np.ndarray]       # sprung_mass_kg, a_m, l_m (k,)
     geometry_std: dict[str, np.ndarray] | None
     predicted_N: np.ndarray               # (T, 4) a-priori strut forces, every row
@@ -226,6 +226,8 @@ def score(log: DriveLog, run: EstimatorRun, first: int, warmup_s: float = 10.0) 
         "roll_centre_m": {"fl": float(fin[4]), "fr": float(fin[5]), "r": float(fin[6])},
         "pitch_centre_m": {"f": float(fin[7]), "r": float(fin[8])},
     }
+    if fin.size > 9 and np.isfinite(fin[9:12]).all():
+        s["estimates"]["body_inertia_kg"] = dict(zip(PARAMS[9:12], map(float, fin[9:12])))
     truth = truth_series(log)
     if truth:
         idx = np.searchsorted(t, run.t_s)
@@ -380,8 +382,10 @@ def summarize(log: DriveLog, config: ControllerConfig, every: int = 10, backend:
 def write_estimates(a: Analysis, path: Path) -> Path:
     run = next(iter(a.runs.values()))
     cols: dict[str, np.ndarray] = {"t_s": run.t_s}
-    for i, p in enumerate(PARAMS):
-        unit = "kg" if p.startswith("m_") else "m"
+    # the parameters this estimator has (a record's columns beyond them are NaN)
+    have = [(i, p) for i, p in enumerate(PARAMS[:run.mean.shape[1]]) if np.isfinite(run.mean[:, i]).any()]
+    for i, p in have:
+        unit = "m" if p.startswith("h_") else "kg"
         cols[f"{p}_{unit}"] = run.mean[:, i]
         cols[f"{p}_std_{unit}"] = run.std[:, i]
     for key, val in run.geometry.items():
@@ -401,9 +405,9 @@ def write_estimates(a: Analysis, path: Path) -> Path:
         for i, c in enumerate(CORNERS):
             cols[f"traction_{c}"] = run.traction[idx, i].astype(float)
     cols["nis"] = run.nis
-    for i, p in enumerate(PARAMS):
+    for i, p in have:
         cols[f"excited_{p}"] = run.excited[:, i].astype(float)
-    for i, p in enumerate(PARAMS):
+    for i, p in have:
         cols[f"converged_{p}"] = run.converged[:, i].astype(float)
     return write_log(path, cols, None, compresslevel=1)
 

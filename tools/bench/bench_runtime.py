@@ -144,11 +144,29 @@ def compute_lockstep(backend: str) -> dict:
     finally:
         gc.enable()
     base_us = np.array(base[100:]) / 1e3
+    # the same step without the body-inertia terms (9 parameters, [estimator] body_inertia = false)
+    import dataclasses
+
+    from rt.estimation import hfltm_config
+    pipe9 = Pipeline(dataclasses.replace(cfg, estimator=hfltm_config("sqrt", body_inertia=False)), backend=backend)
+    base9 = []
+    gc.collect()
+    gc.disable()
+    try:
+        for u, z, azu, d, yaw in rows:
+            c = perf()
+            pipe9.step(u, z, azu, d, 0.001, True, yaw)
+            base9.append(perf() - c)
+    finally:
+        gc.enable()
+    base9_us = np.array(base9[100:]) / 1e3
     print(f"1. per-tick compute, full sensor traffic (5 frames/tick), lockstep on the virtual bus; "
           f"Pipeline backend {pipe.backend}:")
     print(f"   controller tick (drain+decode+estimate+map+stability+encode+send): {_pct(tick_us)}")
     print(f"   the same, frames handed over as tuples (raw-socket path, no syscall): {_pct(list_us)}")
     print(f"   baseline, Pipeline.step alone on the same rows:                     {_pct(base_us)}")
+    print(f"   the same without the body-inertia terms (9 parameters):              {_pct(base9_us)}"
+          f"   (12/9: p50 {np.percentile(base_us, 50) / np.percentile(base9_us, 50):.2f}; target p50 <= 10 us)")
     print(f"   ratio tick/baseline: p50 {np.percentile(tick_us, 50) / np.percentile(base_us, 50):.2f}, "
           f"p99 {np.percentile(tick_us, 99) / np.percentile(base_us, 99):.2f}   (target compute p99 <= 150 us)")
     return {"tick": tick_us, "list": list_us, "pipe": base_us}
