@@ -1,6 +1,7 @@
 """The issue-17 study's extended model (tools/experiments/model_terms.py): its in-place evaluator
 is its reference prediction, and each term does what its docstring says."""
 import numpy as np
+import pytest
 
 from rt.estimation import Hfltm
 from rt.tools.experiments.model_terms import HfltmTerms, config
@@ -23,3 +24,22 @@ def test_bind_equals_predict_and_terms_act_as_documented():
     want[:, 0] += P[:, 13] * (az[0] - az[1]) / 2 + P[:, 15] * (az[0] - az[2]) / 2      # front-left corner
     np.testing.assert_allclose(m.predict(P, u)[:, 0], want[:, 0], rtol=1e-12)
     assert len(config(3, 0.001).prior_mean) == 16 and len(config(0, 0.001).prior_mean) == 9
+
+
+def test_fixed_inertia_terms_are_held_and_the_friction_truth_is_read_per_corner():
+    """--fixed-q holds the three inertia terms at the given values (the prior, no random walk);
+    the friction truth is each corner's mean |friction| while its strut moves."""
+    import types
+
+    from rt.tools.experiments.model_terms import friction_truth
+
+    cfg = config(2, 0.001, fixed_q=(185.0, 185.0, -52.0))
+    assert cfg.prior_mean[9:] == (185.0, 185.0, -52.0)
+    assert max(cfg.prior_std[9:]) <= 1e-3 and cfg.rw_rate[9:] == (0.0,) * 3
+    assert config(2, 0.001).prior_mean[9:] == (0.0,) * 3 and config(2, 0.001).rw_rate[9:] == (1.0,) * 3
+    t = np.linspace(0, 1, 1000)
+    cols = {f"true_strut_friction_{c}_N": f * np.tanh(np.sin(20 * t) / 0.01) for c, f in
+            zip(("fl", "fr", "rl", "rr"), (100.0, 120.0, 140.0, 160.0))}
+    got = friction_truth(types.SimpleNamespace(columns=cols))
+    assert got == pytest.approx({"f_fl": 100.0, "f_fr": 120.0, "f_rl": 140.0, "f_rr": 160.0}, rel=0.03)
+    assert friction_truth(types.SimpleNamespace(columns={})) == {}

@@ -9,7 +9,8 @@ This runs the numpy gPC-EKF (sqrt mode) over a drive log with HFLTM extended by
   (a rigid body with roll inertia ``k Σ m y²`` needs ``q = -(1 - k) m_c``);
 * ``--terms friction``: per-corner Coulomb friction the load cell cannot see,
   ``F_c -= f_c tanh(v_c / v0)`` with ``v_c`` the mapping's strut compression velocity;
-* ``--terms both``, or ``none`` (plain HFLTM),
+* ``--terms both``, or ``none`` (plain HFLTM); ``--fixed-q`` holds the inertia terms at given
+  values (the prior, no random walk) instead of estimating them,
 
 and prints the errors against the log's truth (RMS over the run after the first 30 s, and
 the worst), the NIS gated fraction, and the extra parameters' estimates. Results measured
@@ -34,7 +35,7 @@ from rt.stability.mapping import PARTNER, NormalForceMapping
 
 C = ("fl", "fr", "rl", "rr")
 SIDE = (2, 3, 0, 1)                       # the other corner on the same side
-TERMS = {"none": 0, "friction": 1, "inertia": 2, "both": 3}
+TERMS = {"none": 0, "friction": 1, "inertia": 2, "both": 3, "inertia-rls": 4}
 
 
 class HfltmTerms:
@@ -82,7 +83,7 @@ class HfltmTerms:
         return run
 
 
-def config(terms: int, dt: float):
+def config(terms: int, dt: float, fixed_q=None):
     base = hfltm_config("sqrt")
     if not terms:
         return base.replace(dt_s=dt)
@@ -95,13 +96,30 @@ def config(terms: int, dt: float):
             cfg[key] += [v] * k
     if terms & 1:
         add(4, (100.0, 100.0, 1.0, 0.0, 2000.0, 0.2, 0.0, 10.0, 40.0, 0.0))       # N
-    if terms & 2:
+    if terms & 2 and fixed_q is None:
         add(3, (0.0, 100.0, 1.0, -1000.0, 1000.0, 0.05, 0.0, 10.0, 40.0, 0.0))    # kg
+    elif terms & 2:                      # configured: the prior held (no random walk, tiny spread)
+        add(3, (0.0, 1e-3, 0.0, -1000.0, 1000.0, 0.05, 0.0, 10.0, 40.0, 0.0))
+        n0 = len(cfg["prior_mean"]) - 3
+        cfg["prior_mean"][n0:] = list(fixed_q)
     # Q = 3: Hammersley points with Q = 2 are ill-conditioned beyond 9 parameters
     return dataclasses.replace(base, dt_s=dt, q=3, **{k: tuple(v) for k, v in cfg.items()})
 
 
-def run(path: str, terms: int, v0: float = 0.01) -> dict:
+def friction_truth(log) -> dict:
+    """Per corner, the mean |friction| the simulator applied while the strut moved (|F| above half
+    its largest): what a symmetric Coulomb estimate should find.  Empty for a log without it."""
+    out = {}
+    for x in C:
+        f = log.columns.get(f"true_strut_friction_{x}_N")
+        if f is None or not np.isfinite(f).any():
+            continue
+        a = np.abs(f[np.isfinite(f)])
+        out[f"f_{x}"] = round(float(a[a > 0.5 * a.max()].mean()), 1)
+    return out
+
+
+def run(path: str, terms: int, v0: float = 0.01, fixed_q=None, rls_tau_s: float = 100.0) -> dict:
     from rt.tools.analysis.analyze import truth_series
 
     log = read_log(path)
@@ -112,8 +130,16 @@ def run(path: str, terms: int, v0: float = 0.01) -> dict:
     D = np.column_stack([c[f"strut_disp_{x}_m"] for x in C])
     AU = np.column_stack([c[f"az_unsprung_{x}_mps2"] for x in C])
     dt = float(np.median(np.diff(log.t_s)))
+    rls = None
+    if terms == 4:                       # two stages: the 9-parameter filter on z - Phi q, q by RLS
+        from rt.estimation.rls import Rls
+        terms = 0
+        rls = Rls(3, 4, lam=1.0 - dt / rls_tau_s, p0=(100.0 ** 2) / 900.0)
+        base_model = Hfltm(wheelbase_m=veh.wheelbase_m, track_m=veh.track_m)
+        phi = np.zeros((4, 3))
+        zc = np.zeros(4)
     model = HfltmTerms(veh.wheelbase_m, veh.track_m, terms)
-    est = RegressionGpcEkf(model, config(terms, dt))
+    est = RegressionGpcEkf(model, config(terms, dt, fixed_q))
     mp = NormalForceMapping(ControllerConfig(vehicle=veh).mapping, veh.wheelbase_m, veh.track_m,
                             veh.unsprung_mass_kg)
     u = np.zeros(len(model.inputs))
@@ -123,12 +149,23 @@ def run(path: str, terms: int, v0: float = 0.01) -> dict:
         vel = mp.strut_velocity(D[k], dt, U[k, :4], AU[k])
         u[:6] = U[k]
         u[6:10] = np.tanh(vel / v0)
-        r = est.step(u, Z[k])
+        if rls is None:
+            r = est.step(u, Z[k])
+        else:
+            az = U[k, :4]
+            roll = 0.5 * (az - az[list(PARTNER)])
+            phi[:, 0] = [roll[0], roll[1], 0.0, 0.0]
+            phi[:, 1] = [0.0, 0.0, roll[2], roll[3]]
+            phi[:, 2] = 0.5 * (az - az[list(SIDE)])
+            np.subtract(Z[k], phi @ rls.theta, out=zc)
+            r = est.step(u, zc)
+            if k > 5000:                 # once the filter has its masses
+                rls.update(phi, Z[k] - base_model.predict(r.mean[:9], U[k])[0])
         if k % 100 == 0:
             g = derived_geometry(r.mean[:4], veh.wheelbase_m, veh.track_m)
             t_rec.append(log.t_s[k])
             geo.append((g["sprung_mass_kg"], g["a_m"], g["l_m"]))
-            extra.append(r.mean[9:].copy())
+            extra.append(r.mean[9:].copy() if rls is None else rls.theta.copy())
     t_rec, geo, extra = np.array(t_rec), np.array(geo), np.array(extra)
     tr = truth_series(log)
     idx = np.searchsorted(log.t_s, t_rec)
@@ -138,13 +175,16 @@ def run(path: str, terms: int, v0: float = 0.01) -> dict:
     e_l = 100 * (geo[late, 2] - tr["l_m"][idx][late])
     rms = lambda x: round(float(np.sqrt(np.mean(x ** 2))), 2)        # noqa: E731
     res = est.result
-    out = {"log": str(path), "terms": [k for k, v in TERMS.items() if v == terms][0], "mass_rms_pct": rms(e_m),
+    out = {"log": str(path), "terms": [k for k, v in TERMS.items() if v == (4 if rls is not None else terms)][0], "mass_rms_pct": rms(e_m),
            "a_rms_cm": rms(e_a), "a_max_cm": round(float(np.abs(e_a).max()), 2), "l_rms_cm": rms(e_l),
            "l_max_cm": round(float(np.abs(e_l).max()), 2), "nis_gated_frac": round(res.outliers / res.steps, 3),
            "wall_s": round(time.time() - t0, 1)}
-    if terms:
+    if rls is not None:
+        out["extra"] = dict(zip(("q_roll_f", "q_roll_r", "q_pitch"), (round(float(x), 1) for x in
+                                                                       np.median(extra[late], axis=0))))
+    elif terms:
         out["extra"] = dict(zip(model.params[9:], (round(float(x), 1) for x in np.median(extra[late], axis=0))))
-        out["true"] = {k: v for k, v in log.sidecar.get("vehicle", {}).items() if "friction" in k}
+        out["true"] = friction_truth(log)
     return out
 
 
@@ -153,10 +193,12 @@ def main(argv=None) -> int:
     ap.add_argument("log", nargs="+")
     ap.add_argument("--terms", choices=tuple(TERMS), action="append", help="repeatable; default: all four")
     ap.add_argument("--v0", type=float, default=0.01, help="tanh scale of the friction sign model (m/s)")
+    ap.add_argument("--fixed-q", type=lambda x: tuple(float(v) for v in x.split(",")),
+                    help="q_roll_f,q_roll_r,q_pitch held at these values (kg) instead of estimated")
     a = ap.parse_args(argv)
     for path in a.log:
         for t in a.terms or tuple(TERMS):
-            print(json.dumps(run(path, TERMS[t], a.v0)), flush=True)
+            print(json.dumps(run(path, TERMS[t], a.v0, a.fixed_q)), flush=True)
     return 0
 
 
