@@ -131,8 +131,6 @@ class Diagnostics:
         self.queries = 0
         self.unavailable_reason = ""
         self._seq = {k: 0 for k in KINDS}
-        # the estimates sample has room for every parameter an HFLTM can have (diag_schema.PARAMS)
-        self._param_pad = (math.nan,) * (len(PARAMS) - ctrl.pipe.estimator.n)
         self.put_ns = np.zeros(1 << 14, dtype=np.int64)     # recent put durations (benchmark)
         self._np = 0
         # Scheduler: each stream is released every `period` ticks (staggered phases) and
@@ -296,7 +294,7 @@ class Diagnostics:
         conv = 0
         for i, b in enumerate(e.converged.tolist()):
             conv |= int(b) << i
-        pad = self._param_pad
+        pad = (math.nan,) * (len(PARAMS) - len(e.mean))    # room for every parameter an HFLTM can have
         return (*e.mean.tolist(), *pad, *e.std.tolist(), *pad, r.sprung_mass_kg, r.a_m, r.l_m, r.sigma_m_kg, r.sigma_a_m,
                 r.sigma_l_m, conv, int(r.valid), int(self.ctrl.pipe.estimator._frozen), min(e.resets, 65535), e.nis)
 
