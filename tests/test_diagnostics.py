@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import math
 import json
 import os
 import pathlib
@@ -352,3 +353,27 @@ def test_rt_run_refuses_a_bad_diag_endpoint(capsys):
     from rt.cli import main
     assert main(["run", "--diag", "--diag-listen", "tcp/localhost", "--duration", "0.1"]) == 2
     assert "not a zenoh endpoint" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("inertia", [True, False])
+def test_the_estimates_sample_holds_every_parameter_and_nan_for_terms_not_estimated(inertia):
+    """Schema 3: the estimates sample has room for the twelve parameters of the HFLTM with body
+    inertia; a filter without the terms (body_inertia = false) sends NaN in their fields."""
+    import dataclasses
+
+    from rt.estimation import hfltm_config
+
+    dcfg = DiagConfig(enabled=True, vehicle_id="pad")
+    cfg = ControllerConfig(bus=BusConfig(interface="virtual", channel=f"diag-test-{next(_chan)}"), diagnostics=dcfg)
+    cfg = dataclasses.replace(cfg, estimator=hfltm_config("sqrt", body_inertia=inertia))
+    ctrl = Controller(cfg, codec=Codec())
+    try:
+        d = decode(encode(1, 0, 0, Diagnostics(dcfg, ctrl)._estimates()))
+    finally:
+        ctrl.close()
+    assert d["m_fl_mean"] == pytest.approx(ctrl.pipe.result.estimate.mean[0])
+    q = [d[f"{p}_{s}"] for p in ("q_roll_f", "q_roll_r", "q_pitch") for s in ("mean", "std")]
+    if inertia:
+        assert q == pytest.approx([0.0, 100.0, 0.0, 100.0, 0.0, 100.0])   # the terms' prior
+    else:
+        assert all(math.isnan(x) for x in q)
