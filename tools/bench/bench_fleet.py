@@ -29,6 +29,7 @@ from rt.tools.ports import free_tcp_port
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 RATES = {1: 50, 2: 50, 3: 50, 4: 1, 5: 1}
+QUIET_S = 2.0                      # the subscriber stops this long after the last sample
 
 
 def _cfg(port: int, user: str = "", password: str = ""):
@@ -89,12 +90,19 @@ def subscriber(port: int, seconds: float, user: str = "") -> None:
     print("ready", flush=True)
     seen: dict[str, list] = {}
     lat = []
+    # until the fleet has gone quiet (2 s without a sample once samples came) or `seconds` at
+    # most: a fixed window ended before the last of 21 publishers, started together on a
+    # loaded 2-core VM, had sent their last samples (CI: 7911 of 8400 received, no gap)
     t_end = time.monotonic() + seconds
+    last = None
     while time.monotonic() < t_end:
         smp = sub.try_recv()
         if smp is None:
+            if last is not None and time.monotonic() - last > QUIET_S:
+                break
             time.sleep(0.0005)
             continue
+        last = time.monotonic()
         now = time.time_ns()
         b = smp.payload.to_bytes()
         _, _, kind, seq, t_ns = HEADER.unpack_from(b)
@@ -273,7 +281,7 @@ def _fleet_run(a, env, port: int, tmp: pathlib.Path, children: list) -> dict:
                                     daemon=True)
         w_reader.start()
     me = [sys.executable, __file__, "--port", str(port), "--seconds"]
-    sub = subprocess.Popen(me + [str(a.seconds + 6.0), "--role", "sub"] + (["--user", sub_user] if sub_user else []),
+    sub = subprocess.Popen(me + [str(a.seconds + 120.0), "--role", "sub"] + (["--user", sub_user] if sub_user else []),
                            env=dict(env, RT_ZENOH_PASSWORD="pw-eng"), stdout=subprocess.PIPE, text=True)
     children.append(sub)
     assert sub.stdout.readline().strip() == "ready"
@@ -295,7 +303,7 @@ def _fleet_run(a, env, port: int, tmp: pathlib.Path, children: list) -> dict:
             sent_per[(v, k)] = n
             sent[k] = sent.get(k, 0) + n
     cpu1, w1 = _cpu_s(router.pid), time.monotonic()
-    rep = _result("the subscriber", sub.communicate(timeout=a.seconds + 120)[0])
+    rep = _result("the subscriber", sub.communicate(timeout=a.seconds + 180)[0])
     res = {"vehicles": len(pubs), "seconds": a.seconds, "sent": sent, "received": rep["received"],
            "gaps": rep["gaps"], "lat_p50_us": rep["lat_p50_us"], "lat_p99_us": rep["lat_p99_us"],
            "router_cpu_pct": 100 * (cpu1 - cpu0) / (w1 - w0)}
