@@ -133,33 +133,27 @@ def compute_lockstep(backend: str) -> dict:
     arr, first = _held(log, names)
     pipe = Pipeline(cfg, backend=backend)
     rows = [(r[4:10].copy(), r[0:4].copy(), r[10:14].copy(), r[14:18].copy(), float(r[18])) for r in arr[first:]]
-    base = []
-    gc.collect()
-    gc.disable()
-    try:
-        for u, z, azu, d, yaw in rows:
-            c = perf()
-            pipe.step(u, z, azu, d, 0.001, True, yaw)
-            base.append(perf() - c)
-    finally:
-        gc.enable()
-    base_us = np.array(base[100:]) / 1e3
+
+    def step_us(p: Pipeline) -> np.ndarray:
+        out = []
+        gc.collect()
+        gc.disable()
+        try:
+            for u, z, azu, d, yaw in rows:
+                c = perf()
+                p.step(u, z, azu, d, 0.001, True, yaw)
+                out.append(perf() - c)
+        finally:
+            gc.enable()
+        return np.array(out[100:]) / 1e3
+
+    base_us = step_us(pipe)
     # the same step without the body-inertia terms (9 parameters, [estimator] body_inertia = false)
     import dataclasses
 
     from rt.estimation import hfltm_config
-    pipe9 = Pipeline(dataclasses.replace(cfg, estimator=hfltm_config("sqrt", body_inertia=False)), backend=backend)
-    base9 = []
-    gc.collect()
-    gc.disable()
-    try:
-        for u, z, azu, d, yaw in rows:
-            c = perf()
-            pipe9.step(u, z, azu, d, 0.001, True, yaw)
-            base9.append(perf() - c)
-    finally:
-        gc.enable()
-    base9_us = np.array(base9[100:]) / 1e3
+    base9_us = step_us(Pipeline(dataclasses.replace(cfg, estimator=hfltm_config("sqrt", body_inertia=False)),
+                                backend=backend))
     print(f"1. per-tick compute, full sensor traffic (5 frames/tick), lockstep on the virtual bus; "
           f"Pipeline backend {pipe.backend}:")
     print(f"   controller tick (drain+decode+estimate+map+stability+encode+send): {_pct(tick_us)}")

@@ -250,7 +250,7 @@ def write_toml(path: Path, cfg: ControllerConfig, coef: np.ndarray, pipe: Pipeli
         f"body_inertia = {'true' if cfg.estimator.n_params > 9 else 'false'}",
         "# the calibration run's final estimates, as the starting point",
         "prior_mean = [" + ", ".join(f"{v:.4f}" for v in est.mean) + "]",
-        "prior_std = [" + ", ".join(["30.0"] * 4 + ["0.3"] * 5 + ["100.0"] * (cfg.estimator.n_params - 9)) + "]",
+        "prior_std = [" + ", ".join(["30.0"] * 4 + ["0.3"] * 5 + [f"{v!r}" for v in cfg.estimator.prior_std[9:]]) + "]",
         "",
         "[calibration]",
         f'source = "{source}"',
