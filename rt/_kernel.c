@@ -38,7 +38,8 @@ typedef struct {
     int n, m, S, N, sqrt_mode, add_on, vif_on, decim, every;
     /* estimator constants */
     double nis_gate, lam_x, lam_c;
-    const double *prior, *A, *Ap, *add, *add_coef, *scale, *R, *sqrtR, *rwq, *lower, *upper;
+    const double *prior, *A, *Ap, *add, *add_coef, *scale, *R, *sqrtR, *mode, *rwq, *lower, *upper;
+    int mode_on;                        /* R = diag(R) + mode mode^T (GpcEkfConfig.meas_mode) */
     const double *rms_min2, *ivif_min, *conv_drift, *conv_std;
     /* estimator state shared with Python */
     double *coef, *u, *z, *std, *pred, *nu, *J, *ema;
@@ -184,11 +185,12 @@ static int chol(const double *a, double *l, int n)
 }
 
 /* ------------------------------------------------------------------ HFLTM, one sample row */
-/* the per-step coefficients of the model's rows: own mass, roll and pitch transfer, and (with
-   body inertia, n = N_PARAMS_INERTIA) the regressors of the roll and pitch inertia terms */
+/* the per-step coefficients of the model's rows: own mass, roll and pitch transfer, (with
+   body inertia, n >= N_PARAMS_INERTIA) the regressors of the roll and pitch inertia terms, and
+   (with strut friction, n = N_PARAMS_FRICTION) the friction's smooth sign, u[6..9] */
 typedef struct {
-    double own[4], roll[4], pitch[4], qroll[4], qpitch[4];
-    int inertia;
+    double own[4], roll[4], pitch[4], qroll[4], qpitch[4], fsign[4];
+    int inertia, friction;
 } Rows;
 
 static inline void hfltm_row(const double *p, const Rows *rc, double *y)
@@ -199,6 +201,8 @@ static inline void hfltm_row(const double *p, const Rows *rc, double *y)
         y[c] = rc->own[c] * p[c] + rc->roll[c] * (axle * p[ROW_HR[c]]) + rc->pitch[c] * (side * p[ROW_HP[c]]);
         if (rc->inertia)
             y[c] += rc->qroll[c] * p[ROW_Q[c][0]] + rc->qpitch[c] * p[ROW_Q[c][2]];
+        if (rc->friction)
+            y[c] -= rc->fsign[c] * p[ROW_F[c]];
     }
 }
 
@@ -206,13 +210,15 @@ static void hfltm_coefs(const Kernel *k, Rows *rc)
 {
     const double *u = k->u;
     double zdd = 0.25 * u[0] + 0.25 * u[1] + 0.25 * u[2] + 0.25 * u[3];     /* [117] */
-    rc->inertia = k->n == N_PARAMS_INERTIA;
+    rc->inertia = k->n >= N_PARAMS_INERTIA;
+    rc->friction = k->n == N_PARAMS_FRICTION;
     for (int c = 0; c < 4; c++) {
         rc->own[c] = u[c];
         rc->roll[c] = ROW_SR[c] / (k->B * G_MPS2) * u[5] * zdd;              /* sign zdd Ay / B */
         rc->pitch[c] = ROW_SP[c] / (k->L * G_MPS2) * u[4] * zdd;             /* sign zdd Ax / L */
         rc->qroll[c] = 0.5 * (u[c] - u[ROW_Q[c][1]]);                        /* (az_c - az_partner) / 2 */
         rc->qpitch[c] = 0.5 * (u[c] - u[ROW_Q[c][3]]);                       /* (az_c - az_side) / 2 */
+        rc->fsign[c] = rc->friction ? u[6 + c] : 0.0;
     }
 }
 
@@ -393,7 +399,7 @@ static void est_step(Kernel *k, int frozen)
             double s = 0.0;
             for (int r = 0; r < H; r++)
                 s += Yh[r * m + a] * Yh[r * m + b];
-            k->Sf[a * m + b] = s + (a == b ? k->R[a] : 0.0);
+            k->Sf[a * m + b] = s + (a == b ? k->R[a] : 0.0) + (k->mode_on ? k->mode[a] * k->mode[b] : 0.0);
         }
     for (int d = 0; d < n; d++)
         for (int j = 0; j < m; j++) {
@@ -493,9 +499,17 @@ static void est_step(Kernel *k, int frozen)
             k->dhi[r * n + d] = s;
         }
     if (k->sqrt_mode) {
-        /* Z = [(I-KH) factor; sqrt(R) K^T; sqrt(Q dt)], P' = Z^T Z, coef[1:] = chol(P')^T */
+        /* Z = [(I-KH) factor; sqrt(R) K^T; (mode^T K^T); sqrt(Q dt)], P' = Z^T Z, coef[1:] = chol(P')^T */
         for (int i = 0; i < H * n; i++)
             k->dhi[i] = hi[i] - k->dhi[i];          /* Ztop */
+        double Kv[N_PARAMS_FRICTION];               /* K mode: the row of R's extra direction */
+        for (int a = 0; a < n; a++) {
+            double s = 0.0;
+            if (k->mode_on)
+                for (int j = 0; j < m; j++)
+                    s += k->mode[j] * K[a * m + j];
+            Kv[a] = s;
+        }
         for (int a = 0; a < n; a++)
             for (int b = 0; b <= a; b++) {
                 double s = 0.0;
@@ -503,6 +517,7 @@ static void est_step(Kernel *k, int frozen)
                     s += k->dhi[r * n + a] * k->dhi[r * n + b];
                 for (int j = 0; j < m; j++)
                     s += (k->sqrtR[j] * K[a * m + j]) * (k->sqrtR[j] * K[b * m + j]);
+                s += Kv[a] * Kv[b];
                 if (a == b)
                     s += k->rwq[a] * k->rwq[a];
                 k->Pc[a * n + b] = s;
@@ -633,13 +648,10 @@ static void refresh_band(Kernel *k, const double *disp)
 }
 
 /* ------------------------------------------------------------------ mapping [146]-[150] */
-static void mapping_map(Kernel *k, const double *azu, const double *disp, double dt, double yaw,
-                        int have_azu)
+/* strut compression velocity (NormalForceMapping.strut_velocity): for the mapping's friction
+   feature and, first, the estimator's friction terms */
+static void strut_velocity(Kernel *k, const double *azu, const double *disp, double dt, int have_azu)
 {
-    static const double g4[4] = {G_MPS2, G_MPS2, G_MPS2, G_MPS2};
-    const double *az = have_azu ? azu : g4;
-    const double *sf = k->z;
-    /* strut velocity for the friction feature */
     if (disp && dt > 0) {
         if (!k->have_prev) {
             memcpy(k->prev_d, disp, sizeof(double) * 4);
@@ -668,6 +680,17 @@ static void mapping_map(Kernel *k, const double *azu, const double *disp, double
             k->have_prev = 0;
         }
     }
+    if (k->n == N_PARAMS_FRICTION)      /* the friction's smooth sign, 0 without displacements */
+        for (int i = 0; i < 4; i++)
+            k->u[6 + i] = disp ? tanh(k->vel[i] / FRICTION_SIGN_VEL_MPS) : 0.0;
+}
+
+static void mapping_map(Kernel *k, const double *azu, const double *disp, double dt, double yaw,
+                        int have_azu)
+{
+    static const double g4[4] = {G_MPS2, G_MPS2, G_MPS2, G_MPS2};
+    const double *az = have_azu ? azu : g4;
+    const double *sf = k->z;
     /* yaw acceleration */
     double racc = 0.0;
     if (yaw == yaw && dt > 0) {
@@ -919,6 +942,7 @@ static int monitor_step(Kernel *k, double dt, double ay, double roll, double l_m
 static int pipeline_step(Kernel *k, const double *azu, const double *disp, double dt, int inputs_valid,
                          double yaw, int frozen)
 {
+    strut_velocity(k, azu, disp, dt, azu != NULL);
     est_step(k, frozen);
     k->k_pipe++;
     const double *c = k->coef;
@@ -1010,7 +1034,7 @@ static int Kernel_init(Kernel *k, PyObject *args, PyObject *kw)
         spec_i(spec, "ttl_model", &k->ttl_model))
         return -1;
     int n = k->n, m = k->m, S = k->S, N = k->N;
-    if ((n != N_PARAMS_BASE && n != N_PARAMS_INERTIA) || m != 4 || S < 1 || N < S || k->decim < 1 || k->every < 1 || (k->sqrt_mode && S - 1 != n)) {
+    if ((n != N_PARAMS_BASE && n != N_PARAMS_INERTIA && n != N_PARAMS_FRICTION) || m != 4 || S < 1 || N < S || k->decim < 1 || k->every < 1 || (k->sqrt_mode && S - 1 != n)) {
         PyErr_Format(PyExc_ValueError, "kernel: unsupported dimensions n=%d m=%d S=%d N=%d", n, m, S, N);
         return -1;
     }
@@ -1026,6 +1050,7 @@ static int Kernel_init(Kernel *k, PyObject *args, PyObject *kw)
     BUF("scale", n, 8, 0, scale)
     BUF("R", m, 8, 0, R)
     BUF("sqrtR", m, 8, 0, sqrtR)
+    BUF("meas_mode", m, 8, 0, mode)
     BUF("rwq", n, 8, 0, rwq)
     BUF("lower", n, 8, 0, lower)
     BUF("upper", n, 8, 0, upper)
@@ -1034,7 +1059,7 @@ static int Kernel_init(Kernel *k, PyObject *args, PyObject *kw)
     BUF("conv_drift", n, 8, 0, conv_drift)
     BUF("conv_std", n, 8, 0, conv_std)
     BUF("coef", S * n, 8, 1, coef)
-    BUF("u", 6, 8, 1, u)
+    BUF("u", n == N_PARAMS_FRICTION ? N_INPUTS_FRICTION : 6, 8, 1, u)
     BUF("z", m, 8, 1, z)
     BUF("std", n, 8, 1, std)
     BUF("predicted", m, 8, 1, pred)
@@ -1052,6 +1077,9 @@ static int Kernel_init(Kernel *k, PyObject *args, PyObject *kw)
     BUF("entries", 8, 8, 1, entries)
     BUF("sc", SC_N, 8, 1, sc)
 #undef BUF
+    k->mode_on = 0;
+    for (int j = 0; j < m; j++)
+        k->mode_on = k->mode_on || k->mode[j] != 0.0;
     const double *mc, *unspr;
     if (spec_buf(k, spec, "map_coef", 4 * NF, 8, 0, &p)) return -1;
     mc = p;

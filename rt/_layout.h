@@ -32,29 +32,29 @@
 #define SC_N 26
 #define SC_NAMES "nis,flags,steps,skipped,resets,outliers,sprung_mass_kg,a_m,l_m,sigma_m_kg,sigma_a_m,sigma_l_m,valid,level,ltr,ltr_front,ltr_rear,ssf,threshold_g,threshold_low_g,margin,min_load_frac,latched,yaw_acc,monitor_nonfinite,mapping_nonfinite"
 
-/* REC: 67 columns */
-#define REC_MEAN 0  /* 12 wide */
-#define REC_STD 12  /* 12 wide */
-#define REC_NIS 24
-#define REC_EXCITED 25  /* 12 wide */
-#define REC_CONVERGED 37  /* 12 wide */
-#define REC_SPRUNG_MASS_KG 49
-#define REC_A_M 50
-#define REC_L_M 51
-#define REC_SIGMA_M_KG 52
-#define REC_SIGMA_A_M 53
-#define REC_SIGMA_L_M 54
-#define REC_NF_STD 55  /* 4 wide */
-#define REC_LTR 59
-#define REC_LTR_FRONT 60
-#define REC_LTR_REAR 61
-#define REC_MARGIN 62
-#define REC_THRESHOLD_LOW_G 63
-#define REC_MIN_TTL_S 64
-#define REC_STEPS 65
-#define REC_OUTLIERS 66
-#define REC_N 67
-#define REC_NAMES "mean0,mean1,mean2,mean3,mean4,mean5,mean6,mean7,mean8,mean9,mean10,mean11,std0,std1,std2,std3,std4,std5,std6,std7,std8,std9,std10,std11,nis,excited0,excited1,excited2,excited3,excited4,excited5,excited6,excited7,excited8,excited9,excited10,excited11,converged0,converged1,converged2,converged3,converged4,converged5,converged6,converged7,converged8,converged9,converged10,converged11,sprung_mass_kg,a_m,l_m,sigma_m_kg,sigma_a_m,sigma_l_m,nf_std0,nf_std1,nf_std2,nf_std3,ltr,ltr_front,ltr_rear,margin,threshold_low_g,min_ttl_s,steps,outliers"
+/* REC: 83 columns */
+#define REC_MEAN 0  /* 16 wide */
+#define REC_STD 16  /* 16 wide */
+#define REC_NIS 32
+#define REC_EXCITED 33  /* 16 wide */
+#define REC_CONVERGED 49  /* 16 wide */
+#define REC_SPRUNG_MASS_KG 65
+#define REC_A_M 66
+#define REC_L_M 67
+#define REC_SIGMA_M_KG 68
+#define REC_SIGMA_A_M 69
+#define REC_SIGMA_L_M 70
+#define REC_NF_STD 71  /* 4 wide */
+#define REC_LTR 75
+#define REC_LTR_FRONT 76
+#define REC_LTR_REAR 77
+#define REC_MARGIN 78
+#define REC_THRESHOLD_LOW_G 79
+#define REC_MIN_TTL_S 80
+#define REC_STEPS 81
+#define REC_OUTLIERS 82
+#define REC_N 83
+#define REC_NAMES "mean0,mean1,mean2,mean3,mean4,mean5,mean6,mean7,mean8,mean9,mean10,mean11,mean12,mean13,mean14,mean15,std0,std1,std2,std3,std4,std5,std6,std7,std8,std9,std10,std11,std12,std13,std14,std15,nis,excited0,excited1,excited2,excited3,excited4,excited5,excited6,excited7,excited8,excited9,excited10,excited11,excited12,excited13,excited14,excited15,converged0,converged1,converged2,converged3,converged4,converged5,converged6,converged7,converged8,converged9,converged10,converged11,converged12,converged13,converged14,converged15,sprung_mass_kg,a_m,l_m,sigma_m_kg,sigma_a_m,sigma_l_m,nf_std0,nf_std1,nf_std2,nf_std3,ltr,ltr_front,ltr_rear,margin,threshold_low_g,min_ttl_s,steps,outliers"
 
 /* step flags: rt.estimation.gpc_ekf.EstimatorFlag */
 #define F_SKIPPED 1
@@ -97,5 +97,12 @@ static const int PARTNER[4] = {1, 0, 3, 2};
 #define N_PARAMS_BASE 9
 #define N_PARAMS_INERTIA 12
 static const int ROW_Q[4][4] = {{9, 1, 11, 2}, {9, 0, 11, 3}, {10, 3, 11, 0}, {10, 2, 11, 1}};
+
+/* strut friction (HfltmFriction), with 16 parameters: per corner the friction's index; its
+   inputs u[6..9] are tanh(strut velocity / FRICTION_SIGN_VEL_MPS) */
+#define N_PARAMS_FRICTION 16
+#define N_INPUTS_FRICTION 10
+#define FRICTION_SIGN_VEL_MPS 0.06
+static const int ROW_F[4] = {12, 13, 14, 15};
 
 #endif

@@ -4,8 +4,10 @@ Every error names the key, the bad value and what is allowed.  Sections:
 
 ``[vehicle]``    geometry the user knows before driving (wheelbase, track, unsprung masses);
 ``[estimator]``  HFLTM gPC-EKF tuning: ``mode``, ``body_inertia`` (the 12-parameter model with
-                 body-inertia terms; default true for ``sqrt``, false for ``seed``) and any
-                 :class:`GpcEkfConfig` field (per-parameter vectors then have 12 values);
+                 body-inertia terms), ``strut_friction`` (16 parameters: and per-corner strut
+                 friction), ``warp_std_N`` (the strut forces' warp mode in R; defaults per mode in
+                 :data:`MODEL_TERMS`) and any :class:`GpcEkfConfig` field (per-parameter vectors
+                 then have 16 values, or 9 or 12 for the smaller models);
                  unset fields take :func:`rt.estimation.hfltm_config`'s defaults.
 ``[stability]``  warning thresholds (:class:`StabilityConfig`).
 ``[calibration.fl|fr|rl|rr]`` the normal-force mapping (``rt calibrate`` writes it).
@@ -32,9 +34,12 @@ from .stability.mapping import CHASSIS_KEYS, FEATURES, Chassis, MappingConfig
 from .stability.warnings import StabilityConfig
 
 CORNERS = ("fl", "fr", "rl", "rr")
-#: ``[estimator] body_inertia`` when unset, per mode: the shipped ``sqrt`` filter estimates the
-#: body-inertia terms (issue 17; README "Body inertia"), the dissertation's ``seed`` update does not
-BODY_INERTIA = {"sqrt": True, "seed": False}
+#: ``[estimator]`` model keys when unset, per mode: the shipped ``sqrt`` filter estimates the
+#: body-inertia terms and the strut friction and leaves the strut forces' warp to the suspension
+#: (issue 17; README "Body inertia", "Strut friction", "The warp mode"); the dissertation's
+#: ``seed`` update has none of them
+MODEL_TERMS = {"sqrt": {"body_inertia": True, "strut_friction": True, "warp_std_N": 1000.0},
+               "seed": {"body_inertia": False, "strut_friction": False, "warp_std_N": 0.0}}
 
 
 class ConfigError(ValueError):
@@ -186,7 +191,7 @@ class DiagConfig:
 @dataclass(frozen=True)
 class ControllerConfig:
     vehicle: VehicleConfig = field(default_factory=VehicleConfig)
-    estimator: GpcEkfConfig = field(default_factory=lambda: hfltm_config("sqrt", body_inertia=BODY_INERTIA["sqrt"]))
+    estimator: GpcEkfConfig = field(default_factory=lambda: hfltm_config("sqrt", **MODEL_TERMS["sqrt"]))
     mapping: MappingConfig = field(default_factory=MappingConfig)      # empty: Table 9.1 defaults
     stability: StabilityConfig = field(default_factory=StabilityConfig)
     bus: BusConfig = field(default_factory=BusConfig)
@@ -294,15 +299,27 @@ def _estimator_from(table: dict[str, Any], where: str) -> GpcEkfConfig:
     mode = table.pop("mode", "sqrt")
     if mode not in ("seed", "sqrt"):
         raise ConfigError(f"{where}.mode = {mode!r}: must be 'seed' or 'sqrt'")
-    inertia = table.pop("body_inertia", BODY_INERTIA[mode])
-    if not isinstance(inertia, bool):
-        raise ConfigError(f"{where}.body_inertia = {inertia!r}: must be true or false")
+    terms = dict(MODEL_TERMS[mode])
+    if table.get("body_inertia") is False:      # the friction model has the inertia terms: off with them
+        terms["strut_friction"] = False
+    for key, dflt in MODEL_TERMS[mode].items():
+        v = table.pop(key, terms[key])
+        if isinstance(dflt, bool) and not isinstance(v, bool):
+            raise ConfigError(f"{where}.{key} = {v!r}: must be true or false")
+        if not isinstance(dflt, bool):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
+                raise ConfigError(f"{where}.{key} = {v!r}: must be a number >= 0 (N)")
+            v = float(v)
+        terms[key] = v
+    if terms["strut_friction"] and not terms["body_inertia"]:
+        raise ConfigError(f"{where}.strut_friction = true needs body_inertia = true (the 16-parameter model "
+                          "has both)")
     known = {f.name for f in dataclasses.fields(GpcEkfConfig)}
     for k in table:
         if k not in known:
-            raise _unknown(where, k, known | {"mode", "body_inertia"})
+            raise _unknown(where, k, known | {"mode"} | set(MODEL_TERMS[mode]))
     try:
-        return hfltm_config(mode, body_inertia=inertia, **table)
+        return hfltm_config(mode, **terms, **table)
     except (ValueError, TypeError) as e:
         raise ConfigError(f"{where}: {e}") from None
 

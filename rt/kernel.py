@@ -103,7 +103,7 @@ def make_kernel(pipe: "Pipeline"):
         "nis_gate": float(cfg.nis_gate), "lam_x": est._lam_x, "lam_c": est._lam_c,
         "prior": f64(est._prior), "A": f64(est._A), "A_pinv": f64(est._A_pinv), "add": f64(est._add),
         "add_coef": f64(est._add_coef), "scale": f64(scale), "R": f64(cfg.meas_var),
-        "sqrtR": f64(np.sqrt(cfg.meas_var)),
+        "sqrtR": f64(np.sqrt(cfg.meas_var)), "meas_mode": f64(cfg.meas_mode or np.zeros(est.m)),
         "rwq": f64(np.sqrt(np.asarray(cfg.rw_rate) * cfg.dt_s)), "lower": f64(cfg.lower),
         "upper": f64(cfg.upper), "rms_min2": f64(est._rms_min2), "ivif_min": f64(est._ivif_min),
         "conv_drift": f64(cfg.conv_drift), "conv_std": f64(cfg.conv_std),

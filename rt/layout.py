@@ -19,13 +19,13 @@ defined here and nowhere else:
 """
 from __future__ import annotations
 
-from .estimation.models import HfltmInertia
+from .estimation.models import HfltmFriction, HfltmInertia
 
 __all__ = ["REC", "SC", "Layout", "header", "N_PARAMS_MAX"]
 
-# the record's parameter groups hold the most any HFLTM has (12, with body inertia); a
-# 9-parameter filter leaves the last three as they were given (NaN in rt analyze's rows)
-N_PARAMS_MAX = len(HfltmInertia.params)
+# the record's parameter groups hold the most any HFLTM has (16, with body inertia and strut
+# friction); a smaller filter leaves the rest as they were given (NaN in rt analyze's rows)
+N_PARAMS_MAX = len(HfltmFriction.params)
 
 
 class Layout:
@@ -149,6 +149,13 @@ def _constants() -> list[str]:
         f"#define N_PARAMS_BASE {len(Hfltm.params)}",
         f"#define N_PARAMS_INERTIA {len(HfltmInertia.params)}",
         "static const int ROW_Q[4][4] = {" + ", ".join("{" + ints(r) + "}" for r in qrows) + "};",
+        "",
+        "/* strut friction (HfltmFriction), with 16 parameters: per corner the friction's index; its",
+        "   inputs u[6..9] are tanh(strut velocity / FRICTION_SIGN_VEL_MPS) */",
+        f"#define N_PARAMS_FRICTION {len(HfltmFriction.params)}",
+        f"#define N_INPUTS_FRICTION {len(HfltmFriction.inputs)}",
+        f"#define FRICTION_SIGN_VEL_MPS {HfltmFriction.SIGN_VEL_MPS!r}",
+        f"static const int ROW_F[4] = {{{ints(HfltmFriction._FRICTION)}}};",
     ]
 
 

@@ -13,7 +13,7 @@ import numpy as np
 
 from . import kernel as _kn
 from .config import ControllerConfig
-from .estimation import EstimateResult, RegressionGpcEkf, derived_geometry, hfltm_for
+from .estimation import EstimateResult, HfltmFriction, RegressionGpcEkf, derived_geometry, hfltm_for
 from .layout import REC
 from .stability.mapping import ImuLever, NormalForceMapping, body_roll_rad, static_loads
 from .stability.warnings import StabilityMonitor, StabilityResult
@@ -67,7 +67,10 @@ class Pipeline:
         self.mapping = NormalForceMapping(config.mapping, veh.wheelbase_m, veh.track_m, veh.unsprung_mass_kg,
                                           ImuLever.of(veh.chassis, veh.track_m))
         self.monitor = StabilityMonitor(config.stability, veh.track_m)
-        self._u = self.estimator.u              # write straight into the filter's buffers
+        self._u = self.estimator.u[:6]          # write straight into the filter's buffers
+        # with strut friction, the model's four more inputs: the smooth sign of each strut's
+        # compression velocity, written here before each estimator step
+        self._fsign = self.estimator.u[6:10] if isinstance(self.model, HfltmFriction) else None
         self._z = self.estimator.z
         self._u_az = self._u[0:4]
         self._g = np.full(4, 9.80665)
@@ -155,6 +158,14 @@ class Pipeline:
         # Scalars are taken out as Python floats once: numpy scalar arithmetic is several
         # times slower, and this stage runs at 1 kHz.
         res = self.result
+        dt = dt_s if dt_s is not None else self._dt
+        vel = self.mapping.strut_velocity(disp, dt, self._u_az if az_unsprung is not None else None, az_unsprung)
+        if self._fsign is not None:
+            if vel is None:
+                self._fsign.fill(0.0)       # no displacement sensors: no friction regressor (not excited)
+            else:
+                np.divide(vel, HfltmFriction.SIGN_VEL_MPS, out=self._fsign)       # as the C step
+                np.tanh(self._fsign, out=self._fsign)
         est = self.estimator.step_in_place()
         self._k += 1
         L, B = self._L, self._B
@@ -173,9 +184,8 @@ class Pipeline:
             self._refresh_band(az_unsprung, disp)
         ax, ay = self._u[4:6].tolist()
         azu = self._g if az_unsprung is None else az_unsprung
-        dt = dt_s if dt_s is not None else self._dt
         force = self.mapping.map(self._z, azu, disp, ax, ay, ms, a_m, l_m, dt, yaw_rate,
-                                 self._u_az if az_unsprung is not None else None, self._u_az)
+                                 self._u_az if az_unsprung is not None else None, self._u_az, vel)
         roll = 0.0
         if disp is not None:
             # body roll from the strut displacements: left side up compresses the right struts

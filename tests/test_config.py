@@ -67,32 +67,66 @@ def test_the_gil_switch_interval_is_set_from_loop_config():
 
 
 def test_body_inertia_is_on_for_the_shipped_filter_and_a_nine_value_vector_still_loads(tmp_path):
-    """[estimator] body_inertia: true by default in sqrt mode (12 parameters), false in seed
-    mode; a per-parameter vector of HFLTM's nine (a config written before the terms) keeps the
+    """[estimator] body_inertia and strut_friction: true by default in sqrt mode (16 parameters),
+    false in seed mode; body_inertia = false turns the friction off with it (its model has both),
+    and asking for friction without the inertia terms is an error; a per-parameter vector of
+    HFLTM's nine or HfltmInertia's twelve (a config written before the terms) keeps the added
     terms' defaults; any other length, or a non-boolean, is an error naming the key."""
     from rt.config import ControllerConfig
     from rt.pipeline import Pipeline
 
     p = tmp_path / "c.toml"
     p.write_text("")
-    assert load_config(p).estimator.n_params == 12 and ControllerConfig().estimator.n_params == 12
+    assert load_config(p).estimator.n_params == 16 and ControllerConfig().estimator.n_params == 16
     p.write_text("[estimator]\nmode = 'seed'\n")
     assert load_config(p).estimator.n_params == 9
     p.write_text("[estimator]\nbody_inertia = false\n")
     cfg = load_config(p)
     assert cfg.estimator.n_params == 9 and Pipeline(cfg, backend="numpy").model.params[-1] == "h_pr"
+    p.write_text("[estimator]\nstrut_friction = false\n")
+    cfg = load_config(p)
+    assert cfg.estimator.n_params == 12 and Pipeline(cfg, backend="numpy").model.params[-1] == "q_pitch"
+    p.write_text("[estimator]\nbody_inertia = false\nstrut_friction = true\n")
+    with pytest.raises(ConfigError, match="strut_friction = true needs body_inertia = true"):
+        load_config(p)
     p.write_text("[estimator]\nprior_std = [30.0, 30.0, 30.0, 30.0, 0.3, 0.3, 0.3, 0.3, 0.3]\n")
     cfg = load_config(p)
-    assert cfg.estimator.prior_std == (30.0,) * 4 + (0.3,) * 5 + (100.0,) * 3
-    assert Pipeline(cfg, backend="numpy").model.params[-1] == "q_pitch"
+    assert cfg.estimator.prior_std == (30.0,) * 4 + (0.3,) * 5 + (100.0,) * 7
+    assert Pipeline(cfg, backend="numpy").model.params[-1] == "f_rr"
     p.write_text("[estimator]\nprior_std = [30.0, 30.0, 30.0, 30.0, 0.3, 0.3, 0.3, 0.3, 0.3, 50, 50, 50]\n")
-    assert load_config(p).estimator.prior_std[9:] == (50.0,) * 3
+    assert load_config(p).estimator.prior_std[9:] == (50.0,) * 3 + (100.0,) * 4
     p.write_text("[estimator]\nprior_std = [30.0, 30.0, 30.0]\n")
-    with pytest.raises(ConfigError, match="estimator: prior_std: expected 12 values, got 3"):
+    with pytest.raises(ConfigError, match="estimator: prior_std: expected 16 values, got 3"):
         load_config(p)
     p.write_text("[estimator]\nbody_inertia = 1\n")
     with pytest.raises(ConfigError, match="estimator.body_inertia = 1: must be true or false"):
         load_config(p)
+    p.write_text("[estimator]\nstrut_friction = 'yes'\n")
+    with pytest.raises(ConfigError, match="estimator.strut_friction = 'yes': must be true or false"):
+        load_config(p)
     p.write_text("[estimator]\nbody_inertai = true\n")
     with pytest.raises(ConfigError, match="did you mean 'body_inertia'"):
         load_config(p)
+    p.write_text("[estimator]\nstrut_fricton = true\n")
+    with pytest.raises(ConfigError, match="did you mean 'strut_friction'"):
+        load_config(p)
+
+
+def test_warp_std_puts_the_strut_forces_warp_mode_into_R(tmp_path):
+    """[estimator] warp_std_N: R = diag(meas_var) + v v^T with v = warp_std_N (1,-1,-1,1)/2, on by
+    default in sqrt mode (1000 N), off in seed mode and at 0; a negative or non-number is an error."""
+    from rt.estimation import WARP
+
+    p = tmp_path / "c.toml"
+    p.write_text("")
+    assert load_config(p).estimator.meas_mode == tuple(1000.0 * w for w in WARP)
+    p.write_text("[estimator]\nwarp_std_N = 400\n")
+    assert load_config(p).estimator.meas_mode == (200.0, -200.0, -200.0, 200.0)
+    p.write_text("[estimator]\nwarp_std_N = 0\n")
+    assert not any(load_config(p).estimator.meas_mode)
+    p.write_text("[estimator]\nmode = 'seed'\n")
+    assert load_config(p).estimator.meas_mode == ()
+    for bad in ("-1", "'big'", "true", "nan"):
+        p.write_text(f"[estimator]\nwarp_std_N = {bad}\n")
+        with pytest.raises(ConfigError, match="estimator.warp_std_N = .*: must be a number >= 0"):
+            load_config(p)

@@ -105,17 +105,20 @@ class _LinearModel:
         return run_
 
 
-def test_sqrt_mode_equals_the_exact_linear_kalman_filter():
-    # Given a linear-in-parameters model, the sqrt update must be Bayes exactly
+@pytest.mark.parametrize("mode_vec", [(), (0.8, -0.6)])
+def test_sqrt_mode_equals_the_exact_linear_kalman_filter(mode_vec):
+    # Given a linear-in-parameters model, the sqrt update must be Bayes exactly; with meas_mode,
+    # for the full R = diag(meas_var) + v v^T (the HFLTM's warp mode)
     rng = np.random.default_rng(4)
     cfg = GpcEkfConfig(prior_mean=(1.0, -2.0, 0.5), prior_std=(2.0, 1.0, 0.5), meas_var=(0.3, 0.2),
-                       mode="sqrt", rw_rate=(0.01, 0.02, 0.0), dt_s=0.01, excite_inv_vif_min=0.0)
+                       mode="sqrt", rw_rate=(0.01, 0.02, 0.0), dt_s=0.01, excite_inv_vif_min=0.0,
+                       meas_mode=mode_vec)
     f = RegressionGpcEkf(_LinearModel(), cfg)
     f._gate.fill(1.0)
     f._gates_open = True                          # compare the update itself, ungated
     x = np.array(cfg.prior_mean)
     P = np.diag(np.square(cfg.prior_std))
-    R = np.diag(cfg.meas_var)
+    R = np.diag(cfg.meas_var) + (np.outer(mode_vec, mode_vec) if mode_vec else 0.0)
     Q = np.diag(cfg.rw_rate) * cfg.dt_s
     p_true = np.array([0.3, -1.0, 1.2])
     for _ in range(200):

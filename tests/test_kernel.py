@@ -344,3 +344,29 @@ def test_kernel_reaches_every_guard_branch_as_the_python_path_does(inertia):
         assert np.array_equal(p.estimator.coef, prior), "not back at the prior"
     _compare(pn, pc, U, Z, A, D, Y, dt, range(3001, 3500), every_check=7)
     assert pc.result.estimate.resets == resets + 1 and pc.result.estimate.steps >= steps + 499
+
+
+def test_the_friction_terms_read_this_steps_strut_velocity_in_both_backends():
+    """With strut friction (16 parameters), the model's inputs 6..9 are tanh(v / SIGN_VEL_MPS) of
+    the strut velocities the mapping's filter gives on the same step (computed before the
+    estimator's update, so the update sees them), in both backends; without displacements they
+    are 0 (no friction regressor: the terms are not excited and hold)."""
+    from rt.estimation import HfltmFriction
+
+    log = read_log(DATA / "lap_30s.csv.gz")
+    cfg, dt = _config(log)
+    U, Z, A, D, Y = _rows(log)
+    for backend in ("numpy", "compiled"):
+        p = Pipeline(cfg, backend=backend)
+        assert isinstance(p.model, HfltmFriction) and p.estimator.u.size == 10
+        for k in range(3000):
+            p.step(U[k], Z[k], A[k], D[k], dt, True, float(Y[k]))
+            if k % 500 == 499:
+                v = np.asarray(p.state()["mapping"]["strut_vel_mps"])
+                assert np.any(np.abs(v) > 1e-3)
+                # (to the last bit or two: C's tanh and numpy's round differently)
+                np.testing.assert_allclose(p.estimator.u[6:10], np.tanh(v / HfltmFriction.SIGN_VEL_MPS),
+                                           rtol=1e-14, atol=1e-16)
+                assert p.result.estimate.excited[12:16].any()       # the struts move: the terms learn
+        p.step(U[3000], Z[3000], A[3000], None, dt, True, float(Y[3000]))
+        assert not p.estimator.u[6:10].any(), backend

@@ -123,5 +123,37 @@ def test_hfltm_inertia_adds_the_rotational_terms_and_nothing_else():
     u = np.array([G_MPS2 + 1.0] * 4 + [0.3, -0.4])
     np.testing.assert_allclose(model.predict(P, u), Hfltm().predict(P[:, :9], u), rtol=1e-14)
     assert type(hfltm_for(9, 2.8, 1.5)) is Hfltm and type(hfltm_for(12, 2.8, 1.5)) is HfltmInertia
-    with pytest.raises(ValueError, match="9 parameters, or 12"):
+    with pytest.raises(ValueError, match="9 parameters, 12 with body inertia, or 16"):
         hfltm_for(10, 2.8, 1.5)
+
+
+def test_hfltm_friction_subtracts_each_corners_friction_times_its_sign_and_nothing_else():
+    """HfltmFriction (issue 17): HfltmInertia's twelve plus f_fl..f_rr; the load cell's force is
+    the body's less the corner's friction times the smooth sign s_c of its compression velocity
+    (inputs 6..9); its in-place evaluator and scalar loop are the formula, and a strut at rest
+    (s = 0) sees no friction."""
+    from rt.estimation.models import HfltmFriction, HfltmInertia, hfltm_for
+
+    rng = np.random.default_rng(5)
+    model = HfltmFriction()
+    assert model.params[:12] == HfltmInertia.params and model.params[12:] == ("f_fl", "f_fr", "f_rl", "f_rr")
+    assert model.inputs == Hfltm.inputs + ("s_fl", "s_fr", "s_rl", "s_rr")
+    for _ in range(10):
+        P9, u6 = _random_case(rng)
+        P = np.column_stack([P9, rng.uniform(-300, 300, (P9.shape[0], 3)), rng.uniform(0, 300, (P9.shape[0], 4))])
+        u = np.concatenate([u6, rng.uniform(-1, 1, 4)])
+        out = np.empty((P.shape[0], 4))
+        Pb, ub = P.copy(), u.copy()
+        run = model.bind(Pb, ub, out)
+        run()
+        ref = model.predict(P, u)
+        np.testing.assert_allclose(out, ref, rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(ref, np.array([model.predict_scalar(p, u) for p in P]), rtol=1e-12, atol=1e-9)
+        want = HfltmInertia().predict(P[:, :12], u6) - P[:, 12:16] * u[6:10]
+        np.testing.assert_allclose(ref, want, rtol=1e-12, atol=1e-9)
+        ub[6:10] = -u[6:10]                 # the evaluator reads the sign buffer it was bound to
+        run()
+        np.testing.assert_allclose(out, model.predict(P, ub), rtol=1e-12, atol=1e-9)
+    u[6:10] = 0.0
+    np.testing.assert_allclose(model.predict(P, u), HfltmInertia().predict(P[:, :12], u[:6]), rtol=1e-14)
+    assert type(hfltm_for(16, 2.8, 1.5)) is HfltmFriction

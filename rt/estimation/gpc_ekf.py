@@ -62,7 +62,7 @@ import numpy as np
 from scipy.linalg import lapack
 
 from .gpc import GpcBasis
-from .models import Hfltm
+from .models import WARP, Hfltm
 
 __all__ = ["EstimatorFlag", "GpcEkfConfig", "EstimateResult", "RegressionGpcEkf", "hfltm_config"]
 
@@ -119,6 +119,8 @@ class GpcEkfConfig:
     conv_std: tuple[float, ...] = ()       # max std to call a parameter converged
     cond_max: float = 1e3
     nis_gate: float = math.inf             # NIS above this scales K by nis_gate / NIS (Huber-like)
+    meas_mode: tuple[float, ...] = ()      # v, per output: R = diag(meas_var) + v v^T (empty: none);
+    #                                        one output direction the model cannot predict (HFLTM: the warp)
 
     def __post_init__(self) -> None:
         n = len(self.prior_mean)
@@ -128,6 +130,7 @@ class GpcEkfConfig:
         set_(self, "prior_mean", _tup(self.prior_mean, n, "prior_mean"))
         set_(self, "prior_std", _tup(self.prior_std, n, "prior_std"))
         set_(self, "meas_var", tuple(float(v) for v in self.meas_var))
+        set_(self, "meas_mode", tuple(float(v) for v in self.meas_mode))
         defaults = {
             "c_add": 0.0, "rw_rate": 0.0, "lower": -math.inf, "upper": math.inf,
             "excite_rms_min": 0.0, "excite_inv_vif_min": 0.0, "conv_drift": math.inf, "conv_std": math.inf,
@@ -142,6 +145,8 @@ class GpcEkfConfig:
         checks = [
             ("prior_std", all(s >= 0 for s in self.prior_std), ">= 0"),
             ("meas_var", len(self.meas_var) > 0 and all(r > 0 for r in self.meas_var), "> 0"),
+            ("meas_mode", len(self.meas_mode) in (0, len(self.meas_var)) and all(map(math.isfinite, self.meas_mode)),
+             "empty or one finite value per output (as meas_var)"),
             ("dt_s", self.dt_s > 0, "> 0"),
             ("c_add", all(c >= 0 for c in self.c_add), ">= 0"),
             ("rw_rate", all(c >= 0 for c in self.rw_rate), ">= 0"),
@@ -172,10 +177,14 @@ class GpcEkfConfig:
         return GpcEkfConfig(**kw)
 
 
-def hfltm_config(mode: str = "seed", body_inertia: bool = False, **overrides: Any) -> GpcEkfConfig:
+def hfltm_config(mode: str = "seed", body_inertia: bool = False, strut_friction: bool = False,
+                 warp_std_N: float = 0.0, **overrides: Any) -> GpcEkfConfig:
     """Default HFLTM tuning; ``body_inertia`` gives the 12 parameters of
-    :class:`~rt.estimation.models.HfltmInertia` (the model follows from the count), and then a
-    per-parameter override of nine values is HFLTM's nine, the inertia terms keeping their defaults.
+    :class:`~rt.estimation.models.HfltmInertia`, and with ``strut_friction`` the 16 of
+    :class:`~rt.estimation.models.HfltmFriction` (the model follows from the count; friction
+    needs the inertia terms).  A per-parameter override of nine values is HFLTM's nine (of 12,
+    HfltmInertia's twelve), the added terms keeping their defaults.  ``warp_std_N`` gives the
+    strut forces' warp mode (:data:`~rt.estimation.models.WARP`) that standard deviation in R.
 
     ``seed``: Table 8.1 of the dissertation: PO 1, c = 1e-8 for the masses and
     1e-6 for the centre heights, R = 10 N^2 per strut; initial coefficients
@@ -219,19 +228,39 @@ def hfltm_config(mode: str = "seed", body_inertia: bool = False, **overrides: An
         conv_drift=(2.0,) * 4 + (0.05,) * 5,
         conv_std=(25.0,) * 4 + (0.25,) * 5,
     )
+    terms = []
+    if strut_friction and not body_inertia:
+        raise ValueError("strut_friction needs body_inertia (the 16-parameter model has both)")
     if body_inertia:
         # q_roll_f q_roll_r q_pitch (kg): prior 0 +- 100 kg, bounds +-1000 kg, a random walk of
         # 1 kg^2/s (they take up more than inertia and move with the drive), excited by 0.05 N/kg
         # (a rotational acceleration of about 0.1 m/s^2 between corners); Hammersley points
         # with Q = 2 are singular beyond 9 parameters, seeded random ones are not (cond 3.1)
-        extra = dict(prior_mean=0.0, prior_std=100.0, c_add=1e-8, rw_rate=1.0, lower=-1000.0, upper=1000.0,
-                     excite_rms_min=0.05, excite_inv_vif_min=0.0, conv_drift=10.0, conv_std=40.0)
-        for k, v in extra.items():
-            base[k] = tuple(base[k]) + (v,) * 3
-            # a vector of HFLTM's nine (a configuration written before the terms) keeps the terms' defaults
-            if k in overrides and not np.isscalar(overrides[k]) and len(overrides[k]) == len(Hfltm.params):
-                overrides = {**overrides, k: tuple(overrides[k]) + (v,) * 3}
+        terms.append((3, dict(prior_mean=0.0, prior_std=100.0, c_add=1e-8, rw_rate=1.0, lower=-1000.0,
+                              upper=1000.0, excite_rms_min=0.05, excite_inv_vif_min=0.0, conv_drift=10.0,
+                              conv_std=40.0)))
         base.update(points="random", seed=1)
+    if strut_friction:
+        # f_fl..f_rr (N): prior 100 +- 100 N, bounds 0..2000 N, a random walk of 0.1 N^2/s (a
+        # 1-sigma drift of 10 N per 1000 s: friction changes with wear and temperature, slowly;
+        # 1 N^2/s gave -13 % on rural seed 1 and -42..-57 % on urban seed 11 where 0.1 gives -5 and
+        # -36..-43 %), excited while the strut moves (RMS of the smooth sign 0.2: the sensitivity
+        # is -s_c, 0 at rest)
+        terms.append((4, dict(prior_mean=100.0, prior_std=100.0, c_add=1e-8, rw_rate=0.1, lower=0.0,
+                              upper=2000.0, excite_rms_min=0.2, excite_inv_vif_min=0.0, conv_drift=10.0,
+                              conv_std=40.0)))
+    n_base = len(Hfltm.params)
+    for count, extra in terms:
+        for k, v in extra.items():
+            base[k] = tuple(base[k]) + (v,) * count
+            # a vector of the model before these terms (a configuration written then) keeps their defaults
+            if k in overrides and not np.isscalar(overrides[k]) and len(overrides[k]) == n_base:
+                overrides = {**overrides, k: tuple(overrides[k]) + (v,) * count}
+        n_base += count
+    if not (warp_std_N >= 0.0 and math.isfinite(warp_std_N)):
+        raise ValueError(f"warp_std_N = {warp_std_N!r}: must be a finite value >= 0")
+    if warp_std_N > 0.0:
+        base["meas_mode"] = tuple(warp_std_N * w for w in WARP)
     base.update(overrides)
     return GpcEkfConfig(**base)
 
@@ -349,6 +378,11 @@ class RegressionGpcEkf:
         self._YhT = self._Yh.T
         self._Cyy = np.zeros((m, m))
         self._R = np.diag(cfg.meas_var)
+        # R's extra direction, R = diag(meas_var) + v v^T: added to C_yy + R, and in sqrt mode
+        # one more row v^T K^T of the Joseph product (the C step does the same)
+        self._mode = np.asarray(cfg.meas_mode, dtype=float) if any(cfg.meas_mode) else None
+        if self._mode is not None:
+            self._R += np.outer(self._mode, self._mode)
         self._Sf = np.zeros((m, m), order="F")      # C_yy + R, then its Cholesky factor
         # dposv solves S [K^T | w] = [C_py^T | nu] in one call: K^T and S^-1 nu
         self._B = np.zeros((m, n + 1), order="F")
@@ -370,10 +404,12 @@ class RegressionGpcEkf:
         self._ones_h = np.ones(S - 1)
         if self._sqrt:
             # Joseph form as one product: P' = Z^T Z, Z = [(I-KH) factor ; sqrt(R) K^T]
-            self._Z = np.zeros((S - 1 + m + n, n))
+            e = 0 if self._mode is None else 1
+            self._Z = np.zeros((S - 1 + m + e + n, n))
             self._Ztop = self._Z[:S - 1]
             self._Zmid = self._Z[S - 1:S - 1 + m]
-            self._Z[S - 1 + m:] = np.diag(np.sqrt(np.asarray(cfg.rw_rate) * cfg.dt_s))
+            self._Zmode = self._Z[S - 1 + m] if e else None
+            self._Z[S - 1 + m + e:] = np.diag(np.sqrt(np.asarray(cfg.rw_rate) * cfg.dt_s))
             self._ZT = self._Z.T
             self._DsqrtR = np.diag(np.sqrt(np.asarray(cfg.meas_var)))
             self._Pc = np.zeros((n, n))
@@ -556,6 +592,8 @@ class RegressionGpcEkf:
         if self._sqrt:
             sub(self._hi, self._dhi, out=self._Ztop)                     # (I - KH) factor
             dot(self._DsqrtR, self._KT, out=self._Zmid)                  # sqrt(R) K^T
+            if self._Zmode is not None:
+                dot(self._mode, self._KT, out=self._Zmode)               # v^T K^T
             # Z = [(I-KH) factor; sqrt(R) K^T; sqrt(Q dt)]:  Z^T Z = (I-KH)P(I-KH)^T + K R K^T + Q dt
             dot(self._ZT, self._Z, out=self._Pc)
             np.sqrt(self._Pc_diag, out=r.std)

@@ -36,6 +36,8 @@ __all__ = [
     "CORNERS",
     "Hfltm",
     "HfltmInertia",
+    "HfltmFriction",
+    "WARP",
     "hfltm_for",
     "Mltm",
     "Ltm",
@@ -252,13 +254,65 @@ class HfltmInertia(Hfltm):
         return run
 
 
+#: the strut forces' warp mode (fl, fr, rl, rr), unit length: a force pattern that neither
+#: moves nor turns the body, so the body's accelerations cannot predict it (it is the
+#: suspension's twist, statically indeterminate); ``[estimator] warp_std_N`` gives it its variance
+WARP = (0.5, -0.5, -0.5, 0.5)
+
+
+@dataclass(frozen=True)
+class HfltmFriction(HfltmInertia):
+    """:class:`HfltmInertia` with per-corner strut friction (issue 17): n = 16, the twelve and
+    ``f_fl f_fr f_rl f_rr`` (N), Coulomb friction the load cell does not see::
+
+        F_c = HfltmInertia_c - f_c s_c,     s_c = tanh(v_c / SIGN_VEL_MPS)
+
+    with ``v_c`` the strut's compression velocity (the mapping's strut-velocity filter), given
+    as four more inputs ``s_fl..s_rr`` that the pipeline computes before the estimator's step.
+    The body feels the strut's whole force, spring, damper and friction; the load cell sits
+    beside the friction and reads the rest, so the model's prediction of the cell is the
+    body's force less the friction, which opposes the compression velocity.  ``s`` is a smooth
+    sign: at the strut-velocity filter's noise (a few cm/s) a sharp sign would follow the noise.
+    """
+
+    params = HfltmInertia.params + ("f_fl", "f_fr", "f_rl", "f_rr")
+    param_units = HfltmInertia.param_units + ("N", "N", "N", "N")
+    inputs = Hfltm.inputs + ("s_fl", "s_fr", "s_rl", "s_rr")
+    #: tanh scale of the friction's sign model (m/s); chosen on rural seed 1 (README "Strut friction")
+    SIGN_VEL_MPS = 0.06
+    #: per corner, the friction parameter's index
+    _FRICTION = (12, 13, 14, 15)
+
+    def predict(self, P: np.ndarray, u: np.ndarray) -> np.ndarray:
+        P = np.atleast_2d(P)
+        return super().predict(P[:, :12], u[:6]) - P[:, 12:16] * u[6:10]
+
+    def predict_scalar(self, p: np.ndarray, u: np.ndarray) -> list[float]:
+        y = super().predict_scalar(p[:12], u[:6])
+        return [y[c] - float(p[f]) * float(u[6 + c]) for c, f in enumerate(self._FRICTION)]
+
+    def bind(self, P: np.ndarray, u: np.ndarray, out: np.ndarray) -> Callable[[], None]:
+        """:meth:`HfltmInertia.bind` on the first twelve columns, then the friction in place."""
+        base = super().bind(P[:, :12], u[:6], out)
+        Pf, s = P[:, 12:16], u[6:10]
+        extra = np.empty_like(out)
+        mul, sub = np.multiply, np.subtract
+
+        def run() -> None:
+            base()
+            mul(Pf, s, out=extra)
+            sub(out, extra, out=out)
+        return run
+
+
 def hfltm_for(n_params: int, wheelbase_m: float, track_m: float) -> Hfltm:
-    """The HFLTM a filter configuration of ``n_params`` parameters is for (9 or 12)."""
-    for cls in (Hfltm, HfltmInertia):
+    """The HFLTM a filter configuration of ``n_params`` parameters is for (9, 12 or 16)."""
+    for cls in (Hfltm, HfltmInertia, HfltmFriction):
         if n_params == len(cls.params):
             return cls(wheelbase_m=wheelbase_m, track_m=track_m)
-    raise ValueError(f"an HFLTM has {len(Hfltm.params)} parameters, or {len(HfltmInertia.params)} with "
-                     f"body inertia; the estimator configuration has {n_params}")
+    raise ValueError(f"an HFLTM has {len(Hfltm.params)} parameters, {len(HfltmInertia.params)} with "
+                     f"body inertia, or {len(HfltmFriction.params)} with body inertia and strut friction; "
+                     f"the estimator configuration has {n_params}")
 
 
 @dataclass(frozen=True)

@@ -429,7 +429,8 @@ class NormalForceMapping:
 
     def map(self, sf_N, az_unsprung_mps2, disp_m, ax_mps2, ay_mps2, sprung_mass_kg, a_m, l_m,
             dt_s: float = 0.001, yaw_rate_radps: float | None = None,
-            az_body_mps2: np.ndarray | None = None, body_acc_mps2: np.ndarray | None = None) -> np.ndarray:
+            az_body_mps2: np.ndarray | None = None, body_acc_mps2: np.ndarray | None = None,
+            strut_vel_mps: np.ndarray | None = None) -> np.ndarray:
         """Normal forces (N, 4) into ``self.result.force_N``.
 
         The same sum as ``features(...) @ coef`` per wheel, with ax, ay moved to the CG by
@@ -437,8 +438,11 @@ class NormalForceMapping:
         is three times faster than numpy calls.  ``az_body_mps2`` selects the strut-velocity
         filter that uses both accelerometers; ``body_acc_mps2`` (the strut-top
         accelerometers, always read) gives the lever arm's roll and pitch accelerations.
+        ``strut_vel_mps``: this step's :meth:`strut_velocity`, when the caller has already run it
+        (the pipeline does, before the estimator, whose friction terms read it); else it runs here.
         """
-        vel = self.strut_velocity(disp_m, dt_s, az_body_mps2, az_unsprung_mps2)
+        vel = strut_vel_mps if strut_vel_mps is not None else \
+            self.strut_velocity(disp_m, dt_s, az_body_mps2, az_unsprung_mps2)
         racc = self.yaw_acceleration(yaw_rate_radps, dt_s)
         if self.lever.on and body_acc_mps2 is not None:
             ax_mps2, ay_mps2 = acc_at_cg(ax_mps2, ay_mps2, math.nan if yaw_rate_radps is None else yaw_rate_radps,
