@@ -19,16 +19,17 @@ import re
 import struct
 from typing import Any
 
-from .estimation.models import HfltmInertia
+from .estimation.models import HfltmFriction
 
 __all__ = ["SCHEMA_VERSION", "KINDS", "encode", "decode", "KEYS", "HEADER", "field_codes"]
 
-SCHEMA_VERSION = 3                # 2: health carries the NIS gated fraction and the model-adequacy flag;
-                                  # 3: estimates carry the body-inertia terms (NaN when not estimated)
+SCHEMA_VERSION = 4                # 2: health carries the NIS gated fraction and the model-adequacy flag;
+                                  # 3: estimates carry the body-inertia terms (NaN when not estimated);
+                                  # 4: and the strut friction (f_fl..f_rr, N)
 HEADER = struct.Struct("<2sBBIq")
 MAGIC = b"RT"
 
-PARAMS = HfltmInertia.params             # the most an estimator has; a 9-parameter one sends NaN for the rest
+PARAMS = HfltmFriction.params            # the most an estimator has (16); a smaller one sends NaN for the rest
 CORNERS = ("fl", "fr", "rl", "rr")
 GROUPS = ("STRUT_FL", "STRUT_FR", "STRUT_RL", "STRUT_RR", "IMU_MOTION", "IMU_AUX", "VEHICLE_SPEED")
 

@@ -203,10 +203,13 @@ def test_record_receives_every_stream_at_its_rate_in_drive_time(published):
     h = hs[-1]
     assert h["strut_fl_ok"] > 25_000 and h["diag_put_errors"] == 0 and h["stale_mask"] == 0
     assert published["diag"].put_errors == 0
-    # the NIS health: the last 10 s of the lap gate far more than 5 % (the model lacks strut
-    # friction, issue 17), and the whole run's fraction is the estimator's own outliers / steps
+    # and the strut friction (schema 4)
+    assert last["f_rr_mean"] == pytest.approx(ctrl.pipe.result.estimate.mean[15], abs=1.0)
+    # the NIS health: the gated fraction over the last 10 s (0.045 on this lap with strut friction
+    # and the warp mode, 0.3 without), the flag set exactly above the documented 5 %, and the whole
+    # run's fraction is the estimator's own outliers / steps
     e = ctrl.pipe.result.estimate
-    assert 0.05 < h["nis_gated_frac"] < 1.0 and h["model_inadequate"] == 1, h
+    assert 0.0 < h["nis_gated_frac"] < 1.0 and h["model_inadequate"] == int(h["nis_gated_frac"] > 0.05), h
     fracs = [r["nis_gated_frac"] for r in hs if r["nis_gated_frac"] is not None]   # NaN (no steps yet): null
     assert len(fracs) >= 20 and max(fracs) >= e.outliers / e.steps
 

@@ -2,6 +2,7 @@
 where it is reported (rt analyze, the run summary, the diagnostics' health stream)."""
 from __future__ import annotations
 
+import dataclasses
 import math
 import pathlib
 
@@ -9,6 +10,7 @@ import numpy as np
 import pytest
 
 from rt.config import ControllerConfig, vehicle_from_sidecar
+from rt.estimation import hfltm_config
 from rt.estimation.health import INADEQUATE_FRAC, GatedFraction, windowed_fraction
 from rt.logio import read_log
 
@@ -44,8 +46,10 @@ def test_threshold_and_bad_settings():
 
 @pytest.mark.parametrize("backend", ["numpy", "compiled"])
 def test_analyze_reports_the_gated_fraction_from_the_estimators_own_counters(backend):
-    """On the simulator's lap (strut friction, dynamic indices not 1) the model gates far more than
-    5 % of steps: rt analyze says so; the fraction is the estimator's outliers / steps."""
+    """rt analyze's gated fraction is the estimator's outliers / steps, and the verdict is that
+    fraction against the documented 5 %: on the simulator's lap (strut friction, dynamic indices
+    not 1) the shipped model gates about 6 % (issue 17's 5 % not yet met), and plain HFLTM (no
+    body inertia, no friction, no warp mode) far more than 10 %: inadequate."""
     from rt import kernel
     from rt.pipeline import Pipeline
     from rt.tools.analysis.analyze import analyze
@@ -73,8 +77,11 @@ def test_analyze_reports_the_gated_fraction_from_the_estimators_own_counters(bac
     assert h["threshold"] == INADEQUATE_FRAC and h["window_s"] == 10.0
     assert run.outliers[-1] > 0 and run.steps[-1] > 0
     assert h["gated_frac"] == pytest.approx((run.outliers[-1] - run.outliers[0]) / (run.steps[-1] - run.steps[0]))
-    assert h["gated_frac"] > 0.10 and h["model_adequate"] is False and h["windowed_max"] >= h["gated_frac"]
+    assert h["model_adequate"] is (h["gated_frac"] <= INADEQUATE_FRAC) and h["windowed_max"] >= h["gated_frac"]
     assert np.all(np.diff(run.steps) >= 0) and np.all(np.diff(run.outliers) >= 0)
+    plain = analyze(log, dataclasses.replace(cfg, estimator=hfltm_config("sqrt")), backend=backend, progress=False)
+    hp = plain.scores[next(iter(plain.runs))]["nis_health"]
+    assert hp["gated_frac"] > 0.10 and hp["model_adequate"] is False and hp["gated_frac"] > h["gated_frac"]
 
 
 def test_diag_watch_shows_the_model_health(monkeypatch, capsys):

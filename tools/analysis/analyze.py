@@ -28,14 +28,29 @@ from typing import Any
 import numpy as np
 
 from rt.config import ConfigError, ControllerConfig, load_config, vehicle_from_sidecar
-from rt.estimation import Hfltm, HfltmInertia
+from rt.estimation import Hfltm, HfltmFriction
 from rt.estimation.rls import HfltmRls
 from rt.logio import CORNERS, DriveLog, LogError, read_log, sidecar_path, write_log
 from rt.kernel import BACKENDS
 from rt.layout import REC
 from rt.pipeline import Pipeline
 
-PARAMS = HfltmInertia.params          # an estimator without the body-inertia terms leaves their columns NaN
+# the most an estimator has (16: body inertia and strut friction); a smaller one leaves the rest NaN
+PARAMS, UNITS = HfltmFriction.params, HfltmFriction.param_units
+
+
+def friction_truth(log) -> dict[str, float]:
+    """Per corner, the mean |friction| the simulator applied while the strut moved (|F| above half
+    its largest): what a symmetric Coulomb estimate should find.  Empty for a log without it."""
+    out = {}
+    for c in CORNERS:
+        f = log.columns.get(f"true_strut_friction_{c}_N")
+        if f is None or not np.isfinite(f).any():
+            continue
+        a = np.abs(f[np.isfinite(f)])
+        if a.max() > 0:
+            out[c] = float(a[a > 0.5 * a.max()].mean())
+    return out
 
 
 @dataclass
@@ -228,6 +243,14 @@ def score(log: DriveLog, run: EstimatorRun, first: int, warmup_s: float = 10.0) 
     }
     if fin.size > 9 and np.isfinite(fin[9:12]).all():
         s["estimates"]["body_inertia_kg"] = dict(zip(PARAMS[9:12], map(float, fin[9:12])))
+    if fin.size > 12 and np.isfinite(fin[12:16]).all():
+        s["estimates"]["strut_friction_N"] = dict(zip(CORNERS, map(float, fin[12:16])))
+        s["estimates"]["strut_friction_std_N"] = dict(zip(CORNERS, map(float, run.std[-1][12:16])))
+        ft = friction_truth(log)
+        if ft:
+            s["strut_friction_true_N"] = ft
+            s["strut_friction_err_pct"] = {c: 100.0 * (s["estimates"]["strut_friction_N"][c] - v) / v
+                                           for c, v in ft.items()}
     truth = truth_series(log)
     if truth:
         idx = np.searchsorted(t, run.t_s)
@@ -251,6 +274,11 @@ def score(log: DriveLog, run: EstimatorRun, first: int, warmup_s: float = 10.0) 
                 **{f"{k[0]}_max_abs_cm": float(100.0 * np.nanmax(np.abs(run.geometry[k] - truth[k][idx])[late]))
                    for k in ("a_m", "l_m") if k in truth},
             }
+            ft = friction_truth(log) if run.mean.shape[1] > 12 and np.isfinite(run.mean[late, 12]).all() else {}
+            if ft:                  # each corner's friction estimate against its truth, over the run too
+                s["error_rms"]["strut_friction_pct"] = {
+                    c: float(100.0 * np.sqrt(np.mean(((run.mean[late, 12 + i] - ft[c]) / ft[c]) ** 2)))
+                    for i, c in enumerate(CORNERS) if c in ft}
         rel = np.abs(m_est - m_true) / m_true
         outside = np.nonzero(~(rel <= 0.02))[0]
         if outside.size == 0:
@@ -385,7 +413,7 @@ def write_estimates(a: Analysis, path: Path) -> Path:
     # the parameters this estimator has (a record's columns beyond them are NaN)
     have = [(i, p) for i, p in enumerate(PARAMS[:run.mean.shape[1]]) if np.isfinite(run.mean[:, i]).any()]
     for i, p in have:
-        unit = "m" if p.startswith("h_") else "kg"
+        unit = UNITS[i]
         cols[f"{p}_{unit}"] = run.mean[:, i]
         cols[f"{p}_std_{unit}"] = run.std[:, i]
     for key, val in run.geometry.items():
@@ -629,6 +657,12 @@ def print_report(a: Analysis, file=None) -> None:
     row("first critical (s)", lambda s: s["warnings"]["first_critical_s"], "{:.2f}")
     row("warning lead on lift (s)", lambda s: s["warning_lead_s"], "{:.2f}")
     row("false warnings", lambda s: s["warnings"]["false_warnings"], "{}")
+    for c in CORNERS:
+        row(f"strut friction {c} (N)", lambda s, c=c: s["estimates"]["strut_friction_N"][c], "{:.0f}")
+    for c in CORNERS:
+        row(f"strut friction error {c} (%)", lambda s, c=c: s["strut_friction_err_pct"][c], "{:+.0f}")
+    for c in CORNERS:
+        row(f"friction error RMS {c} (%)", lambda s, c=c: s["error_rms"]["strut_friction_pct"][c], "{:.0f}")
     row("NIS gated (% of steps)", lambda s: 100.0 * s["nis_health"]["gated_frac"], "{:.1f}")
     row("NIS gated, worst 10 s (%)", lambda s: 100.0 * s["nis_health"]["windowed_max"], "{:.1f}")
     row("model adequate (<= 5 %)", lambda s: {True: "yes", False: "NO"}[s["nis_health"]["model_adequate"]], "{}")

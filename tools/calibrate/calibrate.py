@@ -13,6 +13,7 @@ the estimator's starting point, into a controller TOML -- or refuses (:func:`run
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -248,6 +249,9 @@ def write_toml(path: Path, cfg: ControllerConfig, coef: np.ndarray, pipe: Pipeli
         "[estimator]",
         f"mode = {cfg.estimator.mode!r}",
         f"body_inertia = {'true' if cfg.estimator.n_params > 9 else 'false'}",
+        f"strut_friction = {'true' if cfg.estimator.n_params > 12 else 'false'}",
+        # WARP has unit length: the mode vector's length is the configured standard deviation
+        f"warp_std_N = {math.hypot(*cfg.estimator.meas_mode) if cfg.estimator.meas_mode else 0.0!r}",
         "# the calibration run's final estimates, as the starting point",
         "prior_mean = [" + ", ".join(f"{v:.4f}" for v in est.mean) + "]",
         "prior_std = [" + ", ".join(["30.0"] * 4 + ["0.3"] * 5 + [f"{v!r}" for v in cfg.estimator.prior_std[9:]]) + "]",

@@ -107,16 +107,9 @@ def config(terms: int, dt: float, fixed_q=None):
 
 
 def friction_truth(log) -> dict:
-    """Per corner, the mean |friction| the simulator applied while the strut moved (|F| above half
-    its largest): what a symmetric Coulomb estimate should find.  Empty for a log without it."""
-    out = {}
-    for x in C:
-        f = log.columns.get(f"true_strut_friction_{x}_N")
-        if f is None or not np.isfinite(f).any():
-            continue
-        a = np.abs(f[np.isfinite(f)])
-        out[f"f_{x}"] = round(float(a[a > 0.5 * a.max()].mean()), 1)
-    return out
+    """rt analyze's truth (:func:`tools.analysis.analyze.friction_truth`), keyed ``f_<corner>``."""
+    from rt.tools.analysis.analyze import friction_truth as truth
+    return {f"f_{c}": round(v, 1) for c, v in truth(log).items()}
 
 
 def run(path: str, terms: int, v0: float = 0.01, fixed_q=None, rls_tau_s: float = 100.0) -> dict:
