@@ -148,10 +148,13 @@ def compute_lockstep(backend: str) -> dict:
         return np.array(out[100:]) / 1e3
 
     base_us = step_us(pipe)
-    # the same step without the body-inertia terms (9 parameters, [estimator] body_inertia = false)
+    # the same step with fewer model terms: without strut friction (12 parameters, [estimator]
+    # strut_friction = false) and without the body-inertia terms too (9, body_inertia = false)
     import dataclasses
 
     from rt.estimation import hfltm_config
+    base12_us = step_us(Pipeline(dataclasses.replace(cfg, estimator=hfltm_config("sqrt", body_inertia=True)),
+                                 backend=backend))
     base9_us = step_us(Pipeline(dataclasses.replace(cfg, estimator=hfltm_config("sqrt", body_inertia=False)),
                                 backend=backend))
     print(f"1. per-tick compute, full sensor traffic (5 frames/tick), lockstep on the virtual bus; "
@@ -159,8 +162,11 @@ def compute_lockstep(backend: str) -> dict:
     print(f"   controller tick (drain+decode+estimate+map+stability+encode+send): {_pct(tick_us)}")
     print(f"   the same, frames handed over as tuples (raw-socket path, no syscall): {_pct(list_us)}")
     print(f"   baseline, Pipeline.step alone on the same rows:                     {_pct(base_us)}")
-    print(f"   the same without the body-inertia terms (9 parameters):              {_pct(base9_us)}"
-          f"   (12/9: p50 {np.percentile(base_us, 50) / np.percentile(base9_us, 50):.2f}; target p50 <= 10 us)")
+    p50 = lambda x: np.percentile(x, 50)                                   # noqa: E731
+    print(f"   the same without strut friction (12 parameters):                     {_pct(base12_us)}")
+    print(f"   the same without the body-inertia terms too (9 parameters):          {_pct(base9_us)}"
+          f"   ({pipe.estimator.n}/12: p50 {p50(base_us) / p50(base12_us):.2f}, {pipe.estimator.n}/9: "
+          f"{p50(base_us) / p50(base9_us):.2f}; target p50 <= 10 us)")
     print(f"   ratio tick/baseline: p50 {np.percentile(tick_us, 50) / np.percentile(base_us, 50):.2f}, "
           f"p99 {np.percentile(tick_us, 99) / np.percentile(base_us, 99):.2f}   (target compute p99 <= 150 us)")
     return {"tick": tick_us, "list": list_us, "pipe": base_us}
