@@ -66,6 +66,7 @@ typedef struct {
     double *Pm, *Pa, *Pl, *F3;         /* N, N, N, N*4 */
     /* mapping */
     double mc[4][NF];
+    double fgain[4];                    /* MappingConfig.friction_gain: share of the estimated f_c s_c */
     double h_s, unsprung[4];
     double lever[6];                    /* ImuLever.as_array: on, x, y, z, front and rear accelerometer spacing */
     double acc_cg[2];                   /* the last step's ax, ay at the CG (NormalForceMapping.acc_cg) */
@@ -746,6 +747,8 @@ static void mapping_map(Kernel *k, const double *azu, const double *disp, double
         k->force[i] = c[0] * sf[i] + c[1] * sf[j] + c[2] * az[i] + c[3] * az[j] + c[4] * ro + c[5] * pitch[i]
                       + c[6] * ro * eh + c[7] * ro * er + c[8] * fr[i] + c[9] * racc + c[10] * share[i] * phi_g
                       + c[11] * tw[i] + c[12] * ul * ay + c[13];
+        if (k->n == N_PARAMS_FRICTION)  /* the estimator's friction force, where the description has none */
+            k->force[i] += k->fgain[i] * (k->coef[ROW_F[i]] * k->u[6 + i]);
     }
 }
 
@@ -1083,6 +1086,8 @@ static int Kernel_init(Kernel *k, PyObject *args, PyObject *kw)
     const double *mc, *unspr;
     if (spec_buf(k, spec, "map_coef", 4 * NF, 8, 0, &p)) return -1;
     mc = p;
+    if (spec_buf(k, spec, "map_friction_gain", 4, 8, 0, &p)) return -1;
+    memcpy(k->fgain, p, sizeof(double) * 4);
     if (spec_buf(k, spec, "unsprung", 4, 8, 0, &p)) return -1;
     unspr = p;
     if (spec_buf(k, spec, "imu_lever", 6, 8, 0, &p)) return -1;

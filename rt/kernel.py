@@ -116,7 +116,8 @@ def make_kernel(pipe: "Pipeline"):
         "entries": pipe._entries, "sc": pipe._sc,
         # pipeline, mapping and monitor constants
         "L": float(veh.wheelbase_m), "B": float(veh.track_m), "std_limit": pipe._std_limit,
-        "dt_nom": float(cfg.dt_s), "map_coef": f64(mp.coef), "unsprung": f64(veh.unsprung_mass_kg),
+        "dt_nom": float(cfg.dt_s), "map_coef": f64(mp.coef), "map_friction_gain": f64(mp.friction_gain),
+        "unsprung": f64(veh.unsprung_mass_kg),
         "imu_lever": f64(mp.lever.as_array()),
         "h_s": float(mp.config.h_s_m),
     }

@@ -17,7 +17,7 @@ from rt.config import ControllerConfig, load_config, vehicle_from_sidecar
 from rt.estimation import hfltm_config
 from rt.logio import read_log
 from rt.pipeline import Pipeline
-from rt.stability.mapping import Chassis
+from rt.stability.mapping import FEATURES, Chassis
 from rt.tools.analysis.analyze import analyze
 
 DATA = pathlib.Path(__file__).parent / "data"
@@ -370,3 +370,35 @@ def test_the_friction_terms_read_this_steps_strut_velocity_in_both_backends():
                 assert p.result.estimate.excited[12:16].any()       # the struts move: the terms learn
         p.step(U[3000], Z[3000], A[3000], None, dt, True, float(Y[3000]))
         assert not p.estimator.u[6:10].any(), backend
+
+
+def test_an_axle_without_a_described_friction_takes_the_estimators_in_both_backends():
+    """The uncalibrated mapping's friction: the description's strut_friction_*_N where given;
+    on an axle without one, the estimator's friction force f_c s_c in the share a described
+    friction would have ((1 + s_tr/B)/2 on a beam axle), the same in both backends, and on the
+    lap it brings the normal forces closer to the wheel-force truth than no friction at all."""
+    log = read_log(DATA / "lap_30s.csv.gz")
+    cfg, dt = _config(log)
+    veh = cfg.vehicle
+    both = (("suspension_rear", "beam"), ("spring_track_rear_m", 1.2), ("strut_friction_front_N", 138.0),
+            ("strut_friction_rear_N", 138.0))
+    assert dataclasses.replace(veh, chassis=Chassis(both)).mapping().friction_gain == (0.0,) * 4
+    front_only = dataclasses.replace(veh, chassis=Chassis(both[:3])).mapping()
+    assert front_only.friction_gain == (0.0, 0.0) + ((1 + 1.2 / veh.track_m) / 2,) * 2     # the rear's, beam
+    assert front_only.coef[0][FEATURES.index("friction")] == 138.0                     # the front's described
+    # this log's sidecar describes no friction (independent corners): the estimate, all of it
+    assert veh.mapping().friction_gain == (1.0,) * 4 == cfg.mapping.friction_gain
+    pn, pc = Pipeline(cfg, backend="numpy"), Pipeline(cfg, backend="compiled")
+    U, Z, A, D, Y = _rows(log)
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(log.n_rows), every_check=7)
+    truth = np.column_stack([log.columns[f"true_tire_fz_{x}_N"] for x in C])
+    rms = {}
+    for name, gain in (("estimate", cfg.mapping.friction_gain), ("none", (0.0,) * 4)):
+        p = Pipeline(dataclasses.replace(cfg, mapping=dataclasses.replace(cfg.mapping, friction_gain=gain)))
+        err = []
+        for k in range(log.n_rows):
+            p.step(U[k], Z[k], A[k], D[k], dt, True, float(Y[k]))
+            if k >= 5000:
+                err.append(p.result.normal_force_N - truth[k])
+        rms[name] = np.sqrt(np.mean(np.square(err), axis=0))
+    assert np.all(rms["estimate"] < rms["none"]), rms

@@ -265,14 +265,26 @@ class MappingConfig:
     source: str = "vehicle description (uncalibrated)"
     calibrated: bool = False               # a validated rt calibrate fit; False sets MAP_UNCALIBRATED
     defaulted: tuple[str, ...] = ()        # [vehicle] keys of the description left at their defaults
+    #: per wheel, the share of the estimator's strut-friction force (HfltmFriction: f_c s_c) the
+    #: wheel's normal force takes; nonzero on an axle whose friction the description does not
+    #: give (the uncalibrated mapping then uses the estimate); () or zeros: none
+    friction_gain: tuple[float, ...] = ()
 
     @staticmethod
     def physical(chassis: Chassis, wheelbase_m: float, track_m: float,
                  unsprung_mass_kg: tuple[float, float, float, float]) -> "MappingConfig":
         missing = chassis.defaulted
         src = "vehicle description (uncalibrated" + (f"; defaulted: {', '.join(missing)})" if missing else ")")
+        # an axle without a described friction takes the estimator's, with the share a described
+        # one would have (the friction coefficient per newton of strut friction)
+        per_newton = physical_coefficients(Chassis(tuple(kv for kv in chassis.values if not kv[0].startswith(
+            "strut_friction_")) + (("strut_friction_front_N", 1.0), ("strut_friction_rear_N", 1.0))),
+            wheelbase_m, track_m, unsprung_mass_kg)
+        fi = FEATURES.index("friction")
+        gain = tuple(0.0 if f"strut_friction_{'front' if i < 2 else 'rear'}_N" in chassis.given else per_newton[i][fi]
+                     for i in range(4))
         return MappingConfig(coef=physical_coefficients(chassis, wheelbase_m, track_m, unsprung_mass_kg),
-                             source=src, defaulted=missing)
+                             source=src, defaulted=missing, friction_gain=gain)
 
     @staticmethod
     def dissertation(unsprung_mass_kg: tuple[float, float, float, float], h_rc_m: float = 0.57,
@@ -289,6 +301,8 @@ class MappingConfig:
                              f"({', '.join(FEATURES)}), got shape {arr.shape}")
         if not 0.01 < self.h_s_m < 2.0:
             raise ValueError(f"mapping h_s_m = {self.h_s_m}: must be in (0.01, 2) m")
+        if len(self.friction_gain) not in (0, 4) or not all(map(math.isfinite, self.friction_gain)):
+            raise ValueError(f"mapping friction_gain must be empty or 4 finite numbers, got {self.friction_gain!r}")
         return self
 
 
@@ -362,6 +376,7 @@ class NormalForceMapping:
         self._tmp = np.zeros((4, N_FEATURES))
         self._ones = np.ones(N_FEATURES)
         self._coef_rows = [list(map(float, row)) for row in self.coef]
+        self.friction_gain = tuple(float(g) for g in (config.friction_gain or (0.0,) * 4))
         self._prev_d = np.zeros(4)
         self._dv = np.zeros(4)
         self._vel = np.zeros(4)
@@ -430,7 +445,7 @@ class NormalForceMapping:
     def map(self, sf_N, az_unsprung_mps2, disp_m, ax_mps2, ay_mps2, sprung_mass_kg, a_m, l_m,
             dt_s: float = 0.001, yaw_rate_radps: float | None = None,
             az_body_mps2: np.ndarray | None = None, body_acc_mps2: np.ndarray | None = None,
-            strut_vel_mps: np.ndarray | None = None) -> np.ndarray:
+            strut_vel_mps: np.ndarray | None = None, friction_force_N: list[float] | None = None) -> np.ndarray:
         """Normal forces (N, 4) into ``self.result.force_N``.
 
         The same sum as ``features(...) @ coef`` per wheel, with ax, ay moved to the CG by
@@ -440,6 +455,9 @@ class NormalForceMapping:
         accelerometers, always read) gives the lever arm's roll and pitch accelerations.
         ``strut_vel_mps``: this step's :meth:`strut_velocity`, when the caller has already run it
         (the pipeline does, before the estimator, whose friction terms read it); else it runs here.
+        ``friction_force_N``: the estimator's strut-friction force per strut (``f_c s_c``), which
+        an axle with a ``friction_gain`` adds in that share (the uncalibrated mapping's friction
+        where the description gives none).
         """
         vel = strut_vel_mps if strut_vel_mps is not None else \
             self.strut_velocity(disp_m, dt_s, az_body_mps2, az_unsprung_mps2)
@@ -473,13 +491,16 @@ class NormalForceMapping:
         out = self.result.force_N
         C = self._coef_rows
         ul = self._ulat
+        fg = self.friction_gain
+        ff = friction_force_N if friction_force_N is not None else (0.0, 0.0, 0.0, 0.0)
         for i in range(4):
             c = C[i]
             j = PARTNER[i]
             ro = roll[i]
             out[i] = (c[0] * sf[i] + c[1] * sf[j] + c[2] * azu[i] + c[3] * azu[j] + c[4] * ro
                       + c[5] * pitch[i] + c[6] * ro * eh + c[7] * ro * er + c[8] * fr[i] + c[9] * racc
-                      + c[10] * share[i] * phi_g + c[11] * tw[i] + c[12] * ul[i] * ay_mps2 + c[13])
+                      + c[10] * share[i] * phi_g + c[11] * tw[i] + c[12] * ul[i] * ay_mps2 + c[13]
+                      + fg[i] * ff[i])
         return out
 
     def band(self, sf_N, az_unsprung_mps2, disp_m, ax_mps2, ay_mps2, sprung_kg: np.ndarray,
