@@ -53,9 +53,10 @@ _RING = 1 << 16                 # ticks kept for the timing percentiles (65 s at
 #: the longest step handed to the pipeline; a longer gap (a stalled process) is taken as
 #: one nominal step: by then every input is stale and the estimator frozen anyway
 _DT_MAX_S = 0.25
-#: first-send offsets (s): no two outputs ever fall due on the same tick (cycles 20/50/100/100/100 ms)
+#: the output frames and their first-send offsets (s): no two outputs ever fall due on the same
+#: tick (cycles 20/50/100/100/1000/100 ms)
 OUTPUT_PHASE_S = {"STABILITY": 0.0, "NORMAL_FORCES": 0.003, "ESTIMATES_MASS": 0.007, "ESTIMATES_GEOMETRY": 0.013,
-                  "CONTROLLER_STATUS": 0.017}
+                  "ESTIMATES_FRICTION": 0.019, "CONTROLLER_STATUS": 0.017}
 
 
 @dataclass
@@ -205,7 +206,7 @@ class Controller:
         self.outputs = {n: _Output(self.codec[n], self.codec[n].cycle_s, ph) for n, ph in OUTPUT_PHASE_S.items()}
         self._fill = {"STABILITY": self._fill_stability, "NORMAL_FORCES": self._fill_forces,
                       "ESTIMATES_MASS": self._fill_mass, "ESTIMATES_GEOMETRY": self._fill_geometry,
-                      "CONTROLLER_STATUS": self._fill_status}
+                      "ESTIMATES_FRICTION": self._fill_friction, "CONTROLLER_STATUS": self._fill_status}
         self._out_list = [(o, self._fill[n]) for n, o in self.outputs.items()]
         self._own_ids = frozenset(o.codec.frame_id for o in self.outputs.values())
         self._stop = False
@@ -398,6 +399,16 @@ class Controller:
         v[0], v[1], v[2], v[3], v[4] = m[4], m[5], m[6], m[7], m[8]
         c = r.converged.tolist()
         v[5] = int(all(c[4:9]))
+
+    def _fill_friction(self, v: list) -> None:
+        r = self.pipe.result.estimate
+        if not self._started or r.mean.size <= 12:      # not started, or a model without friction
+            v[:] = [math.nan] * 5 + [0]
+            return
+        m, s = r.mean.tolist(), r.std.tolist()
+        v[0], v[1], v[2], v[3] = m[12], m[13], m[14], m[15]
+        v[4] = max(s[12:16])
+        v[5] = int(all(r.converged.tolist()[12:16]))
 
     def _fill_status(self, v: list) -> None:
         st = self.stats

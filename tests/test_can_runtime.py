@@ -21,7 +21,7 @@ from rt.cli import main
 from rt.config import BusConfig, ControllerConfig, vehicle_from_sidecar
 from rt.drivers.codec import Codec, RxStatus
 from rt.logio import read_log
-from rt.runtime import STALE_BITS, Controller
+from rt.runtime import OUTPUT_PHASE_S, STALE_BITS, Controller
 from rt.stability.warnings import Level
 from rt.tools.analysis.analyze import run_pipeline
 from rt.tools.replay.encode import encode_log
@@ -29,8 +29,7 @@ from rt.tools.replay.lockstep import run_lockstep
 
 DATA = pathlib.Path(__file__).parent / "data"
 _chan = itertools.count()
-OUT_IDS = {0x080: "STABILITY", 0x200: "NORMAL_FORCES", 0x210: "ESTIMATES_MASS", 0x211: "ESTIMATES_GEOMETRY",
-           0x220: "CONTROLLER_STATUS"}
+OUT_IDS = {Codec()[n].frame_id: n for n in OUTPUT_PHASE_S}      # the runtime's output frames, by CAN ID
 
 
 def _config(log):
@@ -58,6 +57,9 @@ def _drive(name, frames_edit=None, inject=None, t_end_s=None):
         st = mc.decode_into(bytes(m.data), vals)
         d = dict(zip(mc.names, vals))
         d["_heights"] = ctrl.pipe.result.estimate.mean[4:9].copy()      # what the frame was built from
+        d["_friction"] = ctrl.pipe.result.estimate.mean[12:16].copy()
+        d["_friction_std"] = float(ctrl.pipe.result.estimate.std[12:16].max())
+        d["_friction_conv"] = int(ctrl.pipe.result.estimate.converged[12:16].all())
         out.append((t, name, d, st))
 
     run_lockstep(ctrl, ft, on_output, t_end_s=t_end_s, inject=inject)
@@ -102,6 +104,20 @@ def test_estimates_on_the_bus_match_rt_analyze_on_the_same_log(lap):
         np.testing.assert_allclose([g[n] for n in names], g["_heights"], atol=0.005 + 1e-9)   # 0.01 m steps
 
 
+def test_the_friction_frame_carries_the_estimators_friction(lap):
+    """ESTIMATES_FRICTION (1 Hz): each strut's friction estimate to its 2 N step, the largest
+    sigma, and the converged bit, as the filter had them when the frame was sent."""
+    _, ctrl, out = lap
+    fr = [o[2] for o in out if o[1] == "ESTIMATES_FRICTION"]
+    assert len(fr) >= 25
+    for d in fr[1:]:                              # the first may precede the controller's start
+        got = [d[f"FRICTION_{c}"] for c in ("FL", "FR", "RL", "RR")]
+        np.testing.assert_allclose(got, d["_friction"], atol=1.0 + 1e-9)                   # 2 N steps
+        assert d["FRICTION_STD_MAX"] == pytest.approx(d["_friction_std"], abs=0.5 + 1e-9)
+        assert d["FRICTION_CONVERGED"] == d["_friction_conv"]
+    assert any(d["FRICTION_CONVERGED"] for d in fr) and 20.0 < min(fr[-1][f"FRICTION_{c}"] for c in "FL FR RL RR".split())
+
+
 def test_output_counters_advance_by_one_and_crcs_check(lap):
     _, _, out = lap
     for name in OUT_IDS.values():
@@ -115,7 +131,8 @@ def test_output_counters_advance_by_one_and_crcs_check(lap):
 def test_output_rates_follow_the_dbc(lap):
     log, _, out = lap
     dur = log.duration_s
-    for name, hz in (("STABILITY", 50), ("NORMAL_FORCES", 20), ("ESTIMATES_MASS", 10), ("CONTROLLER_STATUS", 10)):
+    for name, hz in (("STABILITY", 50), ("NORMAL_FORCES", 20), ("ESTIMATES_MASS", 10), ("CONTROLLER_STATUS", 10),
+                     ("ESTIMATES_FRICTION", 1)):
         n = sum(1 for o in out if o[1] == name)
         assert abs(n - dur * hz) <= 2, (name, n)
 
@@ -233,3 +250,16 @@ def test_rt_run_refuses_a_bad_config_with_the_key_named(tmp_path, capsys):
     p.write_text("[loop]\nrate_hz = 50000\n")
     assert main(["run", "--config", str(p), "--duration", "0.1"]) == 2
     assert "loop.rate_hz = 50000.0: must be a number in [1, 5000]" in capsys.readouterr().err
+
+
+def test_no_two_outputs_fall_due_on_the_same_tick():
+    """OUTPUT_PHASE_S staggers the output frames (their DBC cycles from staggered first sends):
+    over 10 s of 1 ms ticks, never two on one tick (the loop's heaviest tick stays one frame)."""
+    codec = Codec()
+    due = {}
+    for name, phase in OUTPUT_PHASE_S.items():
+        cyc = round(codec[name].cycle_s * 1000)
+        for t in range(round(phase * 1000), 10_000, cyc):
+            due.setdefault(t, []).append(name)
+    assert max(len(v) for v in due.values()) == 1, {t: v for t, v in due.items() if len(v) > 1}
+    assert len(OUTPUT_PHASE_S) == 6 and "ESTIMATES_FRICTION" in OUTPUT_PHASE_S

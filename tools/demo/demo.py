@@ -34,7 +34,9 @@ class View:
 
     def __init__(self, tty: bool) -> None:
         from rt.drivers.codec import Codec
+        from rt.runtime import OUTPUT_PHASE_S
 
+        self._outputs = frozenset(OUTPUT_PHASE_S)      # the controller's output frames
         self.codec = Codec()
         self.tty = tty
         self.n_imu = 0
@@ -57,7 +59,7 @@ class View:
         if mc.name == "IMU_MOTION":
             self.n_imu += 1
             return
-        if mc.name not in ("STABILITY", "ESTIMATES_MASS", "ESTIMATES_GEOMETRY", "NORMAL_FORCES", "CONTROLLER_STATUS"):
+        if mc.name not in self._outputs:
             return
         v = self._vals[fid]
         mc.decode_into(data, v)

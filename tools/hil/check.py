@@ -16,9 +16,10 @@ import can
 
 from rt.drivers.codec import Codec, RxStatus
 from rt.logio import read_log
+from rt.runtime import OUTPUT_PHASE_S
 from rt.stability.warnings import Level
 
-OUTPUTS = ("STABILITY", "NORMAL_FORCES", "ESTIMATES_MASS", "ESTIMATES_GEOMETRY", "CONTROLLER_STATUS")
+OUTPUTS = tuple(OUTPUT_PHASE_S)              # the controller's output frames, as the runtime sends them
 
 
 @dataclass
