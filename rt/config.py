@@ -299,6 +299,9 @@ def _estimator_from(table: dict[str, Any], where: str) -> GpcEkfConfig:
     mode = table.pop("mode", "sqrt")
     if mode not in ("seed", "sqrt"):
         raise ConfigError(f"{where}.mode = {mode!r}: must be 'seed' or 'sqrt'")
+    if "warp_std_N" in table and "meas_mode" in table:
+        raise ConfigError(f"{where}: warp_std_N and meas_mode both set R's extra direction: give one "
+                          "(warp_std_N for the strut forces' warp mode)")
     terms = dict(MODEL_TERMS[mode])
     if table.get("body_inertia") is False:      # the friction model has the inertia terms: off with them
         terms["strut_friction"] = False

@@ -126,6 +126,9 @@ def test_warp_std_puts_the_strut_forces_warp_mode_into_R(tmp_path):
     assert not any(load_config(p).estimator.meas_mode)
     p.write_text("[estimator]\nmode = 'seed'\n")
     assert load_config(p).estimator.meas_mode == ()
+    p.write_text("[estimator]\nwarp_std_N = 400\nmeas_mode = [1.0, 0.0, 0.0, 0.0]\n")
+    with pytest.raises(ConfigError, match="warp_std_N and meas_mode both set"):
+        load_config(p)
     for bad in ("-1", "'big'", "true", "nan"):
         p.write_text(f"[estimator]\nwarp_std_N = {bad}\n")
         with pytest.raises(ConfigError, match="estimator.warp_std_N = .*: must be a number >= 0"):

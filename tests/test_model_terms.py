@@ -24,6 +24,11 @@ def test_bind_equals_predict_and_terms_act_as_documented():
     want[:, 0] += P[:, 13] * (az[0] - az[1]) / 2 + P[:, 15] * (az[0] - az[2]) / 2      # front-left corner
     np.testing.assert_allclose(m.predict(P, u)[:, 0], want[:, 0], rtol=1e-12)
     assert len(config(3, 0.001).prior_mean) == 16 and len(config(0, 0.001).prior_mean) == 9
+    # --warp-std: the product's warp mode in R, kept when the study adds its terms
+    from rt.estimation import WARP
+    assert config(3, 0.001, warp_std_N=1000.0).meas_mode == tuple(1000.0 * w for w in WARP)
+    assert config(0, 0.001, warp_std_N=600.0).meas_mode == tuple(600.0 * w for w in WARP)
+    assert config(3, 0.001).meas_mode == ()
 
 
 def test_fixed_inertia_terms_are_held_and_the_friction_truth_is_read_per_corner():

@@ -10,7 +10,8 @@ This runs the numpy gPC-EKF (sqrt mode) over a drive log with HFLTM extended by
 * ``--terms friction``: per-corner Coulomb friction the load cell cannot see,
   ``F_c -= f_c tanh(v_c / v0)`` with ``v_c`` the mapping's strut compression velocity;
 * ``--terms both``, or ``none`` (plain HFLTM); ``--fixed-q`` holds the inertia terms at given
-  values (the prior, no random walk) instead of estimating them,
+  values (the prior, no random walk) instead of estimating them; ``--warp-std`` gives the strut
+  forces' warp mode its variance in R (the product's ``[estimator] warp_std_N``),
 
 and prints the errors against the log's truth (RMS over the run after the first 30 s, and
 the worst), the NIS gated fraction, and the extra parameters' estimates. Results measured
@@ -83,8 +84,8 @@ class HfltmTerms:
         return run
 
 
-def config(terms: int, dt: float, fixed_q=None):
-    base = hfltm_config("sqrt")
+def config(terms: int, dt: float, fixed_q=None, warp_std_N: float = 0.0):
+    base = hfltm_config("sqrt", warp_std_N=warp_std_N)
     if not terms:
         return base.replace(dt_s=dt)
     keys = ("prior_mean", "prior_std", "rw_rate", "lower", "upper", "excite_rms_min", "excite_inv_vif_min",
@@ -112,7 +113,8 @@ def friction_truth(log) -> dict:
     return {f"f_{c}": round(v, 1) for c, v in truth(log).items()}
 
 
-def run(path: str, terms: int, v0: float = 0.01, fixed_q=None, rls_tau_s: float = 100.0) -> dict:
+def run(path: str, terms: int, v0: float = 0.01, fixed_q=None, rls_tau_s: float = 100.0,
+        warp_std_N: float = 0.0) -> dict:
     from rt.tools.analysis.analyze import truth_series
 
     log = read_log(path)
@@ -132,7 +134,7 @@ def run(path: str, terms: int, v0: float = 0.01, fixed_q=None, rls_tau_s: float 
         phi = np.zeros((4, 3))
         zc = np.zeros(4)
     model = HfltmTerms(veh.wheelbase_m, veh.track_m, terms)
-    est = RegressionGpcEkf(model, config(terms, dt, fixed_q))
+    est = RegressionGpcEkf(model, config(terms, dt, fixed_q, warp_std_N))
     mp = NormalForceMapping(ControllerConfig(vehicle=veh).mapping, veh.wheelbase_m, veh.track_m,
                             veh.unsprung_mass_kg)
     u = np.zeros(len(model.inputs))
@@ -186,12 +188,14 @@ def main(argv=None) -> int:
     ap.add_argument("log", nargs="+")
     ap.add_argument("--terms", choices=tuple(TERMS), action="append", help="repeatable; default: all four")
     ap.add_argument("--v0", type=float, default=0.01, help="tanh scale of the friction sign model (m/s)")
+    ap.add_argument("--warp-std", type=float, default=0.0,
+                    help="the strut forces' warp mode in R, N ([estimator] warp_std_N; default 0: none)")
     ap.add_argument("--fixed-q", type=lambda x: tuple(float(v) for v in x.split(",")),
                     help="q_roll_f,q_roll_r,q_pitch held at these values (kg) instead of estimated")
     a = ap.parse_args(argv)
     for path in a.log:
         for t in a.terms or tuple(TERMS):
-            print(json.dumps(run(path, TERMS[t], a.v0, a.fixed_q)), flush=True)
+            print(json.dumps(run(path, TERMS[t], a.v0, a.fixed_q, warp_std_N=a.warp_std)), flush=True)
     return 0
 
 
