@@ -20,8 +20,9 @@ setup(
             sources=["rt/_kernel.c"],
             depends=["rt/_layout.h"],
             define_macros=[("RT_KERNEL_SRC_SHA", f'"{SHA}"')],
-            # IEEE semantics kept (no -ffast-math): the kernel's NaN and inf guards rely on them
-            extra_compile_args=["-O2", "-std=c99", "-Wall", "-Wno-unused-function"],
+            # IEEE semantics kept (no -ffast-math): the kernel's NaN and inf guards rely on them;
+            # -O3 for the vectorised outer products of the step (README "Speed": 1 us of 7)
+            extra_compile_args=["-O3", "-std=c99", "-Wall", "-Wno-unused-function"],
             optional=True,
         )
     ]

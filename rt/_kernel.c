@@ -345,7 +345,10 @@ static void est_bad_step(Kernel *k, int info)
 
 static void est_step(Kernel *k, int frozen)
 {
-    const int n = k->n, m = k->m, S = k->S, N = k->N, H = S - 1;
+    /* m is the model's four strut forces (Kernel_init refuses any other): a constant here, so
+       that the compiler unrolls the loops over the outputs */
+    enum { m = 4 };
+    const int n = k->n, S = k->S, N = k->N, H = S - 1;
     double *coef = k->coef, *mean = k->coef, *hi = k->coef + n;
     k->k_est++;
     int sample = (k->k_est % k->decim) == 0;
@@ -355,17 +358,56 @@ static void est_step(Kernel *k, int frozen)
     /* in sqrt mode the factor rows are triangular (coef row r is 0 in columns d < r - 1: the
        prior's diagonal, then chol's transpose), so the sum stops at row d + 1; the terms left
        out are exact zeros */
-    for (int i = 0; i < N; i++) {
-        double *p = k->P + i * n;
-        const double *a = k->A + i * S;
-        for (int d = 0; d < n; d++) {
-            double s = 0.0;
-            int rmax = k->sqrt_mode && d + 2 < S ? d + 2 : S;
-            for (int r = 0; r < rmax; r++)
-                s += a[r] * coef[r * n + d];
-            p[d] = k->add_on ? s + k->add[i * n + d] : s;
+    /* two points and four parameters at a time in registers (eight independent sums, each in
+       the order r = 0, 1, ...: the same result as one sum after another, without waiting on
+       each add); a block runs to its last column's rmax, the extra terms being a[r] times
+       coef's exact zeros */
+    for (int i = 0; i < N; i += 2) {
+        const int two = i + 1 < N;
+        const double *a = k->A + i * S, *b = two ? a + S : a;
+        double *p = k->P + i * n, *q = two ? p + n : k->tmp;
+        int d = 0;
+        for (; d + 4 <= n; d += 4) {
+            double s0 = 0.0, s1 = 0.0, s2 = 0.0, s3 = 0.0, t0 = 0.0, t1 = 0.0, t2 = 0.0, t3 = 0.0;
+            int rmax = k->sqrt_mode && d + 5 < S ? d + 5 : S;
+            const double *c = coef + d;
+            for (int r = 0; r < rmax; r++, c += n) {
+                const double ar = a[r], br = b[r];
+                s0 += ar * c[0];
+                s1 += ar * c[1];
+                s2 += ar * c[2];
+                s3 += ar * c[3];
+                t0 += br * c[0];
+                t1 += br * c[1];
+                t2 += br * c[2];
+                t3 += br * c[3];
+            }
+            p[d] = s0;
+            p[d + 1] = s1;
+            p[d + 2] = s2;
+            p[d + 3] = s3;
+            q[d] = t0;
+            q[d + 1] = t1;
+            q[d + 2] = t2;
+            q[d + 3] = t3;
         }
-        hfltm_row(p, &rc, k->Y + i * m);
+        for (; d < n; d++) {
+            double s = 0.0, t = 0.0;
+            int rmax = k->sqrt_mode && d + 2 < S ? d + 2 : S;
+            for (int r = 0; r < rmax; r++) {
+                s += a[r] * coef[r * n + d];
+                t += b[r] * coef[r * n + d];
+            }
+            p[d] = s;
+            q[d] = t;
+        }
+        for (int j = i; j < i + 1 + two; j++) {
+            double *pj = k->P + j * n;
+            if (k->add_on)
+                for (int d2 = 0; d2 < n; d2++)
+                    pj[d2] += k->add[j * n + d2];
+            hfltm_row(pj, &rc, k->Y + j * m);
+        }
     }
     if (sample) {
         /* the mean row and mean + delta_d e_d rows, for the sensitivities */
@@ -379,13 +421,34 @@ static void est_step(Kernel *k, int frozen)
         }
     }
     /* 3. projections Ycoef = A# Y, innovation; coef += A# add */
-    for (int r = 0; r < S; r++)
-        for (int j = 0; j < m; j++) {
-            double s = 0.0;
-            for (int i = 0; i < N; i++)
-                s += k->Ap[r * N + i] * k->Y[i * m + j];
-            k->Yc[r * m + j] = s;
+    /* two rows at a time, in registers (each sum in the order i = 0, 1, ...) */
+    for (int r = 0; r < S; r += 2) {
+        const int two = r + 1 < S;
+        const double *ap = k->Ap + r * N, *bp = two ? ap + N : ap, *y = k->Y;
+        double s0 = 0.0, s1 = 0.0, s2 = 0.0, s3 = 0.0, t0 = 0.0, t1 = 0.0, t2 = 0.0, t3 = 0.0;
+        for (int i = 0; i < N; i++, y += m) {
+            const double w = ap[i], v = bp[i];
+            s0 += w * y[0];
+            s1 += w * y[1];
+            s2 += w * y[2];
+            s3 += w * y[3];
+            t0 += v * y[0];
+            t1 += v * y[1];
+            t2 += v * y[2];
+            t3 += v * y[3];
         }
+        double *yc = k->Yc + r * m;
+        yc[0] = s0;
+        yc[1] = s1;
+        yc[2] = s2;
+        yc[3] = s3;
+        if (two) {
+            yc[4] = t0;
+            yc[5] = t1;
+            yc[6] = t2;
+            yc[7] = t3;
+        }
+    }
     for (int j = 0; j < m; j++) {
         k->pred[j] = k->Yc[j];
         k->nu[j] = k->z[j] - k->Yc[j];
@@ -402,13 +465,21 @@ static void est_step(Kernel *k, int frozen)
                 s += Yh[r * m + a] * Yh[r * m + b];
             k->Sf[a * m + b] = s + (a == b ? k->R[a] : 0.0) + (k->mode_on ? k->mode[a] * k->mode[b] : 0.0);
         }
-    for (int d = 0; d < n; d++)
-        for (int j = 0; j < m; j++) {
-            double s = 0.0;
-            for (int r = 0; r < H; r++)
-                s += hi[r * n + d] * Yh[r * m + j];
-            k->Cpy[d * m + j] = s;
+    for (int d = 0; d < n; d++) {
+        double s0 = 0.0, s1 = 0.0, s2 = 0.0, s3 = 0.0;
+        for (int r = 0; r < H; r++) {
+            const double h = hi[r * n + d], *y = Yh + r * m;
+            s0 += h * y[0];
+            s1 += h * y[1];
+            s2 += h * y[2];
+            s3 += h * y[3];
         }
+        double *c = k->Cpy + d * m;
+        c[0] = s0;
+        c[1] = s1;
+        c[2] = s2;
+        c[3] = s3;
+    }
     double Lm[64];
     /* decided on the matrix (as the Python step does before LAPACK's solve): a C_yy + R that
        overflowed is a failed solve, whatever a Cholesky of infinities would return */
@@ -418,26 +489,41 @@ static void est_step(Kernel *k, int frozen)
     int info = sf_finite ? chol(k->Sf, Lm, m) : -1;
     double nis = NAN;
     if (info == 0) {
-        /* solve S x = b for each of the n+1 right-hand sides (rows of C_py, and nu) */
-        double y[8];
-        for (int col = 0; col <= n; col++) {
-            const double *b = col < n ? k->Cpy + col * m : k->nu;
-            for (int i = 0; i < m; i++) {
-                double s = b[i];
-                for (int p = 0; p < i; p++)
-                    s -= Lm[i * m + p] * y[p];
-                y[i] = s / Lm[i * m + i];
-            }
-            for (int i = m - 1; i >= 0; i--) {
-                double s = y[i];
-                for (int p = i + 1; p < m; p++)
-                    s -= Lm[p * m + i] * y[p];
-                y[i] = s / Lm[i * m + i];
-            }
-            double *x = col < n ? k->K + col * m : k->w;
+        /* solve S x = b for the n+1 right-hand sides (rows of C_py, and nu), all of them at once:
+           X[i][col], the inner loops along the right-hand sides (each element computed in the
+           order of one solve after another) */
+        double X[m][N_PARAMS_FRICTION + 1];
+        const int nr = n + 1;
+        for (int col = 0; col < n; col++)
             for (int i = 0; i < m; i++)
-                x[i] = y[i];
+                X[i][col] = k->Cpy[col * m + i];
+        for (int i = 0; i < m; i++)
+            X[i][n] = k->nu[i];
+        for (int i = 0; i < m; i++) {
+            for (int p = 0; p < i; p++) {
+                const double l = Lm[i * m + p];
+                for (int col = 0; col < nr; col++)
+                    X[i][col] -= l * X[p][col];
+            }
+            const double d = Lm[i * m + i];
+            for (int col = 0; col < nr; col++)
+                X[i][col] /= d;
         }
+        for (int i = m - 1; i >= 0; i--) {
+            for (int p = i + 1; p < m; p++) {
+                const double l = Lm[p * m + i];
+                for (int col = 0; col < nr; col++)
+                    X[i][col] -= l * X[p][col];
+            }
+            const double d = Lm[i * m + i];
+            for (int col = 0; col < nr; col++)
+                X[i][col] /= d;
+        }
+        for (int col = 0; col < n; col++)
+            for (int i = 0; i < m; i++)
+                k->K[col * m + i] = X[i][col];
+        for (int i = 0; i < m; i++)
+            k->w[i] = X[i][n];
         nis = 0.0;
         for (int j = 0; j < m; j++)
             nis += k->nu[j] * k->w[j];
@@ -511,19 +597,37 @@ static void est_step(Kernel *k, int frozen)
                     s += k->mode[j] * K[a * m + j];
             Kv[a] = s;
         }
-        for (int a = 0; a < n; a++)
-            for (int b = 0; b <= a; b++) {
-                double s = 0.0;
-                for (int r = 0; r < H; r++)
-                    s += k->dhi[r * n + a] * k->dhi[r * n + b];
-                for (int j = 0; j < m; j++)
-                    s += (k->sqrtR[j] * K[a * m + j]) * (k->sqrtR[j] * K[b * m + j]);
-                s += Kv[a] * Kv[b];
-                if (a == b)
-                    s += k->rwq[a] * k->rwq[a];
-                k->Pc[a * n + b] = s;
-                k->Pc[b * n + a] = s;
+        /* Pc = Z^T Z, lower triangle, accumulated as a sum of outer products of Z's rows (the
+           inner loop contiguous; each element still sums Z's rows top to bottom) */
+        double *Pc = k->Pc, sk[N_PARAMS_FRICTION];
+        for (int i = 0; i < n * n; i++)
+            Pc[i] = 0.0;
+        for (int r = 0; r < H; r++) {
+            const double *zr = k->dhi + r * n;
+            for (int a = 0; a < n; a++) {
+                const double za = zr[a];
+                double *pa = Pc + a * n;
+                for (int b = 0; b <= a; b++)
+                    pa[b] += za * zr[b];
             }
+        }
+        for (int j = 0; j < m; j++) {
+            for (int b = 0; b < n; b++)
+                sk[b] = k->sqrtR[j] * K[b * m + j];
+            for (int a = 0; a < n; a++) {
+                double *pa = Pc + a * n;
+                for (int b = 0; b <= a; b++)
+                    pa[b] += sk[a] * sk[b];
+            }
+        }
+        for (int a = 0; a < n; a++) {
+            double *pa = Pc + a * n;
+            for (int b = 0; b <= a; b++)
+                pa[b] += Kv[a] * Kv[b];
+            pa[a] += k->rwq[a] * k->rwq[a];
+            for (int b = 0; b < a; b++)
+                Pc[b * n + a] = pa[b];
+        }
         for (int d = 0; d < n; d++)
             k->std[d] = sqrt(k->Pc[d * n + d]);
         if (chol(k->Pc, k->Lc, n) != 0) {
@@ -1162,7 +1266,10 @@ static int Kernel_init(Kernel *k, PyObject *args, PyObject *kw)
     return 0;
 }
 
-static int get_row4(PyObject *o, Py_buffer *v, int *held, const char *name)
+/* a row of float64 values from a contiguous buffer, or None; `exact`: exactly `n` of them (the
+   model inputs and strut forces, which numpy's copyto would otherwise have shape-checked), else
+   at least `n` */
+static int get_row(PyObject *o, Py_buffer *v, int *held, const char *name, Py_ssize_t n, int exact)
 {
     *held = 0;
     if (o == Py_None)
@@ -1170,36 +1277,77 @@ static int get_row4(PyObject *o, Py_buffer *v, int *held, const char *name)
     if (PyObject_GetBuffer(o, v, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0)
         return -1;
     *held = 1;
-    if (v->itemsize != 8 || v->len < 32 || !v->format || strchr(v->format, 'd') == NULL) {
-        PyErr_Format(PyExc_TypeError, "%s: expected 4 contiguous float64 values", name);
+    if (v->itemsize != 8 || (exact ? v->len != 8 * n : v->len < 8 * n) || !v->format || strchr(v->format, 'd') == NULL) {
+        PyErr_Format(PyExc_TypeError, "%s: expected %s%zd contiguous float64 values", name, exact ? "" : "at least ", n);
         return -1;
     }
     return 0;
 }
 
-/* step(azu | None, disp | None, dt, inputs_valid, yaw (NaN: none), frozen) -> level changed (0/1) */
+/* the scalar report as Python objects: (level changed, then each SC field in order, as an int,
+   a bool or a float by SC_KINDS); rt.kernel.sync unpacks it */
+static PyObject *report_tuple(Kernel *k, int changed)
+{
+    PyObject *t = PyTuple_New(SC_N + 1);
+    if (!t)
+        return NULL;
+    PyTuple_SET_ITEM(t, 0, PyBool_FromLong(changed));
+    static const char kinds[] = SC_KINDS;
+    for (int i = 0; i < SC_N; i++) {
+        double v = k->sc[i];
+        PyObject *o = kinds[i] == 'i' ? PyLong_FromLongLong((long long)v)
+                    : kinds[i] == 'b' ? PyBool_FromLong(v != 0.0) : PyFloat_FromDouble(v);
+        if (!o) {
+            Py_DECREF(t);
+            return NULL;
+        }
+        PyTuple_SET_ITEM(t, i + 1, o);
+    }
+    return t;
+}
+
+/* report(changed) -> that tuple for the state as it is (after a reset, or run_rows) */
+static PyObject *Kernel_report(Kernel *k, PyObject *arg)
+{
+    int changed = PyObject_IsTrue(arg);
+    if (changed < 0)
+        return NULL;
+    return report_tuple(k, changed);
+}
+
+/* step(u | None, z | None, azu | None, disp | None, dt, inputs_valid, yaw (NaN: none), frozen)
+   -> the report tuple (report_tuple).  u (the 6 measured inputs) and z (the 4 strut forces) are copied
+   into the estimator's buffers first; None: already written there (Pipeline.step_in_place).
+   Nothing is copied or stepped unless every argument is accepted. */
 static PyObject *Kernel_step(Kernel *k, PyObject *const *args, Py_ssize_t nargs)
 {
-    if (nargs != 6) {
-        PyErr_SetString(PyExc_TypeError, "step(azu, disp, dt, inputs_valid, yaw, frozen)");
+    if (nargs != 8) {
+        PyErr_SetString(PyExc_TypeError, "step(u, z, azu, disp, dt, inputs_valid, yaw, frozen)");
         return NULL;
     }
-    double dt = PyFloat_AsDouble(args[2]);
-    double yaw = PyFloat_AsDouble(args[4]);
+    double dt = PyFloat_AsDouble(args[4]);
+    double yaw = PyFloat_AsDouble(args[6]);
     if (PyErr_Occurred())
         return NULL;
-    int valid = PyObject_IsTrue(args[3]), frozen = PyObject_IsTrue(args[5]);
+    int valid = PyObject_IsTrue(args[5]), frozen = PyObject_IsTrue(args[7]);
     if (valid < 0 || frozen < 0)
         return NULL;
-    Py_buffer va, vd;
-    int ha = 0, hd = 0;
+    Py_buffer vu, vz, va, vd;
+    int hu = 0, hz = 0, ha = 0, hd = 0;
     PyObject *ret = NULL;
-    if (get_row4(args[0], &va, &ha, "az_unsprung") || get_row4(args[1], &vd, &hd, "disp"))
+    if (get_row(args[0], &vu, &hu, "u", N_INPUTS_BASE, 1) || get_row(args[1], &vz, &hz, "z", 4, 1) ||
+        get_row(args[2], &va, &ha, "az_unsprung", 4, 0) || get_row(args[3], &vd, &hd, "disp", 4, 0))
         goto done;
+    if (hu)
+        memcpy(k->u, vu.buf, sizeof(double) * N_INPUTS_BASE);
+    if (hz)
+        memcpy(k->z, vz.buf, sizeof(double) * 4);
     int changed = pipeline_step(k, ha ? va.buf : NULL, hd ? vd.buf : NULL, dt, valid, yaw, frozen);
     report(k);
-    ret = PyLong_FromLong(changed);
+    ret = report_tuple(k, changed);
 done:
+    if (hu) PyBuffer_Release(&vu);
+    if (hz) PyBuffer_Release(&vz);
     if (ha) PyBuffer_Release(&va);
     if (hd) PyBuffer_Release(&vd);
     return ret;
@@ -1354,7 +1502,8 @@ static PyObject *Kernel_state(Kernel *k, PyObject *unused)
 
 static PyMethodDef Kernel_methods[] = {
     {"step", (PyCFunction)(void (*)(void))Kernel_step, METH_FASTCALL,
-     "step(azu|None, disp|None, dt, inputs_valid, yaw, frozen) -> 1 if the warning level changed"},
+     "step(u|None, z|None, azu|None, disp|None, dt, inputs_valid, yaw, frozen) -> the report tuple"},
+    {"report", (PyCFunction)Kernel_report, METH_O, "report(level_changed) -> the report tuple, as step gives it"},
     {"run_rows", (PyCFunction)Kernel_run_rows, METH_VARARGS, "step many log rows (rt analyze)"},
     {"reset", (PyCFunction)Kernel_reset, METH_NOARGS, "Pipeline.reset()"},
     {"reset_estimator", (PyCFunction)Kernel_reset_estimator, METH_NOARGS, "RegressionGpcEkf.reset()"},

@@ -30,6 +30,7 @@
 #define SC_MONITOR_NONFINITE 24
 #define SC_MAPPING_NONFINITE 25
 #define SC_N 26
+#define SC_KINDS "fiiiiiffffffbiffffffffbfii"  /* i int, b bool, f float: Kernel.step's tuple */
 #define SC_NAMES "nis,flags,steps,skipped,resets,outliers,sprung_mass_kg,a_m,l_m,sigma_m_kg,sigma_a_m,sigma_l_m,valid,level,ltr,ltr_front,ltr_rear,ssf,threshold_g,threshold_low_g,margin,min_load_frac,latched,yaw_acc,monitor_nonfinite,mapping_nonfinite"
 
 /* REC: 83 columns */
@@ -95,6 +96,7 @@ static const int PARTNER[4] = {1, 0, 3, 2};
 /* body-inertia terms (HfltmInertia._INERTIA), with 12 parameters: per corner (roll-term index,
    axle partner, pitch-term index, side corner) */
 #define N_PARAMS_BASE 9
+#define N_INPUTS_BASE 6
 #define N_PARAMS_INERTIA 12
 static const int ROW_Q[4][4] = {{9, 1, 11, 2}, {9, 0, 11, 3}, {10, 3, 11, 0}, {10, 2, 11, 1}};
 

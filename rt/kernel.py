@@ -134,25 +134,39 @@ def make_kernel(pipe: "Pipeline"):
     return _kernel.Kernel(spec)
 
 
-def sync(pipe: "Pipeline", level_changed: int) -> None:
-    """Copy the kernel's scalar report into the pipeline's result objects (by name: rt/layout.py)."""
-    v = dict(zip(SC_FIELDS, pipe._sc.tolist()))
+# the order in which sync unpacks Kernel.step's report tuple: the scalar report's (rt/layout.py);
+# rt.kernel refuses to load if the two part (a field added to SC must be added here)
+_SYNC_ORDER = ("nis", "flags", "steps", "skipped", "resets", "outliers", "sprung_mass_kg", "a_m", "l_m",
+               "sigma_m_kg", "sigma_a_m", "sigma_l_m", "valid", "level", "ltr", "ltr_front", "ltr_rear", "ssf",
+               "threshold_g", "threshold_low_g", "margin", "min_load_frac", "latched", "yaw_acc",
+               "monitor_nonfinite", "mapping_nonfinite")
+if _SYNC_ORDER != SC_FIELDS:                    # pragma: no cover - a layout edit without this one
+    raise ImportError("rt.kernel.sync unpacks another scalar report than rt/layout.py's SC: update _SYNC_ORDER "
+                      "and sync together")
+
+
+def sync(pipe: "Pipeline", rep: tuple) -> None:
+    """Copy the kernel's report tuple (``Kernel.step``, ``Kernel.report``: level changed, then the
+    scalar report's fields in :data:`_SYNC_ORDER`, already ints, bools and floats) into the
+    pipeline's result objects.
+
+    Straight-line on purpose: it runs after every compiled step, and a loop of ``setattr`` over
+    a dict of the report cost a third of the step.
+    """
+    (changed, nis, flags, steps, skipped, resets, outliers, ms, a_m, l_m, sm, sa, sl, valid, level, ltr, ltr_f,
+     ltr_r, ssf, thr, thr_low, margin, min_load, latched, _yaw_acc, mon_nf, map_nf) = rep
     res = pipe.result
     e = res.estimate
-    e.nis = v["nis"]
-    e.flags, e.steps, e.skipped, e.resets, e.outliers = (int(v[k]) for k in ("flags", "steps", "skipped", "resets",
-                                                                             "outliers"))
-    for k in ("sprung_mass_kg", "a_m", "l_m", "sigma_m_kg", "sigma_a_m", "sigma_l_m"):
-        setattr(res, k, v[k])
-    res.valid = v["valid"] != 0.0
+    e.nis, e.flags, e.steps, e.skipped, e.resets, e.outliers = nis, flags, steps, skipped, resets, outliers
+    res.sprung_mass_kg, res.a_m, res.l_m, res.sigma_m_kg, res.sigma_a_m, res.sigma_l_m = ms, a_m, l_m, sm, sa, sl
+    res.valid = valid
     s = res.stability
-    s.level = int(v["level"])
-    for k in ("ltr", "ltr_front", "ltr_rear", "ssf", "threshold_g", "threshold_low_g", "margin", "min_load_frac"):
-        setattr(s, k, v[k])
-    s.nonfinite = int(v["monitor_nonfinite"])
-    pipe.mapping.result.nonfinite = int(v["mapping_nonfinite"])
-    pipe._latched = v["latched"] != 0.0
-    if level_changed:
+    s.level, s.ltr, s.ltr_front, s.ltr_rear, s.ssf = level, ltr, ltr_f, ltr_r, ssf
+    s.threshold_g, s.threshold_low_g, s.margin, s.min_load_frac = thr, thr_low, margin, min_load
+    s.nonfinite = mon_nf
+    pipe.mapping.result.nonfinite = map_nf
+    pipe._latched = latched
+    if changed:
         counts = pipe._entries.tolist()
         ent = s.entries
         for i, name in enumerate(ENTRY_NAMES):

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 from .estimation.models import HfltmFriction, HfltmInertia
 
-__all__ = ["REC", "SC", "Layout", "header", "N_PARAMS_MAX"]
+__all__ = ["REC", "SC", "SC_KINDS", "Layout", "header", "N_PARAMS_MAX"]
 
 # the record's parameter groups hold the most any HFLTM has (16, with body inertia and strut
 # friction); a smaller filter leaves the rest as they were given (NaN in rt analyze's rows)
@@ -71,6 +71,12 @@ SC = Layout("SC", (
     ("monitor_nonfinite", 1), ("mapping_nonfinite", 1),
 ))
 
+# how the kernel hands each report field to Python (Kernel.step's tuple): i int, b bool, f float
+SC_INT = frozenset({"flags", "steps", "skipped", "resets", "outliers", "level", "monitor_nonfinite",
+                    "mapping_nonfinite"})
+SC_BOOL = frozenset({"valid", "latched"})
+SC_KINDS = "".join("i" if n in SC_INT else "b" if n in SC_BOOL else "f" for n in SC.names())
+
 # one record row of Pipeline.run_rows (rt analyze): the estimate every `every` steps
 REC = Layout("REC", (
     ("mean", N_PARAMS_MAX), ("std", N_PARAMS_MAX), ("nis", 1), ("excited", N_PARAMS_MAX),
@@ -98,6 +104,8 @@ def header() -> str:
             out.append(f"#define {lay.prefix}_{_cname(name)} {lay.offset[name]}" + (f"  /* {w} wide */" if w > 1
                                                                                       else ""))
         out.append(f"#define {lay.prefix}_N {lay.size}")
+        if lay is SC:
+            out.append(f'#define SC_KINDS "{SC_KINDS}"  /* i int, b bool, f float: Kernel.step\'s tuple */')
         out.append(f'#define {lay.prefix}_NAMES "{",".join(lay.names())}"')
         out.append("")
     from .estimation.gpc_ekf import EstimatorFlag
@@ -147,6 +155,7 @@ def _constants() -> list[str]:
         "/* body-inertia terms (HfltmInertia._INERTIA), with 12 parameters: per corner (roll-term index,",
         "   axle partner, pitch-term index, side corner) */",
         f"#define N_PARAMS_BASE {len(Hfltm.params)}",
+        f"#define N_INPUTS_BASE {len(Hfltm.inputs)}",
         f"#define N_PARAMS_INERTIA {len(HfltmInertia.params)}",
         "static const int ROW_Q[4][4] = {" + ", ".join("{" + ints(r) + "}" for r in qrows) + "};",
         "",

@@ -91,12 +91,12 @@ class Pipeline:
         self._kern = None
         if self.backend == "compiled":
             self._kern = _kn.make_kernel(self)
-            _kn.sync(self, 1)
+            _kn.sync(self, self._kern.report(1))
             self.estimator.on_reset = self._reset_kernel_estimator
 
     def _reset_kernel_estimator(self) -> None:
         self._kern.reset_estimator()
-        _kn.sync(self, 0)
+        _kn.sync(self, self._kern.report(0))
 
     def state(self) -> dict:
         """The state each part carries from one step to the next beyond its results, the same
@@ -122,7 +122,7 @@ class Pipeline:
     def reset(self) -> None:
         if self._kern is not None:
             self._kern.reset()
-            _kn.sync(self, 1)
+            _kn.sync(self, self._kern.report(1))
             return
         self.estimator.reset()
         self.monitor.reset()
@@ -134,6 +134,19 @@ class Pipeline:
     def step(self, u: np.ndarray, z: np.ndarray, az_unsprung: np.ndarray | None = None,
              disp: np.ndarray | None = None, dt_s: float | None = None, inputs_valid: bool = True,
              yaw_rate: float | None = None) -> PipelineResult:
+        if self._kern is not None:
+            # the kernel copies u and z itself when they are float64 rows of the right length
+            # (np.copyto's checks cost as much again as the copy); anything else goes through
+            # np.copyto below, which converts or raises as it always has
+            try:
+                rep = self._kern.step(u, z, az_unsprung, disp, self._dt if dt_s is None else dt_s,
+                                      inputs_valid, math.nan if yaw_rate is None else yaw_rate,
+                                      self.estimator._frozen)
+            except TypeError:
+                pass
+            else:
+                _kn.sync(self, rep)
+                return self.result
         np.copyto(self._u, u)
         np.copyto(self._z, z)
         return self._step(az_unsprung, disp, dt_s, inputs_valid, yaw_rate)
@@ -149,11 +162,11 @@ class Pipeline:
             yaw = math.nan if yaw_rate is None else yaw_rate
             frozen = self.estimator._frozen
             try:
-                changed = self._kern.step(az_unsprung, disp, dt, inputs_valid, yaw, frozen)
+                rep = self._kern.step(None, None, az_unsprung, disp, dt, inputs_valid, yaw, frozen)
             except TypeError:             # lists or other dtypes: as numpy's copyto would take them
-                changed = self._kern.step(_f64_or_none(az_unsprung), _f64_or_none(disp), float(dt),
-                                          bool(inputs_valid), float(yaw), frozen)
-            _kn.sync(self, changed)
+                rep = self._kern.step(None, None, _f64_or_none(az_unsprung), _f64_or_none(disp), float(dt),
+                                      bool(inputs_valid), float(yaw), frozen)
+            _kn.sync(self, rep)
             return self.result
         # Scalars are taken out as Python floats once: numpy scalar arithmetic is several
         # times slower, and this stage runs at 1 kHz.
@@ -224,7 +237,7 @@ class Pipeline:
         if self._kern is not None:
             changed = self._kern.run_rows(U, Z, AZU, D, YR, DT, k0, k1, first, every, rec, pred, nforce,
                                           level, traction.view(np.uint8))
-            _kn.sync(self, changed)
+            _kn.sync(self, self._kern.report(changed))
             return
         step = self._step
         u, z = self._u, self._z

@@ -125,6 +125,50 @@ def _same_state(a: dict, b: dict, k) -> None:
                    f"state {part}.{key}", k)
 
 
+def _reported(r, p):
+    """What rt.kernel.sync sets after a step, with its types."""
+    e, s = r.estimate, r.stability
+    vals = (e.nis, e.flags, e.steps, e.skipped, e.resets, e.outliers, r.sprung_mass_kg, r.a_m, r.l_m, r.sigma_m_kg,
+            r.sigma_a_m, r.sigma_l_m, r.valid, s.level, s.ltr, s.ltr_front, s.ltr_rear, s.ssf, s.threshold_g,
+            s.threshold_low_g, s.margin, s.min_load_frac, s.nonfinite, p.mapping.result.nonfinite, p._latched)
+    return vals, tuple(type(v) for v in vals)
+
+
+def test_step_takes_inputs_as_the_python_path_does_and_refuses_before_it_copies():
+    """Pipeline.step hands u and z to the kernel when they are float64 rows of the right length
+    and takes anything else through np.copyto (lists, float32) as the numpy path does; a wrong
+    length raises as np.copyto would, and a refused call copies nothing.  What the kernel
+    reports comes back with the numpy path's types (int counters and level, bool validity)."""
+    log = read_log(DATA / "lap_30s.csv.gz")
+    cfg, dt = _config(log)
+    U, Z, A, D, Y = _rows(log)
+    pn, pa, pl, pf = (Pipeline(cfg, backend=b) for b in ("numpy", "compiled", "compiled", "compiled"))
+    for k in range(3000):
+        rn = pn.step(U[k], Z[k], A[k], D[k], dt, True, float(Y[k]))
+        ra = pa.step(U[k], Z[k], A[k], D[k], dt, True, float(Y[k]))                 # the kernel copies
+        rl = pl.step(U[k].tolist(), Z[k].tolist(), A[k].tolist(), D[k].tolist(), dt, True, float(Y[k]))
+        rf = pf.step(U[k].astype(np.float32), Z[k].astype(np.float32), A[k], D[k], dt, True, float(Y[k]))
+        if k % 97 == 0 or k == 2999:
+            vn, tn = _reported(rn, pn)
+            for r, p in ((ra, pa), (rl, pl), (rf, pf)):
+                v, t = _reported(r, p)
+                assert t == tn, (k, t, tn)
+            _close(ra.estimate.mean, rn.estimate.mean, 1e-7, "mean (kernel copy)", k)
+            assert np.array_equal(rl.estimate.mean, ra.estimate.mean), k                # same float64 values
+            _close(rf.estimate.mean, ra.estimate.mean, 1e-2, "mean (float32 inputs)", k)
+    assert ra.estimate.steps == 3000 and ra.estimate.flags == rn.estimate.flags
+    # a wrong length: the error np.copyto gives, in both backends, and nothing stepped or copied
+    u_before, steps = pa.estimator.u.copy(), pa.result.estimate.steps
+    for p in (pn, pa):
+        with pytest.raises(ValueError):
+            p.step(np.zeros(7), Z[0], A[0], D[0], dt, True, 0.0)
+    with pytest.raises(TypeError, match="az_unsprung"):
+        pa._kern.step(U[5], Z[5], np.zeros(4, dtype=np.float32), None, dt, True, math.nan, False)
+    with pytest.raises(TypeError, match="expected 4 contiguous"):
+        pa._kern.step(U[5], np.zeros(5), None, None, dt, True, math.nan, False)
+    assert np.array_equal(pa.estimator.u, u_before) and pa.result.estimate.steps == steps
+
+
 def test_state_is_public_in_both_backends_and_the_estimator_resets_in_both():
     """Pipeline.state() gives the state that lives only in C in compiled mode (the gate window,
     the strut velocities, the level's hold time) by the numpy path's names; estimator.reset()
@@ -265,8 +309,8 @@ def test_kernel_refuses_a_malformed_spec():
     with pytest.raises(ValueError, match="coef"):
         kernel.make_kernel(p)
     with pytest.raises(TypeError, match="az_unsprung"):
-        Pipeline(cfg, backend="compiled")._kern.step(np.zeros(4, dtype=np.float32), None, 0.001, True,
-                                                      math.nan, False)
+        Pipeline(cfg, backend="compiled")._kern.step(None, None, np.zeros(4, dtype=np.float32), None, 0.001,
+                                                      True, math.nan, False)
     # a setting Python passes that the C step does not read is refused, not ignored
     real = kernel._kernel.Kernel
     try:
