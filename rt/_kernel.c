@@ -766,13 +766,13 @@ static void strut_velocity(Kernel *k, const double *azu, const double *disp, dou
         for (int i = 0; i < 4; i++)
             dv[i] = (disp[i] - k->prev_d[i]) * (1.0 / dt);
         if (have_azu) {
-            double kk = dt / 0.05;
+            double kk = dt / STRUT_VEL_TAU_S;
             for (int i = 0; i < 4; i++) {
                 k->vel[i] = k->vel[i] + (dv[i] - k->vel[i]) * kk;
                 k->vel[i] = k->vel[i] + (azu[i] - k->u[i]) * dt;
             }
         } else {
-            double alpha = 1.0 - exp(-dt / 0.005);
+            double alpha = 1.0 - exp(-dt / STRUT_VEL_LOWPASS_S);
             for (int i = 0; i < 4; i++)
                 k->vel[i] = k->vel[i] * (1.0 - alpha) + dv[i] * alpha;
         }

@@ -76,6 +76,8 @@
 /* constants: rt.estimation.models, rt.stability.mapping, rt.pipeline, rt.estimation.gpc_ekf */
 #define G_MPS2 9.80665
 #define FRICTION_VEL_MPS 0.02
+#define STRUT_VEL_TAU_S 0.05
+#define STRUT_VEL_LOWPASS_S 0.005
 #define NF 14
 #define REFRESH_EVERY 100
 #define SPREAD_PHASE 5

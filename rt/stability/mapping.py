@@ -70,6 +70,10 @@ N_FEATURES = len(FEATURES)
 # is refused (rt calibrate --max-error, its validate(), rt fleet analyze, the hold-out tool)
 VALIDATION_MAX_ERROR_PCT = 3.0
 FRICTION_VEL_MPS = 0.02          # tanh scale of the strut-velocity friction feature
+# the strut-velocity filter (NormalForceMapping.strut_velocity): the complementary filter's time
+# constant with both accelerometers, and the displacement rate's low-pass without them
+STRUT_VEL_TAU_S = 0.05
+STRUT_VEL_LOWPASS_S = 0.005
 PARTNER = (1, 0, 3, 2)
 SIGN_Y = np.array([-1.0, 1.0, -1.0, 1.0])
 SIGN_X = np.array([-1.0, -1.0, 1.0, 1.0])
@@ -396,8 +400,9 @@ class NormalForceMapping:
 
         With both accelerometers, a complementary filter: the relative acceleration
         ``az_unsprung - az_body`` integrated (fast, but drifts) and pulled toward the
-        differentiated displacement (slow, noisy) with a 50 ms time constant; without
-        them, the displacement difference low-passed at 5 ms.
+        differentiated displacement (slow, noisy) with the time constant
+        :data:`STRUT_VEL_TAU_S`; without them, the displacement difference low-passed at
+        :data:`STRUT_VEL_LOWPASS_S`.
         """
         if disp_m is None or dt_s <= 0:
             return None
@@ -407,7 +412,7 @@ class NormalForceMapping:
         np.subtract(disp_m, self._prev_d, out=self._dv)
         np.multiply(self._dv, 1.0 / dt_s, out=self._dv)              # raw displacement rate
         if az_body_mps2 is not None and az_unsprung_mps2 is not None:
-            k = dt_s / 0.05
+            k = dt_s / STRUT_VEL_TAU_S
             np.subtract(self._dv, self._vel, out=self._dv)
             np.multiply(self._dv, k, out=self._dv)                    # pull toward the rate
             np.add(self._vel, self._dv, out=self._vel)
@@ -415,7 +420,7 @@ class NormalForceMapping:
             np.multiply(self._dv, dt_s, out=self._dv)                 # integrate the relative accel
             np.add(self._vel, self._dv, out=self._vel)
         else:
-            alpha = 1.0 - math.exp(-dt_s / 0.005)
+            alpha = 1.0 - math.exp(-dt_s / STRUT_VEL_LOWPASS_S)
             np.multiply(self._dv, alpha, out=self._dv)
             np.multiply(self._vel, 1.0 - alpha, out=self._vel)
             np.add(self._vel, self._dv, out=self._vel)
