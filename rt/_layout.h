@@ -76,7 +76,7 @@
 /* constants: rt.estimation.models, rt.stability.mapping, rt.pipeline, rt.estimation.gpc_ekf */
 #define G_MPS2 9.80665
 #define FRICTION_VEL_MPS 0.02
-#define STRUT_VEL_TAU_S 0.05
+#define STRUT_VEL_TAU_S 0.13
 #define STRUT_VEL_LOWPASS_S 0.005
 #define NF 14
 #define REFRESH_EVERY 100
@@ -106,7 +106,7 @@ static const int ROW_Q[4][4] = {{9, 1, 11, 2}, {9, 0, 11, 3}, {10, 3, 11, 0}, {1
    inputs u[6..9] are tanh(strut velocity / FRICTION_SIGN_VEL_MPS) */
 #define N_PARAMS_FRICTION 16
 #define N_INPUTS_FRICTION 10
-#define FRICTION_SIGN_VEL_MPS 0.06
+#define FRICTION_SIGN_VEL_MPS 0.04
 static const int ROW_F[4] = {12, 13, 14, 15};
 
 #endif

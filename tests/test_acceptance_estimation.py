@@ -61,11 +61,10 @@ def test_general_driving_cg(maneuver, record_property):
     assert e["sprung_mass_pct"] <= 0.5, e
     assert abs(s["sprung_mass_err_pct"]) < 2.0
     record_property("nis_gated_frac", s["nis_health"]["gated_frac"])
-    if maneuver == "rural":
-        # issue 17: each corner's friction within 20 % of the simulator's where the struts move, over
-        # the run (RMS of the relative error after 30 s; rural seed 1 is where the friction's random
-        # walk was chosen, seeds no test uses are in the README, "Strut friction").  The urban
-        # drive's struts barely move (2.5 cm/s RMS against 13-20 on rural roads): its estimates
-        # are 40 % low, and the NIS gated fraction is 6.5-14 % where the issue asks <= 5 %.
-        f = e["strut_friction_pct"]
-        assert set(f) == {"fl", "fr", "rl", "rr"} and max(f.values()) <= 20.0, f
+    # issue 17: each corner's friction within 20 % of the simulator's where the struts move, over
+    # the run (RMS of the relative error after 30 s), in town too since the strut-velocity filter's
+    # 0.13 s (with the 50 ms filter the town's were 40 % low: its velocity noise was half the
+    # town's strut velocity).  Rural seed 1 and urban seed 11 are where the filter and the sign
+    # scale were chosen; seeds no test uses are in the README ("Strut friction").
+    f = e["strut_friction_pct"]
+    assert set(f) == {"fl", "fr", "rl", "rr"} and max(f.values()) <= 20.0, f

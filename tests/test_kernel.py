@@ -420,7 +420,9 @@ def test_an_axle_without_a_described_friction_takes_the_estimators_in_both_backe
     """The uncalibrated mapping's friction: the description's strut_friction_*_N where given;
     on an axle without one, the estimator's friction force f_c s_c in the share a described
     friction would have ((1 + s_tr/B)/2 on a beam axle), the same in both backends, and on the
-    lap it brings the normal forces closer to the wheel-force truth than no friction at all."""
+    lap, the rest of the description right, it brings the normal forces closer to the wheel-force
+    truth than no friction at all (FL/FR/RL/RR RMS 114/141/156/172 N without, 78/112/131/141 N
+    with the estimate, 66/99/130/137 N with the true friction described)."""
     log = read_log(DATA / "lap_30s.csv.gz")
     cfg, dt = _config(log)
     veh = cfg.vehicle
@@ -435,6 +437,15 @@ def test_an_axle_without_a_described_friction_takes_the_estimators_in_both_backe
     pn, pc = Pipeline(cfg, backend="numpy"), Pipeline(cfg, backend="compiled")
     U, Z, A, D, Y = _rows(log)
     _compare(pn, pc, U, Z, A, D, Y, dt, range(log.n_rows), every_check=7)
+    # against the truth, with the rest of the description right: the simulator's own
+    # description of the Defender (beam axles, roll centres, ...) without its friction (this
+    # log's sidecar predates those keys, and the mapping's 550-900 N error with defaults
+    # drowns a friction term of 100 N)
+    from rt.tools.sim.vehicle import load_vehicle
+    desc = {k: v for k, v in load_vehicle().description().items() if not k.startswith("strut_friction_")}
+    veh = vehicle_from_sidecar({**log.sidecar, "vehicle": {**log.sidecar["vehicle"], **desc}})
+    cfg = dataclasses.replace(cfg, vehicle=veh, mapping=veh.mapping())
+    assert cfg.mapping.friction_gain == ((1 + 1.2 / veh.track_m) / 2,) * 4       # beam axles
     truth = np.column_stack([log.columns[f"true_tire_fz_{x}_N"] for x in C])
     rms = {}
     for name, gain in (("estimate", cfg.mapping.friction_gain), ("none", (0.0,) * 4)):

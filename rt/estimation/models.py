@@ -272,14 +272,15 @@ class HfltmFriction(HfltmInertia):
     The body feels the strut's whole force, spring, damper and friction; the load cell sits
     beside the friction and reads the rest, so the model's prediction of the cell is the
     body's force less the friction, which opposes the compression velocity.  ``s`` is a smooth
-    sign: at the strut-velocity filter's noise (a few cm/s) a sharp sign would follow the noise.
+    sign: at the strut-velocity filter's noise (a few mm/s) a sharp sign would follow the noise.
     """
 
     params = HfltmInertia.params + ("f_fl", "f_fr", "f_rl", "f_rr")
     param_units = HfltmInertia.param_units + ("N", "N", "N", "N")
     inputs = Hfltm.inputs + ("s_fl", "s_fr", "s_rl", "s_rr")
-    #: tanh scale of the friction's sign model (m/s); chosen on rural seed 1 (README "Strut friction")
-    SIGN_VEL_MPS = 0.06
+    #: tanh scale of the friction's sign model (m/s); chosen with the strut-velocity filter's
+    #: time constant on rural seed 1 and urban seed 11 (README "Strut friction")
+    SIGN_VEL_MPS = 0.04
     #: per corner, the friction parameter's index
     _FRICTION = (12, 13, 14, 15)
 

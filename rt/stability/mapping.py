@@ -72,7 +72,7 @@ VALIDATION_MAX_ERROR_PCT = 3.0
 FRICTION_VEL_MPS = 0.02          # tanh scale of the strut-velocity friction feature
 # the strut-velocity filter (NormalForceMapping.strut_velocity): the complementary filter's time
 # constant with both accelerometers, and the displacement rate's low-pass without them
-STRUT_VEL_TAU_S = 0.05
+STRUT_VEL_TAU_S = 0.13
 STRUT_VEL_LOWPASS_S = 0.005
 PARTNER = (1, 0, 3, 2)
 SIGN_Y = np.array([-1.0, 1.0, -1.0, 1.0])
