@@ -21,7 +21,7 @@ setup(
             depends=["rt/_layout.h"],
             define_macros=[("RT_KERNEL_SRC_SHA", f'"{SHA}"')],
             # IEEE semantics kept (no -ffast-math): the kernel's NaN and inf guards rely on them;
-            # -O3 for the vectorised outer products of the step (README "Speed": 1 us of 7)
+            # -O3 for the vectorised outer products of the step (1 us of the 7: README, `rt run` figures)
             extra_compile_args=["-O3", "-std=c99", "-Wall", "-Wno-unused-function"],
             optional=True,
         )

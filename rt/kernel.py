@@ -135,7 +135,7 @@ def make_kernel(pipe: "Pipeline"):
 
 
 # the order in which sync unpacks Kernel.step's report tuple: the scalar report's (rt/layout.py);
-# rt.kernel refuses to load if the two part (a field added to SC must be added here)
+# rt.kernel refuses to load if the two differ (a field added to SC must be added here)
 _SYNC_ORDER = ("nis", "flags", "steps", "skipped", "resets", "outliers", "sprung_mass_kg", "a_m", "l_m",
                "sigma_m_kg", "sigma_a_m", "sigma_l_m", "valid", "level", "ltr", "ltr_front", "ltr_rear", "ssf",
                "threshold_g", "threshold_low_g", "margin", "min_load_frac", "latched", "yaw_acc",
