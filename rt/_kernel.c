@@ -851,7 +851,9 @@ static void mapping_map(Kernel *k, const double *azu, const double *disp, double
         k->force[i] = c[0] * sf[i] + c[1] * sf[j] + c[2] * az[i] + c[3] * az[j] + c[4] * ro + c[5] * pitch[i]
                       + c[6] * ro * eh + c[7] * ro * er + c[8] * fr[i] + c[9] * racc + c[10] * share[i] * phi_g
                       + c[11] * tw[i] + c[12] * ul * ay + c[13];
-        if (k->n == N_PARAMS_FRICTION)  /* the estimator's friction force, where the description has none */
+        /* the estimator's friction force, where the description has none, once that corner's
+           friction has converged (before, the prior or a first swing's guess) */
+        if (k->n == N_PARAMS_FRICTION && k->converged[ROW_F[i]])
             k->force[i] += k->fgain[i] * (k->coef[ROW_F[i]] * k->u[6 + i]);
     }
 }

@@ -198,10 +198,11 @@ class Pipeline:
         ax, ay = self._u[4:6].tolist()
         azu = self._g if az_unsprung is None else az_unsprung
         ff = None
-        if self._fsign is not None:      # the estimated friction force f_c s_c, for the mapping's share
-            f = est.mean.tolist()[12:16]
-            s0, s1, s2, s3 = self._fsign.tolist()
-            ff = [f[0] * s0, f[1] * s1, f[2] * s2, f[3] * s3]
+        if self._fsign is not None:      # the estimated friction force f_c s_c, for the mapping's share,
+            f = est.mean.tolist()[12:16]  # from each corner whose friction has converged (0 before)
+            s = self._fsign.tolist()
+            cv = est.converged.tolist()[12:16]
+            ff = [f[i] * s[i] if cv[i] else 0.0 for i in range(4)]
         force = self.mapping.map(self._z, azu, disp, ax, ay, ms, a_m, l_m, dt, yaw_rate,
                                  self._u_az if az_unsprung is not None else None, self._u_az, vel, ff)
         roll = 0.0

@@ -457,3 +457,25 @@ def test_an_axle_without_a_described_friction_takes_the_estimators_in_both_backe
                 err.append(p.result.normal_force_N - truth[k])
         rms[name] = np.sqrt(np.mean(np.square(err), axis=0))
     assert np.all(rms["estimate"] < rms["none"]), rms
+    # and only once that corner's friction has converged: on the 8 s fishhook the struts move
+    # only in the last swings, the estimates leave the prior for 220-320 N (138 simulated)
+    # without converging, and taking them anyway made the rear normal forces worse than none
+    # (RL/RR 167/184 N against 114/150 N)
+    fh = read_log(DATA / "fishhook.csv.gz")
+    cfg_f, dt_f = _config(fh)
+    cfg_f = dataclasses.replace(cfg_f, vehicle=dataclasses.replace(cfg_f.vehicle, chassis=veh.chassis),
+                                mapping=veh.mapping())
+    U, Z, A, D, Y = _rows(fh)
+    truth = np.column_stack([fh.columns[f"true_tire_fz_{x}_N"] for x in C])
+    rms = {}
+    for name, gain in (("estimate", cfg_f.mapping.friction_gain), ("none", (0.0,) * 4)):
+        p = Pipeline(dataclasses.replace(cfg_f, mapping=dataclasses.replace(cfg_f.mapping, friction_gain=gain)))
+        err = []
+        for k in range(fh.n_rows):
+            p.step(U[k], Z[k], A[k], D[k], dt_f, True, float(Y[k]))
+            if k >= 5000:
+                err.append(p.result.normal_force_N - truth[k])
+        rms[name] = np.sqrt(np.mean(np.square(err), axis=0))
+        if name == "estimate":
+            assert not p.result.estimate.converged[12:16].all() and np.ptp(p.result.estimate.mean[12:16]) > 50
+    assert np.all(rms["estimate"] <= rms["none"] * (1 + 1e-9)), rms

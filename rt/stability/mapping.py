@@ -462,7 +462,8 @@ class NormalForceMapping:
         (the pipeline does, before the estimator, whose friction terms read it); else it runs here.
         ``friction_force_N``: the estimator's strut-friction force per strut (``f_c s_c``), which
         an axle with a ``friction_gain`` adds in that share (the uncalibrated mapping's friction
-        where the description gives none).
+        where the description gives none); the pipeline gives 0 for a corner whose friction
+        has not converged.
         """
         vel = strut_vel_mps if strut_vel_mps is not None else \
             self.strut_velocity(disp_m, dt_s, az_body_mps2, az_unsprung_mps2)
