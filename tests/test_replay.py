@@ -148,12 +148,15 @@ def test_after_a_stall_each_policy_does_what_it_says_against_the_logs_own_timing
     bus.shutdown()
     r = st.report()
     assert st.sent == 400 and st.stalls == 1 and st.early == 0, r
+    # "back on the log's timing": the median over the last 100 frames, not the last frame alone,
+    # which one late wake-up on a shared VM puts 2.6 ms behind (a CI run did)
+    tail_behind_us = float(np.median(st.behind_log_us[300:400]))
     if policy == "catchup":
         assert st.reanchors == 0 and st.min_gap_us >= 95.0, r           # a bounded burst
-        assert r["behind_log_last_us"] < 1000 and r["frames_over_1ms_behind_log"] < 150, r
+        assert tail_behind_us < 1000 and r["frames_over_1ms_behind_log"] < 150, r
     elif policy == "burst":
         assert st.reanchors == 0 and st.min_gap_us < 50.0, r            # back to back
-        assert r["behind_log_last_us"] < 1000, r
+        assert tail_behind_us < 1000, r
     else:                                          # reanchor, and catchup past its max lag
         assert st.reanchors == 1 and r["behind_log_last_us"] > 70_000, r
         assert np.median(st.lateness_us[60:st.sent]) < 5000            # on time on the moved schedule
