@@ -40,7 +40,7 @@ typedef struct {
     double nis_gate, lam_x, lam_c;
     const double *prior, *A, *Ap, *add, *add_coef, *scale, *R, *sqrtR, *mode, *rwq, *lower, *upper;
     int mode_on;                        /* R = diag(R) + mode mode^T (GpcEkfConfig.meas_mode) */
-    const double *rms_min2, *ivif_min, *conv_drift, *conv_std;
+    const double *rms_min2, *ivif_min, *in_vif, *conv_drift, *conv_std;
     /* estimator state shared with Python */
     double *coef, *u, *z, *std, *pred, *nu, *J, *ema;
     unsigned char *converged, *excited;
@@ -188,10 +188,11 @@ static int chol(const double *a, double *l, int n)
 /* ------------------------------------------------------------------ HFLTM, one sample row */
 /* the per-step coefficients of the model's rows: own mass, roll and pitch transfer, (with
    body inertia, n >= N_PARAMS_INERTIA) the regressors of the roll and pitch inertia terms, and
-   (with strut friction, n = N_PARAMS_FRICTION) the friction's smooth sign, u[6..9] */
+   (with strut friction, n >= N_PARAMS_FRICTION) the friction's smooth sign, u[6..9], and (with the
+   speed's pitch load transfer, n = N_PARAMS_AERO) its regressor sign_c v|v|/2 from u[10] */
 typedef struct {
-    double own[4], roll[4], pitch[4], qroll[4], qpitch[4], fsign[4];
-    int inertia, friction;
+    double own[4], roll[4], pitch[4], qroll[4], qpitch[4], fsign[4], aero[4];
+    int inertia, friction, aero_on;
 } Rows;
 
 static inline void hfltm_row(const double *p, const Rows *rc, double *y)
@@ -204,6 +205,8 @@ static inline void hfltm_row(const double *p, const Rows *rc, double *y)
             y[c] += rc->qroll[c] * p[ROW_Q[c][0]] + rc->qpitch[c] * p[ROW_Q[c][2]];
         if (rc->friction)
             y[c] -= rc->fsign[c] * p[ROW_F[c]];
+        if (rc->aero_on)
+            y[c] += rc->aero[c] * p[ROW_AERO];
     }
 }
 
@@ -212,7 +215,9 @@ static void hfltm_coefs(const Kernel *k, Rows *rc)
     const double *u = k->u;
     double zdd = 0.25 * u[0] + 0.25 * u[1] + 0.25 * u[2] + 0.25 * u[3];     /* [117] */
     rc->inertia = k->n >= N_PARAMS_INERTIA;
-    rc->friction = k->n == N_PARAMS_FRICTION;
+    rc->friction = k->n >= N_PARAMS_FRICTION;
+    rc->aero_on = k->n == N_PARAMS_AERO;
+    double v2 = rc->aero_on ? 0.5 * u[10] * fabs(u[10]) : 0.0;
     for (int c = 0; c < 4; c++) {
         rc->own[c] = u[c];
         rc->roll[c] = ROW_SR[c] / (k->B * G_MPS2) * u[5] * zdd;              /* sign zdd Ay / B */
@@ -220,6 +225,7 @@ static void hfltm_coefs(const Kernel *k, Rows *rc)
         rc->qroll[c] = 0.5 * (u[c] - u[ROW_Q[c][1]]);                        /* (az_c - az_partner) / 2 */
         rc->qpitch[c] = 0.5 * (u[c] - u[ROW_Q[c][3]]);                       /* (az_c - az_side) / 2 */
         rc->fsign[c] = rc->friction ? u[6 + c] : 0.0;
+        rc->aero[c] = AERO_SIGN[c] * v2;
     }
 }
 
@@ -256,15 +262,16 @@ static void est_refresh_excitation(Kernel *k)
     int n = k->n;
     const double *J = k->J;
     double *t = k->tmp;
-    for (int d = 0; d < n; d++)
-        k->excited[d] = J[d * n + d] >= k->rms_min2[d] * k->jw;
-    if (k->vif_on) {
+    for (int d = 0; d < n; d++)             /* none before a sensitivity is sampled (jw 0) */
+        k->excited[d] = k->jw > 0.0 && J[d * n + d] >= k->rms_min2[d] * k->jw;
+    if (k->vif_on && k->jw > 0.0) {
         /* confounding: 1/VIF_d = 1 / (Jn^-1)_dd, Jn = D^-1/2 J D^-1/2 (+ ridge) */
         for (int d = 0; d < n; d++)
             t[d] = 1.0 / (sqrt(J[d * n + d]) + 1e-300);
         for (int a = 0; a < n; a++)
             for (int b = 0; b < n; b++)
-                k->Jn[a * n + b] = t[a] * J[a * n + b] * t[b] + (a == b ? 1e-6 : 0.0);
+                k->Jn[a * n + b] = a == b ? t[a] * J[a * n + b] * t[b] + 1e-6
+                                          : t[a] * J[a * n + b] * t[b] * (k->in_vif[a] * k->in_vif[b]);
         if (chol(k->Jn, k->Lc, n) == 0) {
             /* Linv = L^-1 (lower), then diag(Jn^-1)_i = sum_k Linv[k][i]^2 */
             double *Li = k->Linv, *Lc = k->Lc;
@@ -492,7 +499,7 @@ static void est_step(Kernel *k, int frozen)
         /* solve S x = b for the n+1 right-hand sides (rows of C_py, and nu), all of them at once:
            X[i][col], the inner loops along the right-hand sides (each element computed in the
            order of one solve after another) */
-        double X[m][N_PARAMS_FRICTION + 1];
+        double X[m][N_PARAMS_AERO + 1];
         const int nr = n + 1;
         for (int col = 0; col < n; col++)
             for (int i = 0; i < m; i++)
@@ -589,7 +596,7 @@ static void est_step(Kernel *k, int frozen)
         /* Z = [(I-KH) factor; sqrt(R) K^T; (mode^T K^T); sqrt(Q dt)], P' = Z^T Z, coef[1:] = chol(P')^T */
         for (int i = 0; i < H * n; i++)
             k->dhi[i] = hi[i] - k->dhi[i];          /* Ztop */
-        double Kv[N_PARAMS_FRICTION];               /* K mode: the row of R's extra direction */
+        double Kv[N_PARAMS_AERO];               /* K mode: the row of R's extra direction */
         for (int a = 0; a < n; a++) {
             double s = 0.0;
             if (k->mode_on)
@@ -599,7 +606,7 @@ static void est_step(Kernel *k, int frozen)
         }
         /* Pc = Z^T Z, lower triangle, accumulated as a sum of outer products of Z's rows (the
            inner loop contiguous; each element still sums Z's rows top to bottom) */
-        double *Pc = k->Pc, sk[N_PARAMS_FRICTION];
+        double *Pc = k->Pc, sk[N_PARAMS_AERO];
         for (int i = 0; i < n * n; i++)
             Pc[i] = 0.0;
         for (int r = 0; r < H; r++) {
@@ -785,7 +792,7 @@ static void strut_velocity(Kernel *k, const double *azu, const double *disp, dou
             k->have_prev = 0;
         }
     }
-    if (k->n == N_PARAMS_FRICTION)      /* the friction's smooth sign, 0 without displacements */
+    if (k->n >= N_PARAMS_FRICTION)      /* the friction's smooth sign, 0 without displacements */
         for (int i = 0; i < 4; i++)
             k->u[6 + i] = disp ? tanh(k->vel[i] / FRICTION_SIGN_VEL_MPS) : 0.0;
 }
@@ -853,7 +860,7 @@ static void mapping_map(Kernel *k, const double *azu, const double *disp, double
                       + c[11] * tw[i] + c[12] * ul * ay + c[13];
         /* the estimator's friction force, where the description has none, once that corner's
            friction has converged (before, the prior or a first swing's guess) */
-        if (k->n == N_PARAMS_FRICTION && k->converged[ROW_F[i]])
+        if (k->n >= N_PARAMS_FRICTION && k->converged[ROW_F[i]])
             k->force[i] += k->fgain[i] * (k->coef[ROW_F[i]] * k->u[6 + i]);
     }
 }
@@ -1049,9 +1056,11 @@ static int monitor_step(Kernel *k, double dt, double ay, double roll, double l_m
 
 /* ------------------------------------------------------------------ one pipeline step */
 static int pipeline_step(Kernel *k, const double *azu, const double *disp, double dt, int inputs_valid,
-                         double yaw, int frozen)
+                         double yaw, int frozen, double speed)
 {
     strut_velocity(k, azu, disp, dt, azu != NULL);
+    if (k->n == N_PARAMS_AERO)          /* the speed; a missing or non-finite one: no term (as Python) */
+        k->u[10] = isfinite(speed) ? speed : 0.0;
     est_step(k, frozen);
     k->k_pipe++;
     const double *c = k->coef;
@@ -1143,7 +1152,7 @@ static int Kernel_init(Kernel *k, PyObject *args, PyObject *kw)
         spec_i(spec, "ttl_model", &k->ttl_model))
         return -1;
     int n = k->n, m = k->m, S = k->S, N = k->N;
-    if ((n != N_PARAMS_BASE && n != N_PARAMS_INERTIA && n != N_PARAMS_FRICTION) || m != 4 || S < 1 || N < S || k->decim < 1 || k->every < 1 || (k->sqrt_mode && S - 1 != n)) {
+    if ((n != N_PARAMS_BASE && n != N_PARAMS_INERTIA && n != N_PARAMS_FRICTION && n != N_PARAMS_AERO) || m != 4 || S < 1 || N < S || k->decim < 1 || k->every < 1 || (k->sqrt_mode && S - 1 != n)) {
         PyErr_Format(PyExc_ValueError, "kernel: unsupported dimensions n=%d m=%d S=%d N=%d", n, m, S, N);
         return -1;
     }
@@ -1165,10 +1174,11 @@ static int Kernel_init(Kernel *k, PyObject *args, PyObject *kw)
     BUF("upper", n, 8, 0, upper)
     BUF("rms_min2", n, 8, 0, rms_min2)
     BUF("ivif_min", n, 8, 0, ivif_min)
+    BUF("in_vif", n, 8, 0, in_vif)
     BUF("conv_drift", n, 8, 0, conv_drift)
     BUF("conv_std", n, 8, 0, conv_std)
     BUF("coef", S * n, 8, 1, coef)
-    BUF("u", n == N_PARAMS_FRICTION ? N_INPUTS_FRICTION : 6, 8, 1, u)
+    BUF("u", n == N_PARAMS_AERO ? N_INPUTS_AERO : n == N_PARAMS_FRICTION ? N_INPUTS_FRICTION : N_INPUTS_BASE, 8, 1, u)
     BUF("z", m, 8, 1, z)
     BUF("std", n, 8, 1, std)
     BUF("predicted", m, 8, 1, pred)
@@ -1317,18 +1327,19 @@ static PyObject *Kernel_report(Kernel *k, PyObject *arg)
     return report_tuple(k, changed);
 }
 
-/* step(u | None, z | None, azu | None, disp | None, dt, inputs_valid, yaw (NaN: none), frozen)
-   -> the report tuple (report_tuple).  u (the 6 measured inputs) and z (the 4 strut forces) are copied
+/* step(u | None, z | None, azu | None, disp | None, dt, inputs_valid, yaw (NaN: none), frozen,
+        speed (NaN: none)) -> the report tuple (report_tuple).  u (the 6 measured inputs) and z (the 4 strut forces) are copied
    into the estimator's buffers first; None: already written there (Pipeline.step_in_place).
    Nothing is copied or stepped unless every argument is accepted. */
 static PyObject *Kernel_step(Kernel *k, PyObject *const *args, Py_ssize_t nargs)
 {
-    if (nargs != 8) {
-        PyErr_SetString(PyExc_TypeError, "step(u, z, azu, disp, dt, inputs_valid, yaw, frozen)");
+    if (nargs != 9) {
+        PyErr_SetString(PyExc_TypeError, "step(u, z, azu, disp, dt, inputs_valid, yaw, frozen, speed)");
         return NULL;
     }
     double dt = PyFloat_AsDouble(args[4]);
     double yaw = PyFloat_AsDouble(args[6]);
+    double speed = PyFloat_AsDouble(args[8]);
     if (PyErr_Occurred())
         return NULL;
     int valid = PyObject_IsTrue(args[5]), frozen = PyObject_IsTrue(args[7]);
@@ -1344,7 +1355,7 @@ static PyObject *Kernel_step(Kernel *k, PyObject *const *args, Py_ssize_t nargs)
         memcpy(k->u, vu.buf, sizeof(double) * N_INPUTS_BASE);
     if (hz)
         memcpy(k->z, vz.buf, sizeof(double) * 4);
-    int changed = pipeline_step(k, ha ? va.buf : NULL, hd ? vd.buf : NULL, dt, valid, yaw, frozen);
+    int changed = pipeline_step(k, ha ? va.buf : NULL, hd ? vd.buf : NULL, dt, valid, yaw, frozen, speed);
     report(k);
     ret = report_tuple(k, changed);
 done:
@@ -1374,18 +1385,19 @@ static int get_arr(PyObject *o, Arg *a, Py_ssize_t rows, Py_ssize_t cols, int it
     return 0;
 }
 
-/* run_rows(U, Z, AZU|None, D|None, YR|None, DT, k0, k1, first, every, rec, pred, nforce, level, traction)
+/* run_rows(U, Z, AZU|None, D|None, YR|None, DT, k0, k1, first, every, rec, pred, nforce, level, traction,
+ *          SP|None)
  * Steps rows k0..k1-1 (inputs always valid, as rt analyze runs them) and writes per-row outputs;
  * every `every`-th row from `first` goes into rec (REC_N columns). Returns the entries changes. */
 static PyObject *Kernel_run_rows(Kernel *k, PyObject *args)
 {
-    PyObject *oU, *oZ, *oA, *oD, *oY, *oT, *oRec, *oPred, *oNf, *oLv, *oTr;
+    PyObject *oU, *oZ, *oA, *oD, *oY, *oT, *oRec, *oPred, *oNf, *oLv, *oTr, *oS;
     Py_ssize_t k0, k1, first, every;
-    if (!PyArg_ParseTuple(args, "OOOOOOnnnnOOOOO", &oU, &oZ, &oA, &oD, &oY, &oT, &k0, &k1, &first, &every,
-                          &oRec, &oPred, &oNf, &oLv, &oTr))
+    if (!PyArg_ParseTuple(args, "OOOOOOnnnnOOOOOO", &oU, &oZ, &oA, &oD, &oY, &oT, &k0, &k1, &first, &every,
+                          &oRec, &oPred, &oNf, &oLv, &oTr, &oS))
         return NULL;
     Arg aU = {0}, aZ = {0}, aA = {0}, aD = {0}, aY = {0}, aT = {0}, aRec = {0}, aPred = {0}, aNf = {0},
-        aLv = {0}, aTr = {0};
+        aLv = {0}, aTr = {0}, aS = {0};
     PyObject *ret = NULL;
     Py_buffer probe;
     if (PyObject_GetBuffer(oT, &probe, PyBUF_C_CONTIGUOUS) < 0)
@@ -1405,10 +1417,10 @@ static PyObject *Kernel_run_rows(Kernel *k, PyObject *args)
         get_arr(oY, &aY, T, 1, 8, 0, 1, "YR") || get_arr(oT, &aT, T, 1, 8, 0, 0, "DT") ||
         get_arr(oRec, &aRec, nrec, REC_N, 8, 1, 0, "rec") || get_arr(oPred, &aPred, T, 4, 8, 1, 0, "pred") ||
         get_arr(oNf, &aNf, T, 4, 8, 1, 0, "nforce") || get_arr(oLv, &aLv, T, 1, 1, 1, 0, "level") ||
-        get_arr(oTr, &aTr, T, 4, 1, 1, 0, "traction"))
+        get_arr(oTr, &aTr, T, 4, 1, 1, 0, "traction") || get_arr(oS, &aS, T, 1, 8, 0, 1, "SP"))
         goto done;
     const double *U = aU.v.buf, *Z = aZ.v.buf, *AZ = aA.held ? aA.v.buf : NULL, *D = aD.held ? aD.v.buf : NULL,
-                 *YR = aY.held ? aY.v.buf : NULL, *DT = aT.v.buf;
+                 *YR = aY.held ? aY.v.buf : NULL, *DT = aT.v.buf, *SP = aS.held ? aS.v.buf : NULL;
     double *rec = aRec.v.buf, *pred = aPred.v.buf, *nf = aNf.v.buf;
     signed char *lv = aLv.v.buf;
     unsigned char *tr = aTr.v.buf;
@@ -1419,7 +1431,7 @@ static PyObject *Kernel_run_rows(Kernel *k, PyObject *args)
         memcpy(k->u, U + r * 6, sizeof(double) * 6);
         memcpy(k->z, Z + r * 4, sizeof(double) * 4);
         changes += pipeline_step(k, AZ ? AZ + r * 4 : NULL, D ? D + r * 4 : NULL, DT[r], 1,
-                                 YR ? YR[r] : NAN, 0);
+                                 YR ? YR[r] : NAN, 0, SP ? SP[r] : NAN);
         for (int i = 0; i < 4; i++) {
             pred[r * 4 + i] = k->pred[i];
             nf[r * 4 + i] = k->force[i];
@@ -1456,7 +1468,7 @@ static PyObject *Kernel_run_rows(Kernel *k, PyObject *args)
     ret = PyLong_FromLong(changes);
 done:
     {
-        Arg *all[] = {&aU, &aZ, &aA, &aD, &aY, &aT, &aRec, &aPred, &aNf, &aLv, &aTr};
+        Arg *all[] = {&aU, &aZ, &aA, &aD, &aY, &aT, &aRec, &aPred, &aNf, &aLv, &aTr, &aS};
         for (size_t i = 0; i < sizeof(all) / sizeof(all[0]); i++)
             if (all[i]->held)
                 PyBuffer_Release(&all[i]->v);

@@ -33,29 +33,29 @@
 #define SC_KINDS "fiiiiiffffffbiffffffffbfii"  /* i int, b bool, f float: Kernel.step's tuple */
 #define SC_NAMES "nis,flags,steps,skipped,resets,outliers,sprung_mass_kg,a_m,l_m,sigma_m_kg,sigma_a_m,sigma_l_m,valid,level,ltr,ltr_front,ltr_rear,ssf,threshold_g,threshold_low_g,margin,min_load_frac,latched,yaw_acc,monitor_nonfinite,mapping_nonfinite"
 
-/* REC: 83 columns */
-#define REC_MEAN 0  /* 16 wide */
-#define REC_STD 16  /* 16 wide */
-#define REC_NIS 32
-#define REC_EXCITED 33  /* 16 wide */
-#define REC_CONVERGED 49  /* 16 wide */
-#define REC_SPRUNG_MASS_KG 65
-#define REC_A_M 66
-#define REC_L_M 67
-#define REC_SIGMA_M_KG 68
-#define REC_SIGMA_A_M 69
-#define REC_SIGMA_L_M 70
-#define REC_NF_STD 71  /* 4 wide */
-#define REC_LTR 75
-#define REC_LTR_FRONT 76
-#define REC_LTR_REAR 77
-#define REC_MARGIN 78
-#define REC_THRESHOLD_LOW_G 79
-#define REC_MIN_TTL_S 80
-#define REC_STEPS 81
-#define REC_OUTLIERS 82
-#define REC_N 83
-#define REC_NAMES "mean0,mean1,mean2,mean3,mean4,mean5,mean6,mean7,mean8,mean9,mean10,mean11,mean12,mean13,mean14,mean15,std0,std1,std2,std3,std4,std5,std6,std7,std8,std9,std10,std11,std12,std13,std14,std15,nis,excited0,excited1,excited2,excited3,excited4,excited5,excited6,excited7,excited8,excited9,excited10,excited11,excited12,excited13,excited14,excited15,converged0,converged1,converged2,converged3,converged4,converged5,converged6,converged7,converged8,converged9,converged10,converged11,converged12,converged13,converged14,converged15,sprung_mass_kg,a_m,l_m,sigma_m_kg,sigma_a_m,sigma_l_m,nf_std0,nf_std1,nf_std2,nf_std3,ltr,ltr_front,ltr_rear,margin,threshold_low_g,min_ttl_s,steps,outliers"
+/* REC: 87 columns */
+#define REC_MEAN 0  /* 17 wide */
+#define REC_STD 17  /* 17 wide */
+#define REC_NIS 34
+#define REC_EXCITED 35  /* 17 wide */
+#define REC_CONVERGED 52  /* 17 wide */
+#define REC_SPRUNG_MASS_KG 69
+#define REC_A_M 70
+#define REC_L_M 71
+#define REC_SIGMA_M_KG 72
+#define REC_SIGMA_A_M 73
+#define REC_SIGMA_L_M 74
+#define REC_NF_STD 75  /* 4 wide */
+#define REC_LTR 79
+#define REC_LTR_FRONT 80
+#define REC_LTR_REAR 81
+#define REC_MARGIN 82
+#define REC_THRESHOLD_LOW_G 83
+#define REC_MIN_TTL_S 84
+#define REC_STEPS 85
+#define REC_OUTLIERS 86
+#define REC_N 87
+#define REC_NAMES "mean0,mean1,mean2,mean3,mean4,mean5,mean6,mean7,mean8,mean9,mean10,mean11,mean12,mean13,mean14,mean15,mean16,std0,std1,std2,std3,std4,std5,std6,std7,std8,std9,std10,std11,std12,std13,std14,std15,std16,nis,excited0,excited1,excited2,excited3,excited4,excited5,excited6,excited7,excited8,excited9,excited10,excited11,excited12,excited13,excited14,excited15,excited16,converged0,converged1,converged2,converged3,converged4,converged5,converged6,converged7,converged8,converged9,converged10,converged11,converged12,converged13,converged14,converged15,converged16,sprung_mass_kg,a_m,l_m,sigma_m_kg,sigma_a_m,sigma_l_m,nf_std0,nf_std1,nf_std2,nf_std3,ltr,ltr_front,ltr_rear,margin,threshold_low_g,min_ttl_s,steps,outliers"
 
 /* step flags: rt.estimation.gpc_ekf.EstimatorFlag */
 #define F_SKIPPED 1
@@ -108,5 +108,12 @@ static const int ROW_Q[4][4] = {{9, 1, 11, 2}, {9, 0, 11, 3}, {10, 3, 11, 0}, {1
 #define N_INPUTS_FRICTION 10
 #define FRICTION_SIGN_VEL_MPS 0.04
 static const int ROW_F[4] = {12, 13, 14, 15};
+
+/* the speed's pitch load transfer (HfltmAero), with 17 parameters: its index, its input u[10] (the
+   speed, m/s) and per corner the sign of its term sign_c k v|v|/2 */
+#define N_PARAMS_AERO 17
+#define N_INPUTS_AERO 11
+#define ROW_AERO 16
+static const double AERO_SIGN[4] = {-1.0, -1.0, 1.0, 1.0};
 
 #endif

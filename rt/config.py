@@ -5,9 +5,10 @@ Every error names the key, the bad value and what is allowed.  Sections:
 ``[vehicle]``    geometry the user knows before driving (wheelbase, track, unsprung masses);
 ``[estimator]``  HFLTM gPC-EKF tuning: ``mode``, ``body_inertia`` (the 12-parameter model with
                  body-inertia terms), ``strut_friction`` (16 parameters: and per-corner strut
-                 friction), ``warp_std_N`` (the strut forces' warp mode in R; defaults per mode in
-                 :data:`MODEL_TERMS`) and any :class:`GpcEkfConfig` field (per-parameter vectors
-                 then have 16 values, or 9 or 12 for the smaller models);
+                 friction), ``aero_pitch`` (17: and the speed's pitch load transfer, from
+                 VEHICLE_SPEED), ``warp_std_N`` (the strut forces' warp mode in R; defaults per
+                 mode in :data:`MODEL_TERMS`) and any :class:`GpcEkfConfig` field (per-parameter
+                 vectors then have 17 values, or 9, 12 or 16 for the smaller models);
                  unset fields take :func:`rt.estimation.hfltm_config`'s defaults.
 ``[stability]``  warning thresholds (:class:`StabilityConfig`).
 ``[calibration.fl|fr|rl|rr]`` the normal-force mapping (``rt calibrate`` writes it).
@@ -35,11 +36,15 @@ from .stability.warnings import StabilityConfig
 
 CORNERS = ("fl", "fr", "rl", "rr")
 #: ``[estimator]`` model keys when unset, per mode: the shipped ``sqrt`` filter estimates the
-#: body-inertia terms and the strut friction and leaves the strut forces' warp to the suspension
-#: (issue 17; README "Body inertia", "Strut friction", "The warp mode"); the dissertation's
-#: ``seed`` update has none of them
-MODEL_TERMS = {"sqrt": {"body_inertia": True, "strut_friction": True, "warp_std_N": 1000.0},
-               "seed": {"body_inertia": False, "strut_friction": False, "warp_std_N": 0.0}}
+#: body-inertia terms, the strut friction and the speed's pitch load transfer and leaves the strut
+#: forces' warp to the suspension (issue 17; README "Body inertia", "Strut friction", "Speed", "The
+#: warp mode"); the dissertation's ``seed`` update has none of them
+MODEL_TERMS = {"sqrt": {"body_inertia": True, "strut_friction": True, "warp_std_N": 1000.0, "aero_pitch": True},
+               "seed": {"body_inertia": False, "strut_friction": False, "warp_std_N": 0.0, "aero_pitch": False}}
+
+
+#: air density for the drag's load transfer (kg/m^3; sea level, 15 C: 1.225)
+AIR_DENSITY_KGPM3 = 1.2
 
 
 class ConfigError(ValueError):
@@ -51,17 +56,29 @@ class VehicleConfig:
     wheelbase_m: float = 2.794          # Defender 110 (the simulator's default vehicle)
     track_m: float = 1.486
     unsprung_mass_kg: tuple[float, float, float, float] = (125.0, 125.0, 125.0, 125.0)
+    #: the drag's pitch load transfer, the estimator's speed term (README "Speed"): the drag area
+    #: Cd A (m^2) and the height of the drag's centre of pressure above where the drive force that
+    #: balances it reaches the body (m); 0: no such term
+    aero_cda_m2: float = 0.0
+    aero_pitch_arm_m: float = 0.0
     #: the suspension's description for the normal-force mapping: [vehicle] keys of
-    #: rt.stability.mapping.CHASSIS_KEYS (units, defaults, how to measure in docs/VEHICLE.md)
+    #: rt.stability.mapping.CHASSIS_KEYS (each key's unit, default and how to measure it there)
     chassis: Chassis = field(default_factory=Chassis)
 
     def mapping(self) -> MappingConfig:
         """The uncalibrated mapping that follows from this description."""
         return MappingConfig.physical(self.chassis, self.wheelbase_m, self.track_m, self.unsprung_mass_kg)
 
+    def aero_pitch_k(self) -> float:
+        """The estimator's ``k_aero`` (N s^2/m^2): the load one axle gains (rear) or loses (front)
+        per (m/s)^2 of speed at a steady speed, ``rho/2 Cd A arm / L`` with air at 1.2 kg/m^3."""
+        return 0.5 * AIR_DENSITY_KGPM3 * self.aero_cda_m2 * self.aero_pitch_arm_m / self.wheelbase_m
+
     def validate(self, where: str = "vehicle") -> "VehicleConfig":
         _range(f"{where}.wheelbase_m", self.wheelbase_m, 1.0, 6.0)
         _range(f"{where}.track_m", self.track_m, 0.8, 3.0)
+        _range(f"{where}.aero_cda_m2", self.aero_cda_m2, 0.0, 20.0)
+        _range(f"{where}.aero_pitch_arm_m", self.aero_pitch_arm_m, -3.0, 5.0)
         for c, m in zip(CORNERS, self.unsprung_mass_kg):
             _range(f"{where}.unsprung_mass_kg.{c}", m, 1.0, 2000.0)
         return self
@@ -303,8 +320,12 @@ def _estimator_from(table: dict[str, Any], where: str) -> GpcEkfConfig:
         raise ConfigError(f"{where}: warp_std_N and meas_mode both set R's extra direction: give one "
                           "(warp_std_N for the strut forces' warp mode)")
     terms = dict(MODEL_TERMS[mode])
-    if table.get("body_inertia") is False:      # the friction model has the inertia terms: off with them
+    # each model has the one before it: the friction model the inertia terms, the speed's term the
+    # friction; turning one off turns off those that need it, unless the table sets them itself
+    if table.get("body_inertia") is False:
         terms["strut_friction"] = False
+    if table.get("strut_friction", terms["strut_friction"]) is False:
+        terms["aero_pitch"] = False
     for key, dflt in MODEL_TERMS[mode].items():
         v = table.pop(key, terms[key])
         if isinstance(dflt, bool) and not isinstance(v, bool):
@@ -316,6 +337,9 @@ def _estimator_from(table: dict[str, Any], where: str) -> GpcEkfConfig:
         terms[key] = v
     if terms["strut_friction"] and not terms["body_inertia"]:
         raise ConfigError(f"{where}.strut_friction = true needs body_inertia = true (the 16-parameter model "
+                          "has both)")
+    if terms["aero_pitch"] and not terms["strut_friction"]:
+        raise ConfigError(f"{where}.aero_pitch = true needs strut_friction = true (the 17-parameter model "
                           "has both)")
     known = {f.name for f in dataclasses.fields(GpcEkfConfig)}
     for k in table:

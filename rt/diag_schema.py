@@ -19,17 +19,18 @@ import re
 import struct
 from typing import Any
 
-from .estimation.models import HfltmFriction
+from .estimation.models import HfltmAero
 
 __all__ = ["SCHEMA_VERSION", "KINDS", "encode", "decode", "KEYS", "HEADER", "field_codes"]
 
-SCHEMA_VERSION = 4                # 2: health carries the NIS gated fraction and the model-adequacy flag;
+SCHEMA_VERSION = 5                # 2: health carries the NIS gated fraction and the model-adequacy flag;
                                   # 3: estimates carry the body-inertia terms (NaN when not estimated);
-                                  # 4: and the strut friction (f_fl..f_rr, N)
+                                  # 4: and the strut friction (f_fl..f_rr, N);
+                                  # 5: and the speed's pitch load transfer (k_aero), converged_mask 32 bits
 HEADER = struct.Struct("<2sBBIq")
 MAGIC = b"RT"
 
-PARAMS = HfltmFriction.params            # the most an estimator has (16); a smaller one sends NaN for the rest
+PARAMS = HfltmAero.params                # the most an estimator has (17); a smaller one sends NaN for the rest
 CORNERS = ("fl", "fr", "rl", "rr")
 GROUPS = ("STRUT_FL", "STRUT_FR", "STRUT_RL", "STRUT_RR", "IMU_MOTION", "IMU_AUX", "VEHICLE_SPEED")
 
@@ -39,7 +40,7 @@ KINDS: dict[int, tuple[str, tuple[str, ...], str]] = {
         tuple(f"{p}_mean" for p in PARAMS) + tuple(f"{p}_std" for p in PARAMS)
         + ("sprung_mass_kg", "a_m", "l_m", "sprung_mass_std_kg", "a_std_m", "l_std_m", "converged_mask", "valid",
            "frozen", "resets", "nis"),
-        f"<{2 * len(PARAMS)}f6fHBBHf"),
+        f"<{2 * len(PARAMS)}f6fIBBHf"),
     2: ("normal_forces",
         tuple(f"fz_{c}_N" for c in CORNERS) + tuple(f"fz_std_{c}_N" for c in CORNERS)
         + tuple(f"static_{c}_N" for c in CORNERS) + ("valid_mask",),

@@ -106,6 +106,7 @@ def make_kernel(pipe: "Pipeline"):
         "sqrtR": f64(np.sqrt(cfg.meas_var)), "meas_mode": f64(cfg.meas_mode or np.zeros(est.m)),
         "rwq": f64(np.sqrt(np.asarray(cfg.rw_rate) * cfg.dt_s)), "lower": f64(cfg.lower),
         "upper": f64(cfg.upper), "rms_min2": f64(est._rms_min2), "ivif_min": f64(est._ivif_min),
+        "in_vif": f64(est.config.excite_in_vif),
         "conv_drift": f64(cfg.conv_drift), "conv_std": f64(cfg.conv_std),
         # state the Python objects own and show
         "coef": est.coef, "u": est.u, "z": est.z, "std": est.result.std, "predicted": est.result.predicted,

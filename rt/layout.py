@@ -19,13 +19,14 @@ defined here and nowhere else:
 """
 from __future__ import annotations
 
-from .estimation.models import HfltmFriction, HfltmInertia
+from .estimation.models import HfltmAero, HfltmFriction, HfltmInertia
 
 __all__ = ["REC", "SC", "SC_KINDS", "Layout", "header", "N_PARAMS_MAX"]
 
-# the record's parameter groups hold the most any HFLTM has (16, with body inertia and strut
-# friction); a smaller filter leaves the rest as they were given (NaN in rt analyze's rows)
-N_PARAMS_MAX = len(HfltmFriction.params)
+# the record's parameter groups hold the most any HFLTM has (17, with body inertia, strut friction
+# and the speed's pitch load transfer); a smaller filter leaves the rest as they were given (NaN in
+# rt analyze's rows)
+N_PARAMS_MAX = len(HfltmAero.params)
 
 
 class Layout:
@@ -167,6 +168,13 @@ def _constants() -> list[str]:
         f"#define N_INPUTS_FRICTION {len(HfltmFriction.inputs)}",
         f"#define FRICTION_SIGN_VEL_MPS {HfltmFriction.SIGN_VEL_MPS!r}",
         f"static const int ROW_F[4] = {{{ints(HfltmFriction._FRICTION)}}};",
+        "",
+        "/* the speed's pitch load transfer (HfltmAero), with 17 parameters: its index, its input u[10] (the",
+        "   speed, m/s) and per corner the sign of its term sign_c k v|v|/2 */",
+        f"#define N_PARAMS_AERO {len(HfltmAero.params)}",
+        f"#define N_INPUTS_AERO {len(HfltmAero.inputs)}",
+        f"#define ROW_AERO {HfltmAero._AERO}",
+        f"static const double AERO_SIGN[4] = {{{dbls(HfltmAero.AERO_SIGN)}}};",
     ]
 
 

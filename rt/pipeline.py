@@ -13,7 +13,7 @@ import numpy as np
 
 from . import kernel as _kn
 from .config import ControllerConfig
-from .estimation import EstimateResult, HfltmFriction, RegressionGpcEkf, derived_geometry, hfltm_for
+from .estimation import EstimateResult, HfltmAero, HfltmFriction, RegressionGpcEkf, derived_geometry, hfltm_for
 from .layout import REC
 from .stability.mapping import ImuLever, NormalForceMapping, body_roll_rad, static_loads
 from .stability.warnings import StabilityMonitor, StabilityResult
@@ -56,14 +56,20 @@ class Pipeline:
 
     Inputs: ``u = [az_body_fl, az_body_fr, az_body_rl, az_body_rr, ax, ay]`` (m/s^2),
     ``z`` strut forces (N), ``az_unsprung`` (m/s^2, 4) and ``disp`` (m, 4) when
-    available, the sample period ``dt_s``, and whether the inputs are fresh.
+    available, the sample period ``dt_s``, whether the inputs are fresh, the yaw rate (rad/s)
+    and the vehicle's speed (m/s) when known (``None``: the speed's term is not excited).
     """
 
     def __init__(self, config: ControllerConfig, backend: str | None = None) -> None:
         self.config = config
         veh = config.vehicle
         self.model = hfltm_for(config.estimator.n_params, veh.wheelbase_m, veh.track_m)
-        self.estimator = RegressionGpcEkf(self.model, config.estimator)
+        est_cfg = config.estimator
+        if isinstance(self.model, HfltmAero):   # the speed's term is the vehicle description's, held
+            k = HfltmAero._AERO
+            est_cfg = est_cfg.replace(prior_mean=est_cfg.prior_mean[:k] + (veh.aero_pitch_k(),)
+                                      + est_cfg.prior_mean[k + 1:])
+        self.estimator = RegressionGpcEkf(self.model, est_cfg)
         self.mapping = NormalForceMapping(config.mapping, veh.wheelbase_m, veh.track_m, veh.unsprung_mass_kg,
                                           ImuLever.of(veh.chassis, veh.track_m))
         self.monitor = StabilityMonitor(config.stability, veh.track_m)
@@ -71,6 +77,8 @@ class Pipeline:
         # with strut friction, the model's four more inputs: the smooth sign of each strut's
         # compression velocity, written here before each estimator step
         self._fsign = self.estimator.u[6:10] if isinstance(self.model, HfltmFriction) else None
+        # with the speed's pitch load transfer, one more: the speed (0 when not known)
+        self._speed = self.estimator.u[10:11] if isinstance(self.model, HfltmAero) else None
         self._z = self.estimator.z
         self._u_az = self._u[0:4]
         self._g = np.full(4, 9.80665)
@@ -133,7 +141,7 @@ class Pipeline:
     # ---------------------------------------------------------------------------------
     def step(self, u: np.ndarray, z: np.ndarray, az_unsprung: np.ndarray | None = None,
              disp: np.ndarray | None = None, dt_s: float | None = None, inputs_valid: bool = True,
-             yaw_rate: float | None = None) -> PipelineResult:
+             yaw_rate: float | None = None, speed_mps: float | None = None) -> PipelineResult:
         if self._kern is not None:
             # the kernel copies u and z itself when they are float64 rows of the right length
             # (np.copyto's checks cost as much again as the copy); anything else goes through
@@ -141,7 +149,7 @@ class Pipeline:
             try:
                 rep = self._kern.step(u, z, az_unsprung, disp, self._dt if dt_s is None else dt_s,
                                       inputs_valid, math.nan if yaw_rate is None else yaw_rate,
-                                      self.estimator._frozen)
+                                      self.estimator._frozen, math.nan if speed_mps is None else speed_mps)
             except TypeError:
                 pass
             else:
@@ -149,23 +157,24 @@ class Pipeline:
                 return self.result
         np.copyto(self._u, u)
         np.copyto(self._z, z)
-        return self._step(az_unsprung, disp, dt_s, inputs_valid, yaw_rate)
+        return self._step(az_unsprung, disp, dt_s, inputs_valid, yaw_rate, speed_mps)
 
     def step_in_place(self, az_unsprung=None, disp=None, dt_s=None, inputs_valid=True,
-                      yaw_rate=None) -> PipelineResult:
+                      yaw_rate=None, speed_mps=None) -> PipelineResult:
         """:meth:`step` on inputs already written into ``estimator.u`` and ``estimator.z``."""
-        return self._step(az_unsprung, disp, dt_s, inputs_valid, yaw_rate)
+        return self._step(az_unsprung, disp, dt_s, inputs_valid, yaw_rate, speed_mps)
 
-    def _step(self, az_unsprung, disp, dt_s, inputs_valid, yaw_rate) -> PipelineResult:
+    def _step(self, az_unsprung, disp, dt_s, inputs_valid, yaw_rate, speed_mps=None) -> PipelineResult:
         if self._kern is not None:
             dt = self._dt if dt_s is None else dt_s
             yaw = math.nan if yaw_rate is None else yaw_rate
+            speed = math.nan if speed_mps is None else speed_mps
             frozen = self.estimator._frozen
             try:
-                rep = self._kern.step(None, None, az_unsprung, disp, dt, inputs_valid, yaw, frozen)
+                rep = self._kern.step(None, None, az_unsprung, disp, dt, inputs_valid, yaw, frozen, speed)
             except TypeError:             # lists or other dtypes: as numpy's copyto would take them
                 rep = self._kern.step(None, None, _f64_or_none(az_unsprung), _f64_or_none(disp), float(dt),
-                                      bool(inputs_valid), float(yaw), frozen)
+                                      bool(inputs_valid), float(yaw), frozen, float(speed))
             _kn.sync(self, rep)
             return self.result
         # Scalars are taken out as Python floats once: numpy scalar arithmetic is several
@@ -179,6 +188,8 @@ class Pipeline:
             else:
                 np.divide(vel, HfltmFriction.SIGN_VEL_MPS, out=self._fsign)       # as the C step
                 np.tanh(self._fsign, out=self._fsign)
+        if self._speed is not None:         # a missing or non-finite speed: no term (as the C step)
+            self._speed[0] = speed_mps if speed_mps is not None and math.isfinite(speed_mps) else 0.0
         est = self.estimator.step_in_place()
         self._k += 1
         L, B = self._L, self._B
@@ -227,23 +238,25 @@ class Pipeline:
 
     # ---------------------------------------------------------------------------------
     def run_rows(self, U, Z, AZU, D, YR, DT, k0: int, k1: int, first: int, every: int, rec: np.ndarray,
-                 pred: np.ndarray, nforce: np.ndarray, level: np.ndarray, traction: np.ndarray) -> None:
+                 pred: np.ndarray, nforce: np.ndarray, level: np.ndarray, traction: np.ndarray,
+                 SP=None) -> None:
         """Step log rows ``k0..k1-1`` (``rt analyze``): inputs always valid, never frozen.
 
         ``U`` (T x 6), ``Z`` (T x 4), ``AZU``/``D`` (T x 4 or None), ``YR`` (T, NaN = no gyro, or
-        None) and ``DT`` (T) are the rows; per row, ``pred``, ``nforce`` (T x 4), ``level`` (T, int8)
+        None), ``DT`` (T) and ``SP`` (T, the speed, NaN = not known, or None) are the rows; per row, ``pred``, ``nforce`` (T x 4), ``level`` (T, int8)
         and ``traction`` (T x 4, bool) are written, and every ``every``-th row from ``first`` a
         row of ``rec`` (columns :data:`rt.kernel.REC_FIELDS`).  Both backends fill the same arrays.
         """
         if self._kern is not None:
             changed = self._kern.run_rows(U, Z, AZU, D, YR, DT, k0, k1, first, every, rec, pred, nforce,
-                                          level, traction.view(np.uint8))
+                                          level, traction.view(np.uint8), SP)
             _kn.sync(self, self._kern.report(changed))
             return
         step = self._step
         u, z = self._u, self._z
         r, st, nf = self.estimator.result, self.monitor.result, self.mapping.result.force_N
         yr = YR.tolist() if YR is not None else None
+        sp = SP.tolist() if SP is not None else None
         dts = DT.tolist()
         n = self.estimator.n              # the record's parameter groups hold up to N_PARAMS_MAX
         r_mean, r_std, r_exc, r_conv = (slice(o, o + n) for o in (_R_MEAN, _R_STD, _R_EXC, _R_CONV))
@@ -252,7 +265,7 @@ class Pipeline:
             z[:] = Z[k]
             y = yr[k] if yr is not None else None
             res = step(AZU[k] if AZU is not None else None, D[k] if D is not None else None, dts[k], True,
-                       None if y is None or y != y else y)
+                       None if y is None or y != y else y, sp[k] if sp is not None else None)
             pred[k] = r.predicted
             nforce[k] = nf
             traction[k] = st.traction

@@ -188,6 +188,8 @@ class Controller:
         self._i_azu = self.codec["STRUT_FL"].index["AZ_UNSPRUNG"]
         ix = self.imu.codec.index
         self._i_ax, self._i_ay, self._i_yaw = ix["AX"], ix["AY"], ix["YAW_RATE"]
+        self._i_speed = self.speed.codec.index["SPEED"]
+        self._speed_bit = 1 << self.groups.index(self.speed)
         self._azu = np.zeros(4)
         self._disp = np.zeros(4)
         self._started = False
@@ -325,13 +327,15 @@ class Controller:
         u[4] = iv[self._i_ax]
         u[5] = iv[self._i_ay]
         yaw = iv[self._i_yaw]
+        # the speed (the estimator's speed term) only while fresh: a stale one is not known
+        speed = None if self.stale_mask & self._speed_bit else self.speed.values[self._i_speed]
         ok = struts_ok and imu_ok
         est.freeze(not ok)
         if not ok:
             st.frozen_ticks += 1
             st.invalid_ticks += 1
         pipe.step_in_place(azu if have_azu else None, disp if have_disp else None, self._dt_meas, ok,
-                           yaw if yaw == yaw else None)
+                           yaw if yaw == yaw else None, speed if speed == speed else None)
         st.estimator_steps += 1
 
     # --- outputs ----------------------------------------------------------------------

@@ -85,7 +85,8 @@ def test_analyze_runs_exactly_the_pipeline():
         u = np.array([c[f"az_body_{x}_mps2"][k] for x in C] + [c["ax_mps2"][k], c["ay_mps2"][k]])
         z = np.array([c[f"strut_force_{x}_N"][k] for x in C])
         r = p.step(u, z, np.array([c[f"az_unsprung_{x}_mps2"][k] for x in C]),
-                   np.array([c[f"strut_disp_{x}_m"][k] for x in C]), dts[k], True, c["yaw_rate_radps"][k])
+                   np.array([c[f"strut_disp_{x}_m"][k] for x in C]), dts[k], True, c["yaw_rate_radps"][k],
+                   c["speed_mps"][k])
     np.testing.assert_array_equal(run.mean[-1], r.estimate.mean)          # bit-identical
     np.testing.assert_array_equal(run.normal_force_N[-1], r.normal_force_N)
     assert run.level[-1] == r.stability.level

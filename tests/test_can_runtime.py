@@ -38,17 +38,22 @@ def _config(log):
                             bus=BusConfig(interface="virtual", channel=f"test-rt-{next(_chan)}"))
 
 
-def _drive(name, frames_edit=None, inject=None, t_end_s=None):
+def _drive(name, frames_edit=None, inject=None, t_end_s=None, vehicle=None, on_tick=None):
     log = read_log(DATA / f"{name}.csv.gz")
     codec = Codec()
     ft = encode_log(log, codec)
     if frames_edit is not None:
         ft = frames_edit(ft)
-    ctrl = Controller(_config(log), codec=codec)
+    cfg = _config(log)
+    if vehicle is not None:
+        cfg = dataclasses.replace(cfg, vehicle=dataclasses.replace(cfg.vehicle, **vehicle))
+    ctrl = Controller(cfg, codec=codec)
     ref = Codec()                          # an independent decoder, as another ECU on the bus
     out: list[tuple[float, str, dict, int]] = []
 
     def on_output(t, m):
+        if on_tick is not None:
+            on_tick(t, ctrl)
         name = OUT_IDS.get(m.arbitration_id)
         if name is None:
             return
@@ -169,6 +174,25 @@ def test_stale_strut_freezes_estimator_invalidates_its_corner_and_recovers():
     assert s["frozen_ticks"] >= 950
     _, m = _series(out, "ESTIMATES_MASS", "SPRUNG_MASS")
     assert m[-1] == pytest.approx(log.truth()["sprung_mass_kg"], rel=0.03)   # resumed and still right
+
+
+def test_the_estimators_speed_is_vehicle_speed_while_fresh_and_none_when_stale():
+    """VEHICLE_SPEED (0x120, 20 Hz) reaches the estimator's speed term (u[10]) as the latest frame's
+    speed, to its 0.01 m/s resolution and the up to 50 ms it is held; stale (no frame for 20-21 s), the
+    speed is not known and the term is 0; it comes back with the frames."""
+    seen = []
+    log, ctrl, out = _drive("lap_30s", frames_edit=lambda ft: ft.without(0x120, 20.0, 21.0),
+                            vehicle={"aero_cda_m2": 2.0, "aero_pitch_arm_m": 0.429},
+                            on_tick=lambda t, c: seen.append((t, float(c.pipe.estimator.u[10]))))
+    t = np.array([x[0] for x in seen])
+    u10 = np.array([x[1] for x in seen])
+    v = np.interp(t, log.t_s, log.columns["speed_mps"])
+    fresh = ((t > 2.0) & (t < 19.9)) | (t > 21.3)
+    # held up to a cycle (50 ms) while the lap accelerates at up to 2.5 m/s^2: 0.13 m/s, and 0.01 quantised
+    assert fresh.sum() > 1000 and np.all(np.abs(u10[fresh] - v[fresh]) < 0.15), np.abs(u10[fresh] - v[fresh]).max()
+    stale = (t > 20.6) & (t < 20.95)                      # stale after 10 cycles (0.5 s) without a frame
+    assert stale.sum() > 20 and np.all(u10[stale] == 0.0)            # (seen on each output frame: ~100 a second)
+    assert ctrl.pipe.result.estimate.mean[16] == pytest.approx(ctrl.config.vehicle.aero_pitch_k())
 
 
 def test_stale_imu_makes_warnings_invalid():

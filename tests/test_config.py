@@ -67,9 +67,10 @@ def test_the_gil_switch_interval_is_set_from_loop_config():
 
 
 def test_body_inertia_is_on_for_the_shipped_filter_and_a_nine_value_vector_still_loads(tmp_path):
-    """[estimator] body_inertia and strut_friction: true by default in sqrt mode (16 parameters),
-    false in seed mode; body_inertia = false turns the friction off with it (its model has both),
-    and asking for friction without the inertia terms is an error; a per-parameter vector of
+    """[estimator] body_inertia, strut_friction and aero_pitch: true by default in sqrt mode (17
+    parameters), false in seed mode; body_inertia = false turns the friction off with it (its model
+    has both), strut_friction = false the speed's term, and asking for friction without the inertia
+    terms, or the speed's term without the friction, is an error; a per-parameter vector of
     HFLTM's nine or HfltmInertia's twelve (a config written before the terms) keeps the added
     terms' defaults; any other length, or a non-boolean, is an error naming the key."""
     from rt.config import ControllerConfig
@@ -77,7 +78,7 @@ def test_body_inertia_is_on_for_the_shipped_filter_and_a_nine_value_vector_still
 
     p = tmp_path / "c.toml"
     p.write_text("")
-    assert load_config(p).estimator.n_params == 16 and ControllerConfig().estimator.n_params == 16
+    assert load_config(p).estimator.n_params == 17 and ControllerConfig().estimator.n_params == 17
     p.write_text("[estimator]\nmode = 'seed'\n")
     assert load_config(p).estimator.n_params == 9
     p.write_text("[estimator]\nbody_inertia = false\n")
@@ -89,14 +90,23 @@ def test_body_inertia_is_on_for_the_shipped_filter_and_a_nine_value_vector_still
     p.write_text("[estimator]\nbody_inertia = false\nstrut_friction = true\n")
     with pytest.raises(ConfigError, match="strut_friction = true needs body_inertia = true"):
         load_config(p)
+    p.write_text("[estimator]\naero_pitch = false\n")
+    cfg = load_config(p)
+    assert cfg.estimator.n_params == 16 and Pipeline(cfg, backend="numpy").model.params[-1] == "f_rr"
+    p.write_text("[estimator]\nstrut_friction = false\naero_pitch = true\n")
+    with pytest.raises(ConfigError, match="aero_pitch = true needs strut_friction = true"):
+        load_config(p)
+    p.write_text("[estimator]\naero_pitch = 'yes'\n")
+    with pytest.raises(ConfigError, match="estimator.aero_pitch = 'yes': must be true or false"):
+        load_config(p)
     p.write_text("[estimator]\nprior_std = [30.0, 30.0, 30.0, 30.0, 0.3, 0.3, 0.3, 0.3, 0.3]\n")
     cfg = load_config(p)
-    assert cfg.estimator.prior_std == (30.0,) * 4 + (0.3,) * 5 + (100.0,) * 7
-    assert Pipeline(cfg, backend="numpy").model.params[-1] == "f_rr"
+    assert cfg.estimator.prior_std == (30.0,) * 4 + (0.3,) * 5 + (100.0,) * 7 + (0.01,)
+    assert Pipeline(cfg, backend="numpy").model.params[-1] == "k_aero"
     p.write_text("[estimator]\nprior_std = [30.0, 30.0, 30.0, 30.0, 0.3, 0.3, 0.3, 0.3, 0.3, 50, 50, 50]\n")
-    assert load_config(p).estimator.prior_std[9:] == (50.0,) * 3 + (100.0,) * 4
+    assert load_config(p).estimator.prior_std[9:] == (50.0,) * 3 + (100.0,) * 4 + (0.01,)
     p.write_text("[estimator]\nprior_std = [30.0, 30.0, 30.0]\n")
-    with pytest.raises(ConfigError, match="estimator: prior_std: expected 16 values, got 3"):
+    with pytest.raises(ConfigError, match="estimator: prior_std: expected 17 values, got 3"):
         load_config(p)
     p.write_text("[estimator]\nbody_inertia = 1\n")
     with pytest.raises(ConfigError, match="estimator.body_inertia = 1: must be true or false"):
@@ -109,6 +119,9 @@ def test_body_inertia_is_on_for_the_shipped_filter_and_a_nine_value_vector_still
         load_config(p)
     p.write_text("[estimator]\nstrut_fricton = true\n")
     with pytest.raises(ConfigError, match="did you mean 'strut_friction'"):
+        load_config(p)
+    p.write_text("[estimator]\naero_pich = true\n")
+    with pytest.raises(ConfigError, match="did you mean 'aero_pitch'"):
         load_config(p)
 
 
@@ -133,3 +146,39 @@ def test_warp_std_puts_the_strut_forces_warp_mode_into_R(tmp_path):
         p.write_text(f"[estimator]\nwarp_std_N = {bad}\n")
         with pytest.raises(ConfigError, match="estimator.warp_std_N = .*: must be a number >= 0"):
             load_config(p)
+
+
+def test_the_drag_description_gives_the_estimators_speed_term_and_it_holds(tmp_path):
+    """[vehicle] aero_cda_m2 and aero_pitch_arm_m: k_aero = rho/2 Cd A arm / L (rho 1.2), 0 when not
+    described; the pipeline's estimator starts from it and holds it over a drive (given, not
+    estimated: never excited), in both backends; out of range, or not a number, is an error."""
+    import dataclasses
+
+    import numpy as np
+
+    from rt import kernel
+    from rt.config import AIR_DENSITY_KGPM3, ControllerConfig
+    from rt.pipeline import Pipeline
+
+    p = tmp_path / "c.toml"
+    p.write_text("[vehicle]\nwheelbase_m = 2.8\naero_cda_m2 = 2.0\naero_pitch_arm_m = 0.42\n")
+    cfg = load_config(p)
+    k = cfg.vehicle.aero_pitch_k()
+    assert AIR_DENSITY_KGPM3 == 1.2 and k == pytest.approx(0.5 * 1.2 * 2.0 * 0.42 / 2.8)
+    assert ControllerConfig().vehicle.aero_pitch_k() == 0.0
+    rng = np.random.default_rng(4)
+    for backend in ("numpy",) + (() if kernel.UNAVAILABLE else ("compiled",)):     # compiled: when built
+        pipe = Pipeline(dataclasses.replace(cfg, estimator=cfg.estimator.replace(dt_s=0.001)), backend=backend)
+        assert pipe.result.estimate.mean[16] == pytest.approx(k)
+        for _ in range(300):
+            u = np.r_[9.81 + rng.normal(0, 0.5, 4), rng.normal(0, 1.0, 2)]
+            z = 4500.0 + rng.normal(0, 300.0, 4)
+            r = pipe.step(u, z, None, None, 0.001, True, None, 20.0 + rng.normal(0, 2.0))
+        assert r.estimate.mean[16] == pytest.approx(k, abs=1e-9) and not r.estimate.excited[16], backend
+    for key, bad in (("aero_cda_m2", "-1.0"), ("aero_cda_m2", "'big'"), ("aero_pitch_arm_m", "9.0")):
+        p.write_text(f"[vehicle]\n{key} = {bad}\n")
+        with pytest.raises(ConfigError, match=f"vehicle.{key} = .*: must be a number in"):
+            load_config(p)
+    p.write_text("[vehicle]\naero_cd_m2 = 1.0\n")
+    with pytest.raises(ConfigError, match="did you mean 'aero_cda_m2'"):
+        load_config(p)

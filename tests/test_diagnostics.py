@@ -205,6 +205,8 @@ def test_record_receives_every_stream_at_its_rate_in_drive_time(published):
     assert published["diag"].put_errors == 0
     # and the strut friction (schema 4)
     assert last["f_rr_mean"] == pytest.approx(ctrl.pipe.result.estimate.mean[15], abs=1.0)
+    # and the speed's pitch load transfer (schema 5)
+    assert last["k_aero_mean"] == pytest.approx(ctrl.pipe.result.estimate.mean[16], abs=1e-3)
     # the NIS health: the gated fraction over the last 10 s (0.045 on this lap with strut friction
     # and the warp mode, 0.3 without), the flag set exactly above the documented 5 %, and the whole
     # run's fraction is the estimator's own outliers / steps

@@ -144,7 +144,7 @@ def test_recorder_batches_resumes_and_reads_back(tmp_path):
     df = pd.read_parquet(tmp_path / "estimates")
     assert len(df) == 8 and set(df["vehicle"].astype(str)) == {"veh-a"}
     assert sorted(df["seq"]) == [0, 1, 2, 3, 4, 5, 6, 9] and gaps(df["seq"]) == 2
-    assert df["sprung_mass_kg"].dtype == "float32" and df["converged_mask"].dtype == "uint16"
+    assert df["sprung_mass_kg"].dtype == "float32" and df["converged_mask"].dtype == "uint32"
     h = pd.read_parquet(tmp_path / "health")
     assert len(h) == 1 and int(h["stale_mask"].iloc[0]) == 1
     with pytest.raises(ValueError):

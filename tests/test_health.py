@@ -71,7 +71,8 @@ def test_analyze_reports_the_gated_fraction_from_the_estimators_own_counters(bac
     D = np.column_stack([c[f"strut_disp_{x}_m"] for x in corners])
     last = int(np.nonzero(np.isin(log.t_s, run.t_s[-1]))[0][0])           # the row of the last record
     for k in range(last + 1):
-        pipe.step(U[k], Z[k], A[k], D[k], a.config.estimator.dt_s, True, float(c["yaw_rate_radps"][k]))
+        pipe.step(U[k], Z[k], A[k], D[k], a.config.estimator.dt_s, True, float(c["yaw_rate_radps"][k]),
+                  float(c["speed_mps"][k]))
     e = pipe.result.estimate
     assert (run.steps[-1], run.outliers[-1]) == (e.steps, e.outliers)
     assert h["threshold"] == INADEQUATE_FRAC and h["window_s"] == 10.0

@@ -34,7 +34,7 @@ def _rows(log):
     Z = np.column_stack([c[f"strut_force_{x}_N"] for x in C])
     A = np.column_stack([c[f"az_unsprung_{x}_mps2"] for x in C])
     D = np.column_stack([c[f"strut_disp_{x}_m"] for x in C])
-    return U, Z, A, D, c["yaw_rate_radps"]
+    return U, Z, A, D, c["yaw_rate_radps"], c["speed_mps"]
 
 
 SHIPPED = pathlib.Path(__file__).parent.parent / "config" / "defender110.toml"
@@ -70,7 +70,7 @@ def _close(a, b, rel, what, k):
     assert ok.all(), f"step {k}: {what}: {fa} vs {fb}"
 
 
-def _compare(pn, pc, U, Z, A, D, Y, dt, rows, drop_aux=False, every_check=1, inputs_valid=True):
+def _compare(pn, pc, U, Z, A, D, Y, dt, rows, drop_aux=False, every_check=1, inputs_valid=True, S=None):
     decisions = 0
     _compare.flags = 0
     _compare.no_excitation = 0
@@ -78,8 +78,9 @@ def _compare(pn, pc, U, Z, A, D, Y, dt, rows, drop_aux=False, every_check=1, inp
         azu = None if drop_aux else A[k]
         disp = None if drop_aux else D[k]
         yaw = None if drop_aux else float(Y[k])
-        rn = pn.step(U[k], Z[k], azu, disp, dt, inputs_valid, yaw)
-        rc = pc.step(U[k], Z[k], azu, disp, dt, inputs_valid, yaw)
+        speed = None if drop_aux or S is None else float(S[k])
+        rn = pn.step(U[k], Z[k], azu, disp, dt, inputs_valid, yaw, speed)
+        rc = pc.step(U[k], Z[k], azu, disp, dt, inputs_valid, yaw, speed)
         en, ec = rn.estimate, rc.estimate
         _compare.flags |= int(ec.flags)
         _compare.no_excitation += int(not ec.excited.any())
@@ -141,7 +142,7 @@ def test_step_takes_inputs_as_the_python_path_does_and_refuses_before_it_copies(
     reports comes back with the numpy path's types (int counters and level, bool validity)."""
     log = read_log(DATA / "lap_30s.csv.gz")
     cfg, dt = _config(log)
-    U, Z, A, D, Y = _rows(log)
+    U, Z, A, D, Y, S = _rows(log)
     pn, pa, pl, pf = (Pipeline(cfg, backend=b) for b in ("numpy", "compiled", "compiled", "compiled"))
     for k in range(3000):
         rn = pn.step(U[k], Z[k], A[k], D[k], dt, True, float(Y[k]))
@@ -163,9 +164,9 @@ def test_step_takes_inputs_as_the_python_path_does_and_refuses_before_it_copies(
         with pytest.raises(ValueError):
             p.step(np.zeros(7), Z[0], A[0], D[0], dt, True, 0.0)
     with pytest.raises(TypeError, match="az_unsprung"):
-        pa._kern.step(U[5], Z[5], np.zeros(4, dtype=np.float32), None, dt, True, math.nan, False)
+        pa._kern.step(U[5], Z[5], np.zeros(4, dtype=np.float32), None, dt, True, math.nan, False, math.nan)
     with pytest.raises(TypeError, match="expected 4 contiguous"):
-        pa._kern.step(U[5], np.zeros(5), None, None, dt, True, math.nan, False)
+        pa._kern.step(U[5], np.zeros(5), None, None, dt, True, math.nan, False, math.nan)
     assert np.array_equal(pa.estimator.u, u_before) and pa.result.estimate.steps == steps
 
 
@@ -176,10 +177,14 @@ def test_state_is_public_in_both_backends_and_the_estimator_resets_in_both():
     log = read_log(DATA / "lap_30s.csv.gz")
     cfg, dt = _config(log, shipped=True)
     pn, pc = Pipeline(cfg, backend="numpy"), Pipeline(cfg, backend="compiled")
-    U, Z, A, D, Y = _rows(log)
-    _compare(pn, pc, U, Z, A, D, Y, dt, range(0, 8000), every_check=17)
+    U, Z, A, D, Y, S = _rows(log)
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(0, 8000), every_check=17, S=S)
     st = pc.state()
-    assert st["estimator"]["gates_open"] and any(g > 0 for g in st["estimator"]["gate"]), st
+    # every estimated parameter excited on the lap; the speed's term is held (never excited), so the
+    # gates stay in force (gates_open is all excited)
+    exc = pc.result.estimate.excited
+    assert exc[:16].all() and not exc[16] and not st["estimator"]["gates_open"], st
+    assert st["estimator"]["gate"] == tuple(float(e) for e in exc), st
     assert any(v != 0.0 for v in st["mapping"]["strut_vel_mps"]) and st["pipeline"]["pipeline_steps"] == 8000
     mean_before = pc.result.estimate.mean.copy()
     for p in (pn, pc):
@@ -188,7 +193,7 @@ def test_state_is_public_in_both_backends_and_the_estimator_resets_in_both():
     assert not st["estimator"]["gates_open"] and all(g == 0.0 for g in st["estimator"]["gate"]), st
     assert not np.allclose(pc.result.estimate.mean, mean_before)
     _same_state(pn.state(), pc.state(), "after reset")
-    _compare(pn, pc, U, Z, A, D, Y, dt, range(8000, 12000), every_check=13)
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(8000, 12000), every_check=13, S=S)
 
 
 @pytest.mark.parametrize("name, mode, shipped, ttl, imu", [("lap_30s", "sqrt", False, "trend", False),
@@ -205,8 +210,8 @@ def test_kernel_equals_the_python_path_step_by_step(name, mode, shipped, ttl, im
     pn, pc = Pipeline(cfg, backend="numpy"), Pipeline(cfg, backend="compiled")
     assert (pn.backend, pc.backend) == ("numpy", "compiled")
     assert pn.mapping.lever.on == imu
-    U, Z, A, D, Y = _rows(log)
-    decisions = _compare(pn, pc, U, Z, A, D, Y, dt, range(log.n_rows), every_check=7)
+    U, Z, A, D, Y, S = _rows(log)
+    decisions = _compare(pn, pc, U, Z, A, D, Y, dt, range(log.n_rows), every_check=7, S=S)
     # the drive exercised the decisions compared (gating, outliers, warning levels)
     assert decisions > 100
     if name == "fishhook" and shipped:     # the drive reached the warning levels (calibrated mapping)
@@ -218,8 +223,8 @@ def test_kernel_without_wheel_accelerometers_displacements_or_gyro(imu):
     log = read_log(DATA / "lap_30s.csv.gz")
     cfg, dt = _config(log, shipped=True, imu=imu)
     pn, pc = Pipeline(cfg, backend="numpy"), Pipeline(cfg, backend="compiled")
-    U, Z, A, D, Y = _rows(log)
-    _compare(pn, pc, U, Z, A, D, Y, dt, range(12000), drop_aux=True, every_check=11)
+    U, Z, A, D, Y, S = _rows(log)
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(12000), drop_aux=True, every_check=11, S=S)
 
 
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")   # the reference path warns on the bad rows
@@ -227,8 +232,8 @@ def test_kernel_guards_match_bad_inputs_freeze_and_reset():
     log = read_log(DATA / "lap_30s.csv.gz")
     cfg, dt = _config(log, shipped=True)
     pn, pc = Pipeline(cfg, backend="numpy"), Pipeline(cfg, backend="compiled")
-    U, Z, A, D, Y = _rows(log)
-    _compare(pn, pc, U, Z, A, D, Y, dt, range(0, 15000))
+    U, Z, A, D, Y, S = _rows(log)
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(0, 15000), S=S)
     bad_u = U.copy()
     bad_z = Z.copy()
     bad_z[15003, 2] = math.nan                  # a NaN strut force: skipped
@@ -247,13 +252,13 @@ def test_kernel_guards_match_bad_inputs_freeze_and_reset():
     for p in (pn, pc):
         p.estimator.freeze(True)
     m_before = pc.result.estimate.mean.copy()
-    _compare(pn, pc, U, Z, A, D, Y, dt, range(15100, 15400))
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(15100, 15400), S=S)
     np.testing.assert_array_equal(pc.result.estimate.mean, m_before)
     assert pc.result.estimate.flags & 32
     for p in (pn, pc):
         p.estimator.freeze(False)
         p.reset()
-    _compare(pn, pc, U, Z, A, D, Y, dt, range(15400, 22000), every_check=5)
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(15400, 22000), every_check=5, S=S)
 
 
 def test_run_rows_is_the_step_loop_for_both_backends():
@@ -310,7 +315,7 @@ def test_kernel_refuses_a_malformed_spec():
         kernel.make_kernel(p)
     with pytest.raises(TypeError, match="az_unsprung"):
         Pipeline(cfg, backend="compiled")._kern.step(None, None, np.zeros(4, dtype=np.float32), None, 0.001,
-                                                      True, math.nan, False)
+                                                      True, math.nan, False, math.nan)
     # a setting Python passes that the C step does not read is refused, not ignored
     real = kernel._kernel.Kernel
     try:
@@ -344,67 +349,69 @@ def test_kernel_reaches_every_guard_branch_as_the_python_path_does(inertia):
     cfg, dt = _config(log)
     cfg = dataclasses.replace(cfg, estimator=hfltm_config("sqrt", body_inertia=inertia))
     n = cfg.estimator.n_params
-    U, Z, A, D, Y = _rows(log)
+    U, Z, A, D, Y, S = _rows(log)
     # 1. bound hit: the corner masses may not pass 420 kg (they head for ~470)
     est = dataclasses.replace(cfg.estimator, upper=(420.0,) * 4 + cfg.estimator.upper[4:])
     c1 = dataclasses.replace(cfg, estimator=est)
     pn, pc = Pipeline(c1, backend="numpy"), Pipeline(c1, backend="compiled")
-    _compare(pn, pc, U, Z, A, D, Y, dt, range(0, 12000), every_check=13)
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(0, 12000), every_check=13, S=S)
     assert _compare.flags & 16, "BOUND_HIT never reached"
     # 2. not positive definite: the square-root factor collapsed and no random walk to refill it
     est = dataclasses.replace(cfg.estimator, rw_rate=(0.0,) * n)
     c2 = dataclasses.replace(cfg, estimator=est)
     pn, pc = Pipeline(c2, backend="numpy"), Pipeline(c2, backend="compiled")
-    _compare(pn, pc, U, Z, A, D, Y, dt, range(0, 3000), every_check=7)
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(0, 3000), every_check=7, S=S)
     for p in (pn, pc):
         p.estimator.coef[4:, :] = 0.0            # the factor loses rank: C = Ph Ph^T is singular
     resets = pc.result.estimate.resets
-    _compare(pn, pc, U, Z, A, D, Y, dt, range(3000, 3200))
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(3000, 3200), S=S)
     assert _compare.flags & 4 and pc.result.estimate.resets > resets, "RESET_NOT_PD never reached"
     # 3. the excitation test's Cholesky fails (a non-finite information matrix): nothing is excited
     pn, pc = Pipeline(cfg, backend="numpy"), Pipeline(cfg, backend="compiled")
-    _compare(pn, pc, U, Z, A, D, Y, dt, range(0, 3000), every_check=7)
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(0, 3000), every_check=7, S=S)
     for p in (pn, pc):
         p.estimator._J[0, 1] = p.estimator._J[1, 0] = np.nan
-    _compare(pn, pc, U, Z, A, D, Y, dt, range(3000, 3300))
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(3000, 3300), S=S)
     assert _compare.no_excitation > 0, "the VIF-failure branch never ran"
     # 4. inputs not valid (a stale input): the level is INVALID in both, the estimates held alike
-    _compare(pn, pc, U, Z, A, D, Y, dt, range(3300, 3600), inputs_valid=False)
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(3300, 3600), inputs_valid=False, S=S)
     assert pc.result.stability.level == 7 and pn.result.stability.level == 7
     # 5. the catch-all: state and inputs finite (a spread of 1e140 gives deviations near 1e291)
     # but C_yy = Yc Yc^T overflows, so no gain: reset to the prior (RESET_NONFINITE), counted,
     # and the next steps are plain updates again
     pn, pc = Pipeline(cfg, backend="numpy"), Pipeline(cfg, backend="compiled")
     prior = pn.estimator.coef.copy()
-    _compare(pn, pc, U, Z, A, D, Y, dt, range(0, 3000), every_check=11)
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(0, 3000), every_check=11, S=S)
     for p in (pn, pc):
         p.estimator.coef[1:, :] *= 1e140
         assert np.isfinite(p.estimator.coef).all()
     resets, steps = pc.result.estimate.resets, pc.result.estimate.steps
-    _compare(pn, pc, U, Z, A, D, Y, dt, range(3000, 3001))
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(3000, 3001), S=S)
     for p in (pn, pc):
         e = p.result.estimate
         assert e.flags & 2 and e.resets == resets + 1, "the catch-all reset did not happen"
         assert np.array_equal(p.estimator.coef, prior), "not back at the prior"
-    _compare(pn, pc, U, Z, A, D, Y, dt, range(3001, 3500), every_check=7)
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(3001, 3500), every_check=7, S=S)
     assert pc.result.estimate.resets == resets + 1 and pc.result.estimate.steps >= steps + 499
 
 
-def test_the_friction_terms_read_this_steps_strut_velocity_in_both_backends():
+def test_the_friction_and_speed_terms_read_this_steps_inputs_in_both_backends():
     """With strut friction (16 parameters), the model's inputs 6..9 are tanh(v / SIGN_VEL_MPS) of
     the strut velocities the mapping's filter gives on the same step (computed before the
     estimator's update, so the update sees them), in both backends; without displacements they
-    are 0 (no friction regressor: the terms are not excited and hold)."""
+    are 0 (no friction regressor: the terms are not excited and hold).  With the speed's term (17),
+    input 10 is the step's speed, 0 when there is none or it is not finite."""
     from rt.estimation import HfltmFriction
 
     log = read_log(DATA / "lap_30s.csv.gz")
     cfg, dt = _config(log)
-    U, Z, A, D, Y = _rows(log)
+    U, Z, A, D, Y, S = _rows(log)
     for backend in ("numpy", "compiled"):
         p = Pipeline(cfg, backend=backend)
-        assert isinstance(p.model, HfltmFriction) and p.estimator.u.size == 10
+        assert isinstance(p.model, HfltmFriction) and p.estimator.u.size == 11     # and the speed (u[10])
         for k in range(3000):
-            p.step(U[k], Z[k], A[k], D[k], dt, True, float(Y[k]))
+            p.step(U[k], Z[k], A[k], D[k], dt, True, float(Y[k]), float(S[k]))
+            assert p.estimator.u[10] == S[k]                        # the speed's term reads this step's speed
             if k % 500 == 499:
                 v = np.asarray(p.state()["mapping"]["strut_vel_mps"])
                 assert np.any(np.abs(v) > 1e-3)
@@ -414,6 +421,38 @@ def test_the_friction_terms_read_this_steps_strut_velocity_in_both_backends():
                 assert p.result.estimate.excited[12:16].any()       # the struts move: the terms learn
         p.step(U[3000], Z[3000], A[3000], None, dt, True, float(Y[3000]))
         assert not p.estimator.u[6:10].any(), backend
+        # no speed, or a non-finite one: no speed term (its regressor 0), in both backends
+        assert p.estimator.u[10] == 0.0, backend
+        p.step(U[3001], Z[3001], A[3001], D[3001], dt, True, float(Y[3001]), 12.0)
+        assert p.estimator.u[10] == 12.0
+        p.step(U[3002], Z[3002], A[3002], D[3002], dt, True, float(Y[3002]), math.nan)
+        assert p.estimator.u[10] == 0.0, backend
+
+
+def test_the_drags_load_transfer_is_the_same_in_both_backends_and_moves_front_to_rear():
+    """With the drag described (the simulator's Defender: k_aero 0.184 N s^2/m^2), the two backends
+    agree step by step on the lap with its speed, and the term is there: against the same steps
+    without a speed, every predicted strut force differs by sign_c k v|v|/2 (front less, rear more)
+    on the step the speed first enters, when nothing else has yet diverged."""
+    log = read_log(DATA / "lap_30s.csv.gz")
+    cfg, dt = _config(log)
+    cfg = dataclasses.replace(cfg, vehicle=dataclasses.replace(cfg.vehicle, aero_cda_m2=2.0, aero_pitch_arm_m=0.429))
+    k = cfg.vehicle.aero_pitch_k()
+    assert k == pytest.approx(0.184, abs=1e-3)
+    U, Z, A, D, Y, S = _rows(log)
+    pn, pc = Pipeline(cfg, backend="numpy"), Pipeline(cfg, backend="compiled")
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(0, 6000), every_check=7, S=S)
+    assert pc.result.estimate.mean[16] == pytest.approx(k)
+    for backend in ("numpy", "compiled"):
+        with_v, without = Pipeline(cfg, backend=backend), Pipeline(cfg, backend=backend)
+        for j in range(2000):
+            with_v.step(U[j], Z[j], A[j], D[j], dt, True, float(Y[j]), None)
+            without.step(U[j], Z[j], A[j], D[j], dt, True, float(Y[j]), None)
+        v = float(S[2000])
+        a = with_v.step(U[2000], Z[2000], A[2000], D[2000], dt, True, float(Y[2000]), v).estimate.predicted.copy()
+        b = without.step(U[2000], Z[2000], A[2000], D[2000], dt, True, float(Y[2000]), None).estimate.predicted
+        assert v > 5.0
+        np.testing.assert_allclose(a - b, np.array([-1, -1, 1, 1]) * k * v * abs(v) / 2, rtol=1e-9), backend
 
 
 def test_an_axle_without_a_described_friction_takes_the_estimators_in_both_backends():
@@ -435,8 +474,8 @@ def test_an_axle_without_a_described_friction_takes_the_estimators_in_both_backe
     # this log's sidecar describes no friction (independent corners): the estimate, all of it
     assert veh.mapping().friction_gain == (1.0,) * 4 == cfg.mapping.friction_gain
     pn, pc = Pipeline(cfg, backend="numpy"), Pipeline(cfg, backend="compiled")
-    U, Z, A, D, Y = _rows(log)
-    _compare(pn, pc, U, Z, A, D, Y, dt, range(log.n_rows), every_check=7)
+    U, Z, A, D, Y, S = _rows(log)
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(log.n_rows), every_check=7, S=S)
     # against the truth, with the rest of the description right: the simulator's own
     # description of the Defender (beam axles, roll centres, ...) without its friction (this
     # log's sidecar predates those keys, and the mapping's 550-900 N error with defaults
@@ -465,7 +504,7 @@ def test_an_axle_without_a_described_friction_takes_the_estimators_in_both_backe
     cfg_f, dt_f = _config(fh)
     cfg_f = dataclasses.replace(cfg_f, vehicle=dataclasses.replace(cfg_f.vehicle, chassis=veh.chassis),
                                 mapping=veh.mapping())
-    U, Z, A, D, Y = _rows(fh)
+    U, Z, A, D, Y, S = _rows(fh)
     truth = np.column_stack([fh.columns[f"true_tire_fz_{x}_N"] for x in C])
     rms = {}
     for name, gain in (("estimate", cfg_f.mapping.friction_gain), ("none", (0.0,) * 4)):

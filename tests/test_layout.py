@@ -35,7 +35,7 @@ def test_layout_offsets_slices_and_names():
     with pytest.raises(ValueError, match="twice"):
         Layout("Y", (("a", 1), ("a", 1)))
     row = np.arange(REC.size, dtype=float)
-    assert row[REC.slice("nf_std")].tolist() == [71.0, 72.0, 73.0, 74.0]   # as the C writes REC_NF_STD + i
+    assert row[REC.slice("nf_std")].tolist() == [75.0, 76.0, 77.0, 78.0]   # as the C writes REC_NF_STD + i (4 x 17 + 7)
 
 
 def test_header_defines_every_field_and_the_enums():

@@ -123,7 +123,7 @@ def test_hfltm_inertia_adds_the_rotational_terms_and_nothing_else():
     u = np.array([G_MPS2 + 1.0] * 4 + [0.3, -0.4])
     np.testing.assert_allclose(model.predict(P, u), Hfltm().predict(P[:, :9], u), rtol=1e-14)
     assert type(hfltm_for(9, 2.8, 1.5)) is Hfltm and type(hfltm_for(12, 2.8, 1.5)) is HfltmInertia
-    with pytest.raises(ValueError, match="9 parameters, 12 with body inertia, or 16"):
+    with pytest.raises(ValueError, match="9 parameters, 12 with body inertia, 16 with .*, or 17"):
         hfltm_for(10, 2.8, 1.5)
 
 
@@ -157,3 +157,39 @@ def test_hfltm_friction_subtracts_each_corners_friction_times_its_sign_and_nothi
     u[6:10] = 0.0
     np.testing.assert_allclose(model.predict(P, u), HfltmInertia().predict(P[:, :12], u[:6]), rtol=1e-14)
     assert type(hfltm_for(16, 2.8, 1.5)) is HfltmFriction
+
+
+def test_hfltm_aero_moves_load_from_front_to_rear_with_the_speed_squared_and_nothing_else():
+    """HfltmAero (issue 17): HfltmFriction's sixteen plus k_aero; each rear corner gains and each
+    front corner loses k v|v|/2 (one axle's transfer k v^2, split between its corners), the speed
+    being input 10; its in-place evaluator and scalar loop are the formula, it follows the speed
+    buffer it was bound to, and at rest (v = 0) it is HfltmFriction."""
+    from rt.estimation.models import HfltmAero, HfltmFriction, hfltm_for
+
+    rng = np.random.default_rng(8)
+    model = HfltmAero()
+    assert model.params[:16] == HfltmFriction.params and model.params[16:] == ("k_aero",)
+    assert model.inputs == HfltmFriction.inputs + ("speed",)
+    for _ in range(10):
+        P9, u6 = _random_case(rng)
+        n = P9.shape[0]
+        P = np.column_stack([P9, rng.uniform(-300, 300, (n, 3)), rng.uniform(0, 300, (n, 4)), rng.uniform(-1, 1, n)])
+        u = np.concatenate([u6, rng.uniform(-1, 1, 4), rng.uniform(-5, 30, 1)])
+        out = np.empty((n, 4))
+        Pb, ub = P.copy(), u.copy()
+        run = model.bind(Pb, ub, out)
+        run()
+        ref = model.predict(P, u)
+        np.testing.assert_allclose(out, ref, rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(ref, np.array([model.predict_scalar(p, u) for p in P]), rtol=1e-12, atol=1e-9)
+        v = u[10]
+        want = HfltmFriction().predict(P[:, :16], u[:10]) + np.outer(P[:, 16], [-1, -1, 1, 1]) * (v * abs(v) / 2)
+        np.testing.assert_allclose(ref, want, rtol=1e-12, atol=1e-9)
+        # the front loses what the rear gains: the body's total load does not change
+        np.testing.assert_allclose((ref - HfltmFriction().predict(P[:, :16], u[:10])).sum(axis=1), 0.0, atol=1e-9)
+        ub[10] = -2.0 * u[10]               # the evaluator reads the speed buffer it was bound to
+        run()
+        np.testing.assert_allclose(out, model.predict(P, ub), rtol=1e-12, atol=1e-9)
+    u[10] = 0.0
+    np.testing.assert_allclose(model.predict(P, u), HfltmFriction().predict(P[:, :16], u[:10]), rtol=1e-14)
+    assert type(hfltm_for(17, 2.8, 1.5)) is HfltmAero

@@ -146,3 +146,30 @@ def test_every_maneuver_runs_briefly(name):
     assert c["t_s"].size >= 900 or res.stopped_early
     for k in ("strut_force_fl_N", "ax_mps2", "ay_mps2", "true_tire_fz_rr_N"):
         assert np.all(np.isfinite(c[k]))
+
+
+@pytest.mark.parametrize("preset", ["defender", "van"])
+def test_the_descriptions_drag_arm_is_the_load_the_simulator_moves_to_the_rear(preset):
+    """The sidecar's aero_cda_m2 and aero_pitch_arm_m (the estimator's speed term, k_aero =
+    rho/2 Cd A arm / L) describe what the simulator does: at a steady 22 m/s on a smooth straight
+    road, the drag moves k v^2 of load from the front struts to the rear ones (the same drive with
+    the drag removed is the reference; the same seed, so the same sensor noise).  What the struts
+    gain in all (the anti-dive link's vertical share of the drive force: 48 N on the front-driven
+    van, 6 N on the Defender) is not part of the term, and stays small."""
+    from rt.config import vehicle_from_sidecar
+    from rt.tools.sim.vehicle import PRESETS
+
+    veh = PRESETS[preset]
+    man = lambda: MANEUVERS["ramp-to-lift"](seed=3, duration_s=3.0)        # noqa: E731  (straight for 3 s)
+    runs = [simulate(v, man(), seed=3) for v in (veh, dataclasses.replace(veh, aero_cda_m2=0.0))]
+    late = runs[0].columns["t_s"] >= 2.0
+    axle = []
+    for r in runs:
+        F = np.column_stack([r.columns[f"strut_force_{c}_N"] for c in ("fl", "fr", "rl", "rr")])[late]
+        axle.append((F[:, 0:2].sum(axis=1).mean(), F[:, 2:4].sum(axis=1).mean()))
+    front, rear = axle[0][0] - axle[1][0], axle[0][1] - axle[1][1]
+    v = float(runs[0].columns["speed_mps"][late].mean())
+    k = vehicle_from_sidecar(runs[0].sidecar).aero_pitch_k()
+    assert k > 0.1
+    assert (rear - front) / 2 == pytest.approx(k * v * v, rel=0.05), (front, rear, k * v * v)
+    assert abs(rear + front) < 0.4 * k * v * v, (front, rear)

@@ -111,6 +111,8 @@ class GpcEkfConfig:
     upper: tuple[float, ...] = ()
     excite_rms_min: tuple[float, ...] = ()  # min RMS sensitivity (output unit / param unit)
     excite_inv_vif_min: tuple[float, ...] = ()  # min 1/VIF per parameter (0: no confounding test)
+    excite_in_vif: tuple[float, ...] = ()  # 1: the parameter takes part in the confounding test, 0: it is
+    #                                        left out of it (neither tested nor a confounder of the others)
     excite_window_s: float = 1.0
     excite_decim: int = 10                 # steps between sensitivity samples (100 Hz at 1 kHz)
     excite_every: int = 50                 # steps between excitation/convergence/bound checks
@@ -133,7 +135,8 @@ class GpcEkfConfig:
         set_(self, "meas_mode", tuple(float(v) for v in self.meas_mode))
         defaults = {
             "c_add": 0.0, "rw_rate": 0.0, "lower": -math.inf, "upper": math.inf,
-            "excite_rms_min": 0.0, "excite_inv_vif_min": 0.0, "conv_drift": math.inf, "conv_std": math.inf,
+            "excite_rms_min": 0.0, "excite_inv_vif_min": 0.0, "excite_in_vif": 1.0,
+            "conv_drift": math.inf, "conv_std": math.inf,
         }
         for name, dflt in defaults.items():
             val = getattr(self, name)
@@ -154,6 +157,7 @@ class GpcEkfConfig:
             ("prior_mean", all(lo <= m <= hi for lo, m, hi in zip(self.lower, self.prior_mean, self.upper)),
              "within [lower, upper]"),
             ("excite_inv_vif_min", all(0.0 <= v <= 1.0 for v in self.excite_inv_vif_min), "in [0, 1]"),
+            ("excite_in_vif", all(v in (0.0, 1.0) for v in self.excite_in_vif), "0 or 1 per parameter"),
             ("excite_window_s", self.excite_window_s > 0, "> 0"),
             ("excite_decim", self.excite_decim >= 1, ">= 1"),
             ("excite_every", self.excite_every >= self.excite_decim and self.excite_every % self.excite_decim == 0,
@@ -178,7 +182,7 @@ class GpcEkfConfig:
 
 
 def hfltm_config(mode: str = "seed", body_inertia: bool = False, strut_friction: bool = False,
-                 warp_std_N: float = 0.0, **overrides: Any) -> GpcEkfConfig:
+                 warp_std_N: float = 0.0, aero_pitch: bool = False, **overrides: Any) -> GpcEkfConfig:
     """Default HFLTM tuning; ``body_inertia`` gives the 12 parameters of
     :class:`~rt.estimation.models.HfltmInertia`, and with ``strut_friction`` the 16 of
     :class:`~rt.estimation.models.HfltmFriction` (the model follows from the count; friction
@@ -224,6 +228,7 @@ def hfltm_config(mode: str = "seed", body_inertia: bool = False, strut_friction:
         upper=(5000.0,) * 4 + (4.0,) * 5,
         excite_rms_min=(1.0,) * 4 + (300.0,) * 3 + (150.0,) * 2,
         excite_inv_vif_min=(0.05,) * 4 + (0.0,) * 5,
+        excite_in_vif=(1.0,) * 9,
         nis_gate=math.inf if seed else 18.5,
         conv_drift=(2.0,) * 4 + (0.05,) * 5,
         conv_std=(25.0,) * 4 + (0.25,) * 5,
@@ -237,8 +242,8 @@ def hfltm_config(mode: str = "seed", body_inertia: bool = False, strut_friction:
         # (a rotational acceleration of about 0.1 m/s^2 between corners); Hammersley points
         # with Q = 2 are singular beyond 9 parameters, seeded random ones are not (cond 3.1)
         terms.append((3, dict(prior_mean=0.0, prior_std=100.0, c_add=1e-8, rw_rate=1.0, lower=-1000.0,
-                              upper=1000.0, excite_rms_min=0.05, excite_inv_vif_min=0.0, conv_drift=10.0,
-                              conv_std=40.0)))
+                              upper=1000.0, excite_rms_min=0.05, excite_inv_vif_min=0.0, excite_in_vif=1.0,
+                              conv_drift=10.0, conv_std=40.0)))
         base.update(points="random", seed=1)
     if strut_friction:
         # f_fl..f_rr (N): prior 100 +- 100 N, bounds 0..2000 N, a random walk of 0.1 N^2/s (a
@@ -247,8 +252,25 @@ def hfltm_config(mode: str = "seed", body_inertia: bool = False, strut_friction:
         # -36..-43 %), excited while the strut moves (RMS of the smooth sign 0.2: the sensitivity
         # is -s_c, 0 at rest)
         terms.append((4, dict(prior_mean=100.0, prior_std=100.0, c_add=1e-8, rw_rate=0.1, lower=0.0,
-                              upper=2000.0, excite_rms_min=0.2, excite_inv_vif_min=0.0, conv_drift=10.0,
-                              conv_std=40.0)))
+                              upper=2000.0, excite_rms_min=0.2, excite_inv_vif_min=0.0, excite_in_vif=1.0,
+                              conv_drift=10.0, conv_std=40.0)))
+    if aero_pitch and not strut_friction:
+        raise ValueError("aero_pitch needs strut_friction (the 17-parameter model has both)")
+    if aero_pitch:
+        # k_aero (N s^2/m^2): given, not estimated.  The pipeline puts the vehicle description's value
+        # in prior_mean (VehicleConfig.aero_pitch_k: 0 when it has none); prior 0.01 (2.9 N on a corner
+        # at 24 m/s, under the strut noise), no random walk, never excited (a threshold of 1e150, which
+        # no sensitivity reaches; finite, so that the test's product stays a number), so it holds.  Estimated
+        # (excited from 11.3 m/s, prior 0.5) it took the simulated Defender's rural a error from
+        # 1.4-1.6 to 0.5-0.6 cm but put the van's at 6.7 cm: there it went to 2.9 where the physics
+        # gives 0.29, with the aerodynamics removed from the simulation as well, taking what else
+        # changes with the speed (README "Speed").  It stays out of the masses' confounding test
+        # (excite_in_vif 0): at a steady speed its term is a front-to-rear load shift that the corner
+        # masses give as well, so within a 1 s window the two always look confounded and the test
+        # would hold the masses for good (a user who sets it estimated needs this)
+        terms.append((1, dict(prior_mean=0.0, prior_std=0.01, c_add=1e-8, rw_rate=0.0, lower=-100.0,
+                              upper=100.0, excite_rms_min=1e150, excite_inv_vif_min=0.0, excite_in_vif=0.0,
+                              conv_drift=0.02, conv_std=0.1)))
     n_base = len(Hfltm.params)
     for count, extra in terms:
         for k, v in extra.items():
@@ -430,6 +452,10 @@ class RegressionGpcEkf:
         self._Dn_diag = self._Dn.reshape(n * n)[::n + 1]
         self._jd = np.zeros(n)
         self._ridge = np.eye(n) * 1e-6
+        # the confounding test's pairs: 0 between a parameter left out of it and any other
+        inv = np.asarray(cfg.excite_in_vif, dtype=float)
+        self._vif_pairs = np.outer(inv, inv)
+        np.fill_diagonal(self._vif_pairs, 1.0)
         self._jw = 0.0
         self._rms_min2 = np.asarray(cfg.excite_rms_min, dtype=float) ** 2
         self._ivif_min = np.asarray(cfg.excite_inv_vif_min, dtype=float)
@@ -645,7 +671,9 @@ class RegressionGpcEkf:
         np.copyto(self._jd, self._J_diag)
         np.multiply(self._rms_min2, self._jw, out=self._tmp_n)
         np.greater_equal(self._jd, self._tmp_n, out=r.excited)
-        if self._vif_on:
+        if self._jw == 0.0:
+            r.excited.fill(False)          # no sensitivity sampled yet: nothing is known to be excited
+        elif self._vif_on:
             # confounding: 1/VIF_d = 1 / (Jn^-1)_dd, Jn = D^-1/2 J D^-1/2 (+ ridge)
             np.sqrt(self._jd, out=self._tmp_n)
             np.add(self._tmp_n, 1e-300, out=self._tmp_n)
@@ -653,6 +681,7 @@ class RegressionGpcEkf:
             np.copyto(self._Dn_diag, self._tmp_n)
             np.dot(self._Dn, J, out=self._Jtmp)
             np.dot(self._Jtmp, self._Dn, out=self._Jn)
+            np.multiply(self._Jn, self._vif_pairs, out=self._Jn)
             np.add(self._Jn, self._ridge, out=self._Jn)
             _, info = lapack.dpotrf(self._JnT, lower=1, overwrite_a=1, clean=1)
             if info == 0:

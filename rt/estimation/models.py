@@ -37,6 +37,7 @@ __all__ = [
     "Hfltm",
     "HfltmInertia",
     "HfltmFriction",
+    "HfltmAero",
     "WARP",
     "hfltm_for",
     "Mltm",
@@ -306,13 +307,69 @@ class HfltmFriction(HfltmInertia):
         return run
 
 
+@dataclass(frozen=True)
+class HfltmAero(HfltmFriction):
+    """:class:`HfltmFriction` with the speed's pitch load transfer (issue 17): n = 17, the sixteen
+    and ``k_aero`` (N s^2/m^2), as the dissertation's MLTM has it [118]::
+
+        F_c = HfltmFriction_c + sign_c k_aero v|v| / 2,     sign = (-1, -1, +1, +1) (front, rear)
+
+    with ``v`` the vehicle's speed, one more input.  At a steady speed the body's acceleration
+    is zero, so the HFLTM's ``Ax`` terms see nothing, yet the aerodynamic drag acts at its own
+    height while the drive force that balances it comes in at the pitch centres: a pitch moment
+    that grows with ``v^2`` and moves load from one axle to the other (``k_aero`` is that
+    transfer per axle per (m/s)^2, split equally between the axle's corners).  Without it the
+    transfer goes into the corner masses, and ``a`` follows the speed: on the simulator's rural
+    drives +2.3 cm at 24 m/s, 0 at 11 m/s.  With no speed signal the input is 0 and the term
+    is not excited.
+    """
+
+    params = HfltmFriction.params + ("k_aero",)
+    param_units = HfltmFriction.param_units + ("N s2/m2",)
+    inputs = HfltmFriction.inputs + ("speed",)
+    #: the parameter's index, and per corner the sign of its load transfer (Hfltm._ROWS' pitch signs)
+    _AERO = 16
+    AERO_SIGN = tuple(r[5] for r in Hfltm._ROWS)
+
+    def _aero_terms(self, speed: float) -> np.ndarray:
+        return 0.5 * speed * abs(speed) * np.asarray(self.AERO_SIGN)
+
+    def predict(self, P: np.ndarray, u: np.ndarray) -> np.ndarray:
+        P = np.atleast_2d(P)
+        return super().predict(P[:, :16], u[:10]) + np.outer(P[:, 16], self._aero_terms(float(u[10])))
+
+    def predict_scalar(self, p: np.ndarray, u: np.ndarray) -> list[float]:
+        y = super().predict_scalar(p[:16], u[:10])
+        v = float(u[10])
+        return [y[c] + float(p[16]) * 0.5 * v * abs(v) * s for c, s in enumerate(self.AERO_SIGN)]
+
+    def bind(self, P: np.ndarray, u: np.ndarray, out: np.ndarray) -> Callable[[], None]:
+        """:meth:`HfltmFriction.bind` on the first sixteen columns, then the speed's term in place."""
+        base = super().bind(P[:, :16], u[:10], out)
+        col = P[:, 16:17]
+        sign = np.asarray(self.AERO_SIGN, dtype=float)
+        row = np.empty((1, 4))
+        extra = np.empty_like(out)
+        mul, add, dot = np.multiply, np.add, np.dot
+
+        def run() -> None:
+            base()
+            v = float(u[10])
+            mul(sign, 0.5 * v * abs(v), out=row[0])
+            dot(col, row, out=extra)
+            add(out, extra, out=out)
+
+        return run
+
+
 def hfltm_for(n_params: int, wheelbase_m: float, track_m: float) -> Hfltm:
     """The HFLTM a filter configuration of ``n_params`` parameters is for (9, 12 or 16)."""
-    for cls in (Hfltm, HfltmInertia, HfltmFriction):
+    for cls in (Hfltm, HfltmInertia, HfltmFriction, HfltmAero):
         if n_params == len(cls.params):
             return cls(wheelbase_m=wheelbase_m, track_m=track_m)
     raise ValueError(f"an HFLTM has {len(Hfltm.params)} parameters, {len(HfltmInertia.params)} with "
-                     f"body inertia, or {len(HfltmFriction.params)} with body inertia and strut friction; "
+                     f"body inertia, {len(HfltmFriction.params)} with body inertia and strut friction, or "
+                     f"{len(HfltmAero.params)} with those and the speed's pitch load transfer; "
                      f"the estimator configuration has {n_params}")
 
 

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from rt.config import ConfigError, ControllerConfig, load_config, vehicle_from_sidecar
-from rt.estimation import Hfltm, HfltmFriction
+from rt.estimation import Hfltm, HfltmAero
 from rt.estimation.rls import HfltmRls
 from rt.logio import CORNERS, DriveLog, LogError, read_log, sidecar_path, write_log
 from rt.kernel import BACKENDS
@@ -36,7 +36,7 @@ from rt.layout import REC
 from rt.pipeline import Pipeline
 
 # the most an estimator has (16: body inertia and strut friction); a smaller one leaves the rest NaN
-PARAMS, UNITS = HfltmFriction.params, HfltmFriction.param_units
+PARAMS, UNITS = HfltmAero.params, HfltmAero.param_units
 
 
 def friction_truth(log) -> dict[str, float]:
@@ -108,14 +108,17 @@ def run_pipeline(log: DriveLog, config: ControllerConfig, every: int = 10, progr
     has_unspr = all(log.has(f"az_unsprung_{c}_mps2") for c in CORNERS)
     has_disp = all(log.has(f"strut_disp_{c}_m") for c in CORNERS)
     has_yaw = log.has("yaw_rate_radps")
+    has_speed = log.has("speed_mps")
     opt = ([f"az_unsprung_{c}_mps2" for c in CORNERS] if has_unspr else []) + \
-          ([f"strut_disp_{c}_m" for c in CORNERS] if has_disp else []) + (["yaw_rate_radps"] if has_yaw else [])
+          ([f"strut_disp_{c}_m" for c in CORNERS] if has_disp else []) + (["speed_mps"] if has_speed else []) + \
+          (["yaw_rate_radps"] if has_yaw else [])
     arr, first = _held(log, names + opt)
     Z = np.ascontiguousarray(arr[:, 0:4])
     U = np.ascontiguousarray(arr[:, 4:10])       # az_fl..az_rr, ax, ay: the pipeline's input order
     AZU = np.ascontiguousarray(arr[:, 10:14]) if has_unspr else None
     D = np.ascontiguousarray(arr[:, 10 + 4 * has_unspr:14 + 4 * has_unspr]) if has_disp else None
     YR = np.ascontiguousarray(arr[:, -1]) if has_yaw else None
+    SP = np.ascontiguousarray(arr[:, -1 - has_yaw]) if has_speed else None
     T = arr.shape[0]
     pipe = Pipeline(config, backend=backend)
     est = pipe.estimator
@@ -132,7 +135,7 @@ def run_pipeline(log: DriveLog, config: ControllerConfig, every: int = 10, progr
     t_wall = time.perf_counter()
     for k0 in range(first, T, chunk):
         k1 = min(T, k0 + chunk)
-        pipe.run_rows(U, Z, AZU, D, YR, dts, k0, k1, first, every, rec, pred, nforce, level, traction)
+        pipe.run_rows(U, Z, AZU, D, YR, dts, k0, k1, first, every, rec, pred, nforce, level, traction, SP)
         if bar is not None:
             bar.update(tt[k1 - 1] - tt[first] - bar.n)
     wall = time.perf_counter() - t_wall

@@ -129,30 +129,35 @@ def compute_lockstep(backend: str) -> dict:
     from rt.tools.analysis.analyze import _held
     from rt.logio import CORNERS
     names = ([f"strut_force_{c}_N" for c in CORNERS] + [f"az_body_{c}_mps2" for c in CORNERS] + ["ax_mps2", "ay_mps2"]
-             + [f"az_unsprung_{c}_mps2" for c in CORNERS] + [f"strut_disp_{c}_m" for c in CORNERS] + ["yaw_rate_radps"])
+             + [f"az_unsprung_{c}_mps2" for c in CORNERS] + [f"strut_disp_{c}_m" for c in CORNERS] + ["yaw_rate_radps"]
+             + ["speed_mps"])
     arr, first = _held(log, names)
     pipe = Pipeline(cfg, backend=backend)
-    rows = [(r[4:10].copy(), r[0:4].copy(), r[10:14].copy(), r[14:18].copy(), float(r[18])) for r in arr[first:]]
+    rows = [(r[4:10].copy(), r[0:4].copy(), r[10:14].copy(), r[14:18].copy(), float(r[18]), float(r[19]))
+            for r in arr[first:]]
 
     def step_us(p: Pipeline) -> np.ndarray:
         out = []
         gc.collect()
         gc.disable()
         try:
-            for u, z, azu, d, yaw in rows:
+            for u, z, azu, d, yaw, speed in rows:
                 c = perf()
-                p.step(u, z, azu, d, 0.001, True, yaw)
+                p.step(u, z, azu, d, 0.001, True, yaw, speed)
                 out.append(perf() - c)
         finally:
             gc.enable()
         return np.array(out[100:]) / 1e3
 
     base_us = step_us(pipe)
-    # the same step with fewer model terms: without strut friction (12 parameters, [estimator]
-    # strut_friction = false) and without the body-inertia terms too (9, body_inertia = false)
+    # the same step with fewer model terms: without the speed's term (16 parameters, [estimator]
+    # aero_pitch = false), without strut friction too (12, strut_friction = false) and without the
+    # body-inertia terms (9, body_inertia = false)
     import dataclasses
 
     from rt.estimation import hfltm_config
+    base16_us = step_us(Pipeline(dataclasses.replace(cfg, estimator=hfltm_config(
+        "sqrt", body_inertia=True, strut_friction=True, warp_std_N=1000.0)), backend=backend))
     base12_us = step_us(Pipeline(dataclasses.replace(cfg, estimator=hfltm_config("sqrt", body_inertia=True)),
                                  backend=backend))
     base9_us = step_us(Pipeline(dataclasses.replace(cfg, estimator=hfltm_config("sqrt", body_inertia=False)),
@@ -163,7 +168,8 @@ def compute_lockstep(backend: str) -> dict:
     print(f"   the same, frames handed over as tuples (raw-socket path, no syscall): {_pct(list_us)}")
     print(f"   baseline, Pipeline.step alone on the same rows:                     {_pct(base_us)}")
     p50 = lambda x: np.percentile(x, 50)                                   # noqa: E731
-    print(f"   the same without strut friction (12 parameters):                     {_pct(base12_us)}")
+    print(f"   the same without the speed's term (16 parameters):                   {_pct(base16_us)}")
+    print(f"   the same without strut friction too (12 parameters):                 {_pct(base12_us)}")
     print(f"   the same without the body-inertia terms too (9 parameters):          {_pct(base9_us)}"
           f"   ({pipe.estimator.n}/12: p50 {p50(base_us) / p50(base12_us):.2f}, {pipe.estimator.n}/9: "
           f"{p50(base_us) / p50(base9_us):.2f}; target p50 <= 10 us)")

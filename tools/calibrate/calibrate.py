@@ -37,6 +37,8 @@ def collect(log, config: ControllerConfig, every: int = 5):
              + ["ax_mps2", "ay_mps2"] + [f"az_unsprung_{c}_mps2" for c in CORNERS]
              + [f"strut_disp_{c}_m" for c in CORNERS] + ["yaw_rate_radps"])
     missing = [n for n in names[10:] + [f"true_tire_fz_{c}_N" for c in CORNERS] if n not in log.columns]
+    has_speed = log.has("speed_mps")                # the estimator's speed term, as rt analyze runs it
+    names += ["speed_mps"] if has_speed else []
     if missing:
         raise LogError(f"{log.path}: calibration needs column(s) {', '.join(missing)}")
     arr, first = _held(log, names)
@@ -51,7 +53,8 @@ def collect(log, config: ControllerConfig, every: int = 5):
     veh = config.vehicle
     for k in range(first, arr.shape[0]):
         row = arr[k]
-        res = pipe.step(row[4:10], row[0:4], row[10:14], row[14:18], config.estimator.dt_s, yaw_rate=float(row[18]))
+        res = pipe.step(row[4:10], row[0:4], row[10:14], row[14:18], config.estimator.dt_s, yaw_rate=float(row[18]),
+                        speed_mps=float(row[19]) if has_speed else None)
         if (k - first) % every or t[k] - t[first] < WARMUP_S or not np.isfinite(truth[k]).all():
             continue
         ms = pipe.state()["mapping"]

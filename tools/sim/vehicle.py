@@ -191,8 +191,9 @@ class Vehicle:
 
 
 def _description(v: Vehicle) -> dict[str, Any]:
-    """The controller's [vehicle] description of this vehicle (rt.stability.mapping.CHASSIS_KEYS):
-    what an engineer would read off its drawings, in the terms the mapping uses."""
+    """The controller's [vehicle] description of this vehicle (rt.stability.mapping.CHASSIS_KEYS, and
+    the drag's aero_cda_m2, aero_pitch_arm_m): what an engineer would read off its drawings, in the
+    terms the mapping and the estimator use."""
     sp = v.suspension
     M, ms = v.total_mass_kg, v.sprung_mass_kg
     d: dict[str, Any] = {"wheel_radius_m": v.wheel_radius_m,
@@ -218,6 +219,15 @@ def _description(v: Vehicle) -> dict[str, Any]:
     d["imu_x_m"] = v.a_m - ox
     d["imu_y_m"] = (v.track_m / 2 - v.l_m) + oy
     d["imu_z_m"] = oz
+    # the drag's pitch load transfer (the estimator's speed term, rt.config.VehicleConfig): at a
+    # steady speed the drive force that balances the drag D reaches the body at the axles' pitch
+    # centres, shared as the drive is, with the anti-dive/anti-squat links' vertical part; the body
+    # then carries D (h_aero - arm') as a pitch moment, which the struts take as a front-to-rear shift
+    sf = v.drive_front_share
+    d["aero_cda_m2"] = v.aero_cda_m2
+    d["aero_pitch_arm_m"] = (v.aero_height_m - sf * v.pitch_centre_front_m - (1 - sf) * v.pitch_centre_rear_m
+                             - v.a_m * sf * math.tan(v.anti_dive_rad)
+                             - (v.wheelbase_m - v.a_m) * (1 - sf) * math.tan(v.anti_squat_rad))
     return d
 
 
