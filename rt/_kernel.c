@@ -262,9 +262,9 @@ static void est_refresh_excitation(Kernel *k)
     int n = k->n;
     const double *J = k->J;
     double *t = k->tmp;
-    for (int d = 0; d < n; d++)             /* none before a sensitivity is sampled (jw 0) */
-        k->excited[d] = k->jw > 0.0 && J[d * n + d] >= k->rms_min2[d] * k->jw;
-    if (k->vif_on && k->jw > 0.0) {
+    for (int d = 0; d < n; d++)             /* an infinite threshold: never (inf * jw is inf or NaN) */
+        k->excited[d] = J[d * n + d] >= k->rms_min2[d] * k->jw;
+    if (k->vif_on) {
         /* confounding: 1/VIF_d = 1 / (Jn^-1)_dd, Jn = D^-1/2 J D^-1/2 (+ ridge) */
         for (int d = 0; d < n; d++)
             t[d] = 1.0 / (sqrt(J[d * n + d]) + 1e-300);

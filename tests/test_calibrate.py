@@ -72,6 +72,9 @@ def test_a_steady_cornering_calibration_is_refused_with_the_reason(tmp_path, cap
     assert main(["calibrate", paths[0], "--validate", paths[1], "-o", str(out), "--force"]) == 0
     cfg = load_config(out)
     assert not cfg.mapping.calibrated
+    # the written config keeps the description's drag, and the model that used it
+    assert cfg.vehicle.aero_cda_m2 == v.description()["aero_cda_m2"] > 0 and cfg.estimator.n_params == 17
+    assert cfg.vehicle.aero_pitch_arm_m == pytest.approx(v.description()["aero_pitch_arm_m"])
 
 
 def test_cli_writes_a_config_that_analyze_uses(tmp_path, capsys):

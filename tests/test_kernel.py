@@ -485,16 +485,7 @@ def test_an_axle_without_a_described_friction_takes_the_estimators_in_both_backe
     veh = vehicle_from_sidecar({**log.sidecar, "vehicle": {**log.sidecar["vehicle"], **desc}})
     cfg = dataclasses.replace(cfg, vehicle=veh, mapping=veh.mapping())
     assert cfg.mapping.friction_gain == ((1 + 1.2 / veh.track_m) / 2,) * 4       # beam axles
-    truth = np.column_stack([log.columns[f"true_tire_fz_{x}_N"] for x in C])
-    rms = {}
-    for name, gain in (("estimate", cfg.mapping.friction_gain), ("none", (0.0,) * 4)):
-        p = Pipeline(dataclasses.replace(cfg, mapping=dataclasses.replace(cfg.mapping, friction_gain=gain)))
-        err = []
-        for k in range(log.n_rows):
-            p.step(U[k], Z[k], A[k], D[k], dt, True, float(Y[k]))
-            if k >= 5000:
-                err.append(p.result.normal_force_N - truth[k])
-        rms[name] = np.sqrt(np.mean(np.square(err), axis=0))
+    rms, _ = _normal_force_rms(log, cfg, dt)
     assert np.all(rms["estimate"] < rms["none"]), rms
     # and only once that corner's friction has converged: on the 8 s fishhook the struts move
     # only in the last swings, the estimates leave the prior for 220-320 N (138 simulated)
@@ -504,17 +495,25 @@ def test_an_axle_without_a_described_friction_takes_the_estimators_in_both_backe
     cfg_f, dt_f = _config(fh)
     cfg_f = dataclasses.replace(cfg_f, vehicle=dataclasses.replace(cfg_f.vehicle, chassis=veh.chassis),
                                 mapping=veh.mapping())
-    U, Z, A, D, Y, S = _rows(fh)
-    truth = np.column_stack([fh.columns[f"true_tire_fz_{x}_N"] for x in C])
-    rms = {}
-    for name, gain in (("estimate", cfg_f.mapping.friction_gain), ("none", (0.0,) * 4)):
-        p = Pipeline(dataclasses.replace(cfg_f, mapping=dataclasses.replace(cfg_f.mapping, friction_gain=gain)))
+    rms, est = _normal_force_rms(fh, cfg_f, dt_f)
+    assert not est.converged[12:16].all() and np.ptp(est.mean[12:16]) > 50
+    assert np.all(rms["estimate"] <= rms["none"] * (1 + 1e-9)), rms
+
+
+def _normal_force_rms(log, cfg, dt, first=5000):
+    """Per-wheel normal-force RMS against the log's wheel-force truth from row ``first``, with the
+    mapping taking the estimator's friction ("estimate", the config's friction_gain) and without
+    ("none"); and the estimator's result at the end of the run with the estimate."""
+    U, Z, A, D, Y, _ = _rows(log)
+    truth = np.column_stack([log.columns[f"true_tire_fz_{x}_N"] for x in C])
+    rms, est = {}, None
+    for name, gain in (("estimate", cfg.mapping.friction_gain), ("none", (0.0,) * 4)):
+        p = Pipeline(dataclasses.replace(cfg, mapping=dataclasses.replace(cfg.mapping, friction_gain=gain)))
         err = []
-        for k in range(fh.n_rows):
-            p.step(U[k], Z[k], A[k], D[k], dt_f, True, float(Y[k]))
-            if k >= 5000:
+        for k in range(log.n_rows):
+            p.step(U[k], Z[k], A[k], D[k], dt, True, float(Y[k]))
+            if k >= first:
                 err.append(p.result.normal_force_N - truth[k])
         rms[name] = np.sqrt(np.mean(np.square(err), axis=0))
-        if name == "estimate":
-            assert not p.result.estimate.converged[12:16].all() and np.ptp(p.result.estimate.mean[12:16]) > 50
-    assert np.all(rms["estimate"] <= rms["none"] * (1 + 1e-9)), rms
+        est = est or p.result.estimate
+    return rms, est

@@ -11,6 +11,19 @@ def _random_case(rng, rows=30):
     return P, u
 
 
+def _three_ways(model, P, u):
+    """The model's in-place evaluator, its formula and its scalar loop agree on (P, u); returns the
+    evaluator, the input buffer it is bound to (a copy of u) and its output, and the formula's."""
+    out = np.empty((P.shape[0], 4))
+    Pb, ub = P.copy(), u.copy()
+    run = model.bind(Pb, ub, out)
+    run()
+    ref = model.predict(P, u)
+    np.testing.assert_allclose(out, ref, rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(ref, np.array([model.predict_scalar(p, u) for p in P]), rtol=1e-12, atol=1e-9)
+    return run, ub, out, ref
+
+
 def test_hfltm_in_place_evaluator_equals_formula_and_scalar_loop():
     rng = np.random.default_rng(0)
     model = Hfltm()
@@ -100,13 +113,7 @@ def test_hfltm_inertia_adds_the_rotational_terms_and_nothing_else():
     for _ in range(10):
         P9, u = _random_case(rng)
         P = np.column_stack([P9, rng.uniform(-300, 300, (P9.shape[0], 3))])
-        out = np.empty((P.shape[0], 4))
-        Pb, ub = P.copy(), u.copy()
-        run = model.bind(Pb, ub, out)
-        run()
-        ref = model.predict(P, u)
-        np.testing.assert_allclose(out, ref, rtol=1e-12, atol=1e-9)
-        np.testing.assert_allclose(ref, np.array([model.predict_scalar(p, u) for p in P]), rtol=1e-12, atol=1e-9)
+        run, ub, out, ref = _three_ways(model, P, u)
         # the terms written out, corner by corner
         az = u[:4]
         qf, qr, qp = P[:, 9], P[:, 10], P[:, 11]
@@ -142,13 +149,7 @@ def test_hfltm_friction_subtracts_each_corners_friction_times_its_sign_and_nothi
         P9, u6 = _random_case(rng)
         P = np.column_stack([P9, rng.uniform(-300, 300, (P9.shape[0], 3)), rng.uniform(0, 300, (P9.shape[0], 4))])
         u = np.concatenate([u6, rng.uniform(-1, 1, 4)])
-        out = np.empty((P.shape[0], 4))
-        Pb, ub = P.copy(), u.copy()
-        run = model.bind(Pb, ub, out)
-        run()
-        ref = model.predict(P, u)
-        np.testing.assert_allclose(out, ref, rtol=1e-12, atol=1e-9)
-        np.testing.assert_allclose(ref, np.array([model.predict_scalar(p, u) for p in P]), rtol=1e-12, atol=1e-9)
+        run, ub, out, ref = _three_ways(model, P, u)
         want = HfltmInertia().predict(P[:, :12], u6) - P[:, 12:16] * u[6:10]
         np.testing.assert_allclose(ref, want, rtol=1e-12, atol=1e-9)
         ub[6:10] = -u[6:10]                 # the evaluator reads the sign buffer it was bound to
@@ -175,13 +176,7 @@ def test_hfltm_aero_moves_load_from_front_to_rear_with_the_speed_squared_and_not
         n = P9.shape[0]
         P = np.column_stack([P9, rng.uniform(-300, 300, (n, 3)), rng.uniform(0, 300, (n, 4)), rng.uniform(-1, 1, n)])
         u = np.concatenate([u6, rng.uniform(-1, 1, 4), rng.uniform(-5, 30, 1)])
-        out = np.empty((n, 4))
-        Pb, ub = P.copy(), u.copy()
-        run = model.bind(Pb, ub, out)
-        run()
-        ref = model.predict(P, u)
-        np.testing.assert_allclose(out, ref, rtol=1e-12, atol=1e-9)
-        np.testing.assert_allclose(ref, np.array([model.predict_scalar(p, u) for p in P]), rtol=1e-12, atol=1e-9)
+        run, ub, out, ref = _three_ways(model, P, u)
         v = u[10]
         want = HfltmFriction().predict(P[:, :16], u[:10]) + np.outer(P[:, 16], [-1, -1, 1, 1]) * (v * abs(v) / 2)
         np.testing.assert_allclose(ref, want, rtol=1e-12, atol=1e-9)

@@ -259,8 +259,8 @@ def hfltm_config(mode: str = "seed", body_inertia: bool = False, strut_friction:
     if aero_pitch:
         # k_aero (N s^2/m^2): given, not estimated.  The pipeline puts the vehicle description's value
         # in prior_mean (VehicleConfig.aero_pitch_k: 0 when it has none); prior 0.01 (2.9 N on a corner
-        # at 24 m/s, under the strut noise), no random walk, never excited (a threshold of 1e150, which
-        # no sensitivity reaches; finite, so that the test's product stays a number), so it holds.  Estimated
+        # at 24 m/s, under the strut noise), no random walk, never excited (an infinite threshold), so
+        # it holds.  Estimated
         # (excited from 11.3 m/s, prior 0.5) it took the simulated Defender's rural a error from
         # 1.4-1.6 to 0.5-0.6 cm but put the van's at 6.7 cm: there it went to 2.9 where the physics
         # gives 0.29, with the aerodynamics removed from the simulation as well, taking what else
@@ -269,7 +269,7 @@ def hfltm_config(mode: str = "seed", body_inertia: bool = False, strut_friction:
         # masses give as well, so within a 1 s window the two always look confounded and the test
         # would hold the masses for good (a user who sets it estimated needs this)
         terms.append((1, dict(prior_mean=0.0, prior_std=0.01, c_add=1e-8, rw_rate=0.0, lower=-100.0,
-                              upper=100.0, excite_rms_min=1e150, excite_inv_vif_min=0.0, excite_in_vif=0.0,
+                              upper=100.0, excite_rms_min=math.inf, excite_inv_vif_min=0.0, excite_in_vif=0.0,
                               conv_drift=0.02, conv_std=0.1)))
     n_base = len(Hfltm.params)
     for count, extra in terms:
@@ -457,7 +457,12 @@ class RegressionGpcEkf:
         self._vif_pairs = np.outer(inv, inv)
         np.fill_diagonal(self._vif_pairs, 1.0)
         self._jw = 0.0
-        self._rms_min2 = np.asarray(cfg.excite_rms_min, dtype=float) ** 2
+        self._rms_min2 = np.asarray(cfg.excite_rms_min, dtype=float) ** 2      # the C step gets these
+        # a parameter whose threshold is infinite is held: never excited (here the product with the
+        # window's weight uses 0 in its place, so that it stays a number, and the flag is cleared)
+        self._excitable = np.isfinite(self._rms_min2)
+        self._held = None if self._excitable.all() else ~self._excitable
+        self._rms_min2_f = np.where(self._excitable, self._rms_min2, 0.0)
         self._ivif_min = np.asarray(cfg.excite_inv_vif_min, dtype=float)
         self._vif_on = bool(np.any(self._ivif_min > 0.0))
         self._decim = cfg.excite_decim
@@ -669,11 +674,11 @@ class RegressionGpcEkf:
         J = self._J
         # magnitude: mean-square sensitivity over the window
         np.copyto(self._jd, self._J_diag)
-        np.multiply(self._rms_min2, self._jw, out=self._tmp_n)
+        np.multiply(self._rms_min2_f, self._jw, out=self._tmp_n)
         np.greater_equal(self._jd, self._tmp_n, out=r.excited)
-        if self._jw == 0.0:
-            r.excited.fill(False)          # no sensitivity sampled yet: nothing is known to be excited
-        elif self._vif_on:
+        if self._held is not None:          # an infinite threshold: never excited (the C step's inf
+            np.logical_and(r.excited, self._excitable, out=r.excited)   # product is NaN, never >=)
+        if self._vif_on:
             # confounding: 1/VIF_d = 1 / (Jn^-1)_dd, Jn = D^-1/2 J D^-1/2 (+ ridge)
             np.sqrt(self._jd, out=self._tmp_n)
             np.add(self._tmp_n, 1e-300, out=self._tmp_n)

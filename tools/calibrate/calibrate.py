@@ -247,12 +247,15 @@ def write_toml(path: Path, cfg: ControllerConfig, coef: np.ndarray, pipe: Pipeli
     ]
     for k, v in veh.chassis.values:                 # the description the prior came from
         lines.append(f"{k} = {v!r}" if not isinstance(v, str) else f'{k} = "{v}"')
+    if veh.aero_cda_m2 or veh.aero_pitch_arm_m:     # and the drag's, which the estimator's speed term used
+        lines += [f"aero_cda_m2 = {veh.aero_cda_m2!r}", f"aero_pitch_arm_m = {veh.aero_pitch_arm_m!r}"]
     lines += [
         "",
         "[estimator]",
         f"mode = {cfg.estimator.mode!r}",
         f"body_inertia = {'true' if cfg.estimator.n_params > 9 else 'false'}",
         f"strut_friction = {'true' if cfg.estimator.n_params > 12 else 'false'}",
+        f"aero_pitch = {'true' if cfg.estimator.n_params > 16 else 'false'}",
         # WARP has unit length: the mode vector's length is the configured standard deviation
         f"warp_std_N = {math.hypot(*cfg.estimator.meas_mode) if cfg.estimator.meas_mode else 0.0!r}",
         "# the calibration run's final estimates, as the starting point",
