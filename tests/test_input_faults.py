@@ -194,9 +194,9 @@ def test_the_pipeline_gets_the_measured_step_after_an_overrun():
     real = ctrl.pipe.step_in_place
     dts = []
 
-    def spy(az, disp, dt, ok, yaw):
+    def spy(az, disp, dt, ok, yaw, speed):
         dts.append(dt)
-        return real(az, disp, dt, ok, yaw)
+        return real(az, disp, dt, ok, yaw, speed)
 
     ctrl.pipe.step_in_place = spy
     run_lockstep(ctrl, encode_log(log, Codec()), t_end_s=1.0)

@@ -89,18 +89,18 @@ def config(terms: int, dt: float, fixed_q=None, warp_std_N: float = 0.0):
     if not terms:
         return base.replace(dt_s=dt)
     keys = ("prior_mean", "prior_std", "rw_rate", "lower", "upper", "excite_rms_min", "excite_inv_vif_min",
-            "conv_drift", "conv_std", "c_add")
+            "conv_drift", "conv_std", "c_add", "excite_in_vif")
     cfg = {k: list(getattr(base, k)) for k in keys}
 
     def add(k, vals):
         for key, v in zip(keys, vals):
             cfg[key] += [v] * k
     if terms & 1:
-        add(4, (100.0, 100.0, 1.0, 0.0, 2000.0, 0.2, 0.0, 10.0, 40.0, 0.0))       # N
+        add(4, (100.0, 100.0, 1.0, 0.0, 2000.0, 0.2, 0.0, 10.0, 40.0, 0.0, 1.0))  # N
     if terms & 2 and fixed_q is None:
-        add(3, (0.0, 100.0, 1.0, -1000.0, 1000.0, 0.05, 0.0, 10.0, 40.0, 0.0))    # kg
+        add(3, (0.0, 100.0, 1.0, -1000.0, 1000.0, 0.05, 0.0, 10.0, 40.0, 0.0, 1.0))    # kg
     elif terms & 2:                      # configured: the prior held (no random walk, tiny spread)
-        add(3, (0.0, 1e-3, 0.0, -1000.0, 1000.0, 0.05, 0.0, 10.0, 40.0, 0.0))
+        add(3, (0.0, 1e-3, 0.0, -1000.0, 1000.0, 0.05, 0.0, 10.0, 40.0, 0.0, 1.0))
         n0 = len(cfg["prior_mean"]) - 3
         cfg["prior_mean"][n0:] = list(fixed_q)
     # Q = 3: Hammersley points with Q = 2 are ill-conditioned beyond 9 parameters
