@@ -57,7 +57,7 @@ class Pipeline:
     Inputs: ``u = [az_body_fl, az_body_fr, az_body_rl, az_body_rr, ax, ay]`` (m/s^2),
     ``z`` strut forces (N), ``az_unsprung`` (m/s^2, 4) and ``disp`` (m, 4) when
     available, the sample period ``dt_s``, whether the inputs are fresh, the yaw rate (rad/s)
-    and the vehicle's speed (m/s) when known (``None``: the speed's term is not excited).
+    and the vehicle's speed (m/s) when known (``None``: the speed's term is 0).
     """
 
     def __init__(self, config: ControllerConfig, backend: str | None = None) -> None:
@@ -243,7 +243,8 @@ class Pipeline:
         """Step log rows ``k0..k1-1`` (``rt analyze``): inputs always valid, never frozen.
 
         ``U`` (T x 6), ``Z`` (T x 4), ``AZU``/``D`` (T x 4 or None), ``YR`` (T, NaN = no gyro, or
-        None), ``DT`` (T) and ``SP`` (T, the speed, NaN = not known, or None) are the rows; per row, ``pred``, ``nforce`` (T x 4), ``level`` (T, int8)
+        None), ``DT`` (T) and ``SP`` (T, the speed, NaN = not known, or None) are the rows; per row,
+        ``pred``, ``nforce`` (T x 4), ``level`` (T, int8)
         and ``traction`` (T x 4, bool) are written, and every ``every``-th row from ``first`` a
         row of ``rec`` (columns :data:`rt.kernel.REC_FIELDS`).  Both backends fill the same arrays.
         """

@@ -142,6 +142,8 @@ def published(tmp_path_factory):
     out = tmp_path_factory.mktemp("diag")
     port = free_tcp_port()
     log = read_log(DATA / "lap_30s.csv.gz")
+    # the drag described (the simulator's Defender), so that the estimates carry a k_aero that is not 0
+    log.sidecar["vehicle"] = {**log.sidecar["vehicle"], "aero_cda_m2": 2.0, "aero_pitch_arm_m": 0.429}
     dcfg = DiagConfig(enabled=True, vehicle_id="test-veh", listen=(f"tcp/127.0.0.1:{port}",))
     ctrl = _controller(dcfg, log)
     diag = Diagnostics(dcfg, ctrl)
@@ -207,6 +209,7 @@ def test_record_receives_every_stream_at_its_rate_in_drive_time(published):
     assert last["f_rr_mean"] == pytest.approx(ctrl.pipe.result.estimate.mean[15], abs=1.0)
     # and the speed's pitch load transfer (schema 5)
     assert last["k_aero_mean"] == pytest.approx(ctrl.pipe.result.estimate.mean[16], abs=1e-3)
+    assert last["k_aero_mean"] > 0.1 and last["k_aero_mean"] == pytest.approx(ctrl.config.vehicle.aero_pitch_k(), abs=1e-3)
     # the NIS health: the gated fraction over the last 10 s (0.045 on this lap with strut friction
     # and the warp mode, 0.3 without), the flag set exactly above the documented 5 %, and the whole
     # run's fraction is the estimator's own outliers / steps

@@ -258,10 +258,10 @@ def hfltm_config(mode: str = "seed", body_inertia: bool = False, strut_friction:
         raise ValueError("aero_pitch needs strut_friction (the 17-parameter model has both)")
     if aero_pitch:
         # k_aero (N s^2/m^2): given, not estimated.  The pipeline puts the vehicle description's value
-        # in prior_mean (VehicleConfig.aero_pitch_k: 0 when it has none); prior 0.01 (2.9 N on a corner
-        # at 24 m/s, under the strut noise), no random walk, never excited (an infinite threshold), so
-        # it holds.  Estimated
-        # (excited from 11.3 m/s, prior 0.5) it took the simulated Defender's rural a error from
+        # in prior_mean, in place of any given here (VehicleConfig.aero_pitch_k: 0 when it has none);
+        # prior 0.01 (2.9 N on a corner at 24 m/s, under the strut noise), no random walk, never
+        # excited (an infinite threshold), so it holds.  Estimated (excited from 11.3 m/s, prior
+        # 0.5) it took the simulated Defender's rural a error from
         # 1.4-1.6 to 0.5-0.6 cm but put the van's at 6.7 cm: there it went to 2.9 where the physics
         # gives 0.29, with the aerodynamics removed from the simulation as well, taking what else
         # changes with the speed (README "Speed").  It stays out of the masses' confounding test

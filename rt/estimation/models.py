@@ -320,8 +320,8 @@ class HfltmAero(HfltmFriction):
     that grows with ``v^2`` and moves load from one axle to the other (``k_aero`` is that
     transfer per axle per (m/s)^2, split equally between the axle's corners).  Without it the
     transfer goes into the corner masses, and ``a`` follows the speed: on the simulator's rural
-    drives +2.3 cm at 24 m/s, 0 at 11 m/s.  With no speed signal the input is 0 and the term
-    is not excited.
+    drives +2.3 cm at 24 m/s, 0 at 11 m/s.  ``k_aero`` comes from the vehicle description
+    (:meth:`rt.config.VehicleConfig.aero_pitch_k`) and is held; with no speed signal the input is 0.
     """
 
     params = HfltmFriction.params + ("k_aero",)
@@ -363,7 +363,7 @@ class HfltmAero(HfltmFriction):
 
 
 def hfltm_for(n_params: int, wheelbase_m: float, track_m: float) -> Hfltm:
-    """The HFLTM a filter configuration of ``n_params`` parameters is for (9, 12 or 16)."""
+    """The HFLTM a filter configuration of ``n_params`` parameters is for (9, 12, 16 or 17)."""
     for cls in (Hfltm, HfltmInertia, HfltmFriction, HfltmAero):
         if n_params == len(cls.params):
             return cls(wheelbase_m=wheelbase_m, track_m=track_m)

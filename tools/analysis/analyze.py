@@ -113,12 +113,13 @@ def run_pipeline(log: DriveLog, config: ControllerConfig, every: int = 10, progr
           ([f"strut_disp_{c}_m" for c in CORNERS] if has_disp else []) + (["speed_mps"] if has_speed else []) + \
           (["yaw_rate_radps"] if has_yaw else [])
     arr, first = _held(log, names + opt)
+    col_of = {n: i for i, n in enumerate(names + opt)}
     Z = np.ascontiguousarray(arr[:, 0:4])
     U = np.ascontiguousarray(arr[:, 4:10])       # az_fl..az_rr, ax, ay: the pipeline's input order
     AZU = np.ascontiguousarray(arr[:, 10:14]) if has_unspr else None
     D = np.ascontiguousarray(arr[:, 10 + 4 * has_unspr:14 + 4 * has_unspr]) if has_disp else None
     YR = np.ascontiguousarray(arr[:, -1]) if has_yaw else None
-    SP = np.ascontiguousarray(arr[:, -1 - has_yaw]) if has_speed else None
+    SP = np.ascontiguousarray(arr[:, col_of["speed_mps"]]) if has_speed else None
     T = arr.shape[0]
     pipe = Pipeline(config, backend=backend)
     est = pipe.estimator

@@ -222,7 +222,7 @@ def _description(v: Vehicle) -> dict[str, Any]:
     # the drag's pitch load transfer (the estimator's speed term, rt.config.VehicleConfig): at a
     # steady speed the drive force that balances the drag D reaches the body at the axles' pitch
     # centres, shared as the drive is, with the anti-dive/anti-squat links' vertical part; the body
-    # then carries D (h_aero - arm') as a pitch moment, which the struts take as a front-to-rear shift
+    # then carries D x aero_pitch_arm_m as a pitch moment, which the struts take as a front-to-rear shift
     sf = v.drive_front_share
     d["aero_cda_m2"] = v.aero_cda_m2
     d["aero_pitch_arm_m"] = (v.aero_height_m - sf * v.pitch_centre_front_m - (1 - sf) * v.pitch_centre_rear_m
