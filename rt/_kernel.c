@@ -68,7 +68,11 @@ typedef struct {
     double mc[4][NF];
     double fgain[4];                    /* MappingConfig.friction_gain: share of the estimated f_c s_c */
     double h_s, unsprung[4];
+    double bar[4];                      /* anti-roll-bar rate per corner (mapping.bar_rates), N/m */
+    int bar_on;
+    double zoff[4];                     /* the bars' force on the body, unseen by the struts (z_unseen) */
     double lever[6];                    /* ImuLever.as_array: on, x, y, z, front and rear accelerometer spacing */
+    double wus[4][2];                   /* NormalForceMapping.unsprung_at_strut: (own, partner) weights */
     double acc_cg[2];                   /* the last step's ax, ay at the CG (NormalForceMapping.acc_cg) */
     double *force, *band_std;           /* shared (4) */
     int have_prev;
@@ -457,8 +461,8 @@ static void est_step(Kernel *k, int frozen)
         }
     }
     for (int j = 0; j < m; j++) {
-        k->pred[j] = k->Yc[j];
-        k->nu[j] = k->z[j] - k->Yc[j];
+        k->pred[j] = k->Yc[j] - k->zoff[j];          /* the strut force: the model's less the bar's */
+        k->nu[j] = k->z[j] - k->pred[j];
     }
     if (k->add_on)
         for (int i = 0; i < S * n; i++)
@@ -776,7 +780,9 @@ static void strut_velocity(Kernel *k, const double *azu, const double *disp, dou
             double kk = dt / STRUT_VEL_TAU_S;
             for (int i = 0; i < 4; i++) {
                 k->vel[i] = k->vel[i] + (dv[i] - k->vel[i]) * kk;
-                k->vel[i] = k->vel[i] + (azu[i] - k->u[i]) * dt;
+                double wp = k->wus[i][1];  /* the unsprung acceleration where the strut meets a beam axle */
+                double as = wp != 0.0 ? k->wus[i][0] * azu[i] + wp * azu[PARTNER[i]] : azu[i];
+                k->vel[i] = k->vel[i] + (as - k->u[i]) * dt;
             }
         } else {
             double alpha = 1.0 - exp(-dt / STRUT_VEL_LOWPASS_S);
@@ -1061,6 +1067,9 @@ static int pipeline_step(Kernel *k, const double *azu, const double *disp, doubl
     strut_velocity(k, azu, disp, dt, azu != NULL);
     if (k->n == N_PARAMS_AERO)          /* the speed; a missing or non-finite one: no term (as Python) */
         k->u[10] = isfinite(speed) ? speed : 0.0;
+    if (k->bar_on)                      /* the bars' force on the body (0 without displacements) */
+        for (int i = 0; i < 4; i++)
+            k->zoff[i] = disp ? k->bar[i] * (disp[i] - disp[PARTNER[i]]) : 0.0;
     est_step(k, frozen);
     k->k_pipe++;
     const double *c = k->coef;
@@ -1206,8 +1215,17 @@ static int Kernel_init(Kernel *k, PyObject *args, PyObject *kw)
     memcpy(k->fgain, p, sizeof(double) * 4);
     if (spec_buf(k, spec, "unsprung", 4, 8, 0, &p)) return -1;
     unspr = p;
+    if (spec_buf(k, spec, "bar", 4, 8, 0, &p)) return -1;
+    memcpy(k->bar, p, sizeof(double) * 4);
+    k->bar_on = 0;
+    for (int i = 0; i < 4; i++) {
+        k->zoff[i] = 0.0;
+        k->bar_on = k->bar_on || k->bar[i] != 0.0;
+    }
     if (spec_buf(k, spec, "imu_lever", 6, 8, 0, &p)) return -1;
     memcpy(k->lever, p, sizeof(double) * 6);
+    if (spec_buf(k, spec, "unsprung_at_strut", 8, 8, 0, &p)) return -1;
+    memcpy(k->wus, p, sizeof(double) * 8);
     for (int i = 0; i < 4; i++) {
         for (int f = 0; f < NF; f++)
             k->mc[i][f] = mc[i * NF + f];

@@ -13,9 +13,10 @@ import numpy as np
 
 from . import kernel as _kn
 from .config import ControllerConfig
-from .estimation import EstimateResult, HfltmAero, HfltmFriction, RegressionGpcEkf, derived_geometry, hfltm_for
+from .estimation import (WARP, EstimateResult, HfltmAero, HfltmFriction, RegressionGpcEkf, derived_geometry,
+                         hfltm_for, warp_mode)
 from .layout import REC
-from .stability.mapping import ImuLever, NormalForceMapping, body_roll_rad, static_loads
+from .stability.mapping import ImuLever, NormalForceMapping, bar_rates, body_roll_rad, static_loads
 from .stability.warnings import StabilityMonitor, StabilityResult
 
 # run_rows' record row, by name (rt/layout.py; the kernel fills the same row in C)
@@ -26,6 +27,19 @@ _R_SCALARS = ("sprung_mass_kg", "a_m", "l_m", "sigma_m_kg", "sigma_a_m", "sigma_
 _R_STAB = ("ltr", "ltr_front", "ltr_rear", "margin", "threshold_low_g")
 
 __all__ = ["Pipeline", "PipelineResult"]
+
+
+def vehicle_warp(meas_mode: tuple, lever: ImuLever) -> tuple:
+    """R's extra direction for this vehicle: a ``meas_mode`` along :data:`WARP` (what ``[estimator]
+    warp_std_N`` gives) turned to the warp of the vehicle's strut spacing
+    (:func:`rt.estimation.warp_mode`), with the same length; any other direction as it is.  On a
+    vehicle whose struts are as far apart on both axles the two are the same."""
+    if not meas_mode or len(meas_mode) != 4:
+        return meas_mode
+    amp = math.sqrt(sum(v * v for v in meas_mode))
+    if amp == 0.0 or any(abs(v / amp - w) > 1e-12 for v, w in zip(meas_mode, WARP)):
+        return meas_mode
+    return tuple(amp * w for w in warp_mode(lever.track_front_m, lever.track_rear_m))
 
 
 def _f64_or_none(x):
@@ -69,9 +83,13 @@ class Pipeline:
             k = HfltmAero._AERO
             est_cfg = est_cfg.replace(prior_mean=est_cfg.prior_mean[:k] + (veh.aero_pitch_k(),)
                                       + est_cfg.prior_mean[k + 1:])
-        self.estimator = RegressionGpcEkf(self.model, est_cfg)
-        self.mapping = NormalForceMapping(config.mapping, veh.wheelbase_m, veh.track_m, veh.unsprung_mass_kg,
-                                          ImuLever.of(veh.chassis, veh.track_m))
+        lever = ImuLever.of(veh.chassis, veh.track_m)
+        est_cfg = est_cfg.replace(meas_mode=vehicle_warp(est_cfg.meas_mode, lever))
+        # the anti-roll bars' force on the body, beside the struts: the filter's known unseen force
+        self._bar = bar_rates(veh.chassis)
+        self.estimator = RegressionGpcEkf(self.model, est_cfg, unseen_force=any(self._bar))
+        self._unseen = self.estimator.z_unseen
+        self.mapping = NormalForceMapping(config.mapping, veh.wheelbase_m, veh.track_m, veh.unsprung_mass_kg, lever)
         self.monitor = StabilityMonitor(config.stability, veh.track_m)
         self._u = self.estimator.u[:6]          # write straight into the filter's buffers
         # with strut friction, the model's four more inputs: the smooth sign of each strut's
@@ -190,6 +208,13 @@ class Pipeline:
                 np.tanh(self._fsign, out=self._fsign)
         if self._speed is not None:         # a missing or non-finite speed: no term (as the C step)
             self._speed[0] = speed_mps if speed_mps is not None and math.isfinite(speed_mps) else 0.0
+        if self._unseen is not None:        # the bars' force on the body (0 without displacements)
+            un, kb = self._unseen, self._bar
+            if disp is None:
+                un.fill(0.0)
+            else:
+                d0, d1, d2, d3 = disp.tolist()
+                un[0], un[1], un[2], un[3] = kb[0] * (d0 - d1), kb[1] * (d1 - d0), kb[2] * (d2 - d3), kb[3] * (d3 - d2)
         est = self.estimator.step_in_place()
         self._k += 1
         L, B = self._L, self._B

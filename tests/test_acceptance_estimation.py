@@ -68,3 +68,39 @@ def test_general_driving_cg(maneuver, record_property):
     # scale were chosen; seeds no test uses are in the README ("Strut friction").
     f = e["strut_friction_pct"]
     assert set(f) == {"fl", "fr", "rl", "rr"} and max(f.values()) <= 20.0, f
+
+
+def test_saloon_with_anti_roll_bars_the_model_explains_the_struts():
+    """Issue 17 on a vehicle with anti-roll bars (the simulator's saloon, 26 000 / 11 000 N/m),
+    whose force on the body the strut load cells do not see: with the bars' push added to the
+    strut forces (``rt.pipeline``), the NIS gate fires on <= 5 % of steps and each corner's
+    friction is within 20 %.  Without it, on this drive, the gate fired on 11.7 % and the
+    friction was 56-62 % off (the filter took the bars' roll moment into its roll heights and
+    the friction to 0); seed 3 was not looked at before the change (README, "Anti-roll bars")."""
+    res = simulate(load_vehicle("saloon"), MANEUVERS["rural"](seed=3, duration_s=120.0), seed=3)
+    log = DriveLog(path=pathlib.Path("saloon-rural.csv.gz"), columns=res.columns, sidecar=res.sidecar)
+    s = next(iter(analyze(log, ControllerConfig(vehicle=vehicle_from_sidecar(res.sidecar))).scores.values()))
+    e = s["error_rms"]
+    print("saloon rural 3:", s["nis_health"]["gated_frac"], e)
+    assert s["nis_health"]["gated_frac"] <= 0.05, s["nis_health"]
+    f = e["strut_friction_pct"]
+    assert set(f) == {"fl", "fr", "rl", "rr"} and max(f.values()) <= 20.0, f
+    assert e["sprung_mass_pct"] <= 0.5 and e["a_cm"] <= 1.0 and e["l_cm"] <= 1.0, e
+
+
+def test_van_with_a_narrow_beam_axle_identifies_its_friction():
+    """Issue 17's friction bound on the simulator's van (independent front with a bar, a beam rear
+    whose springs sit 1.10 m apart in a 1.72 m track): each corner within 20 % over the run.
+    Three things made it: the bar's push on the body (rt.pipeline), the warp of that strut
+    spacing in R (rt.estimation.warp_mode: the equal-spacing warp rolls the body when the rear
+    struts are closer together), and the axle's acceleration where the strut meets it for the
+    friction's sign (rt.stability.mapping).  Before them the rear was 58-66 % off on rural seed
+    41 (120 s) and the NIS gate fired on 32 % of steps; seed 3 was not looked at before."""
+    res = simulate(load_vehicle("van"), MANEUVERS["rural"](seed=3, duration_s=120.0), seed=3)
+    log = DriveLog(path=pathlib.Path("van-rural.csv.gz"), columns=res.columns, sidecar=res.sidecar)
+    s = next(iter(analyze(log, ControllerConfig(vehicle=vehicle_from_sidecar(res.sidecar))).scores.values()))
+    e = s["error_rms"]
+    print("van rural 3:", s["nis_health"]["gated_frac"], e)
+    f = e["strut_friction_pct"]
+    assert set(f) == {"fl", "fr", "rl", "rr"} and max(f.values()) <= 20.0, f
+    assert e["sprung_mass_pct"] <= 0.5 and e["a_cm"] <= 1.0 and e["l_cm"] <= 1.0, e

@@ -455,6 +455,64 @@ def test_the_drags_load_transfer_is_the_same_in_both_backends_and_moves_front_to
         np.testing.assert_allclose(a - b, np.array([-1, -1, 1, 1]) * k * v * abs(v) / 2, rtol=1e-9), backend
 
 
+def test_the_anti_roll_bars_force_on_the_body_is_added_to_the_struts_in_both_backends():
+    """With bars described (the saloon's 26 000 / 11 000 N/m), the two backends agree step by
+    step on the lap, and the bar is there: against the same steps without the bars, on the step
+    the displacements first enter (nothing has diverged before: without displacements the bars
+    push nothing), every predicted strut force is lower by the bar's push on the body,
+    rate (D_i - D_partner), and the innovation higher by as much."""
+    log = read_log(DATA / "lap_30s.csv.gz")
+    cfg, dt = _config(log)
+    veh = cfg.vehicle
+    bars = (("anti_roll_bar_front_Npm", 26000.0), ("anti_roll_bar_rear_Npm", 11000.0))
+    cfg_b = dataclasses.replace(cfg, vehicle=dataclasses.replace(veh, chassis=Chassis(veh.chassis.values + bars)))
+    U, Z, A, D, Y, S = _rows(log)
+    pn, pc = Pipeline(cfg_b, backend="numpy"), Pipeline(cfg_b, backend="compiled")
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(0, 6000), every_check=7, S=S)
+    rate = np.array([26000.0, 26000.0, 11000.0, 11000.0])
+    for backend in ("numpy", "compiled"):
+        with_b, without = Pipeline(cfg_b, backend=backend), Pipeline(cfg, backend=backend)
+        for j in range(2000):
+            for p in (with_b, without):
+                p.step(U[j], Z[j], A[j], None, dt, True, float(Y[j]), float(S[j]))
+        j = 2000
+        ra = with_b.step(U[j], Z[j], A[j], D[j], dt, True, float(Y[j]), float(S[j])).estimate
+        a, nu_a = ra.predicted.copy(), ra.innovation.copy()
+        rb = without.step(U[j], Z[j], A[j], D[j], dt, True, float(Y[j]), float(S[j])).estimate
+        push = rate * (D[j] - D[j][[1, 0, 3, 2]])
+        assert np.abs(push).min() > 1.0, push                  # the body is rolled: the bars push
+        np.testing.assert_allclose(b := rb.predicted - a, push, rtol=1e-9), (backend, b)
+        np.testing.assert_allclose(nu_a - rb.innovation, push, rtol=1e-9), backend
+
+
+def test_a_beam_axle_with_its_struts_inside_the_wheels_is_the_same_in_both_backends():
+    """A van-like description (independent front with a bar, a beam rear with its springs 1.1 m
+    apart in the 1.49 m track): the estimator's R takes the warp of that spacing (a warp_std_N
+    along the equal-spacing WARP turned to warp_mode(B, 1.1), the same length; a meas_mode in
+    another direction kept as given), the strut velocity takes the axle where the strut meets
+    it, and the two backends agree step by step."""
+    from rt.estimation import WARP, warp_mode
+    log = read_log(DATA / "lap_30s.csv.gz")
+    cfg, dt = _config(log)
+    veh = cfg.vehicle
+    van = (("suspension_rear", "beam"), ("spring_track_rear_m", 1.1), ("anti_roll_bar_front_Npm", 30000.0))
+    cfg_v = dataclasses.replace(cfg, vehicle=dataclasses.replace(veh, chassis=Chassis(veh.chassis.values + van)))
+    amp = float(np.linalg.norm(cfg.estimator.meas_mode))
+    assert amp > 0 and np.allclose(np.array(cfg.estimator.meas_mode) / amp, WARP)
+    U, Z, A, D, Y, S = _rows(log)
+    pn, pc = Pipeline(cfg_v, backend="numpy"), Pipeline(cfg_v, backend="compiled")
+    for p in (pn, pc):
+        np.testing.assert_allclose(p.estimator.config.meas_mode, amp * np.array(warp_mode(veh.track_m, 1.1)),
+                                   rtol=1e-12)
+    assert pn.mapping.unsprung_at_strut[2] == pytest.approx(((1 + 1.1 / veh.track_m) / 2, (1 - 1.1 / veh.track_m) / 2))
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(0, 6000), every_check=7, S=S)
+    # equal spacing: WARP as configured; another direction: as given
+    assert Pipeline(cfg, backend="numpy").estimator.config.meas_mode == cfg.estimator.meas_mode
+    other = (300.0, 300.0, -300.0, -300.0)
+    cfg_o = dataclasses.replace(cfg_v, estimator=cfg_v.estimator.replace(meas_mode=other))
+    assert Pipeline(cfg_o, backend="numpy").estimator.config.meas_mode == other
+
+
 def test_an_axle_without_a_described_friction_takes_the_estimators_in_both_backends():
     """The uncalibrated mapping's friction: the description's strut_friction_*_N where given;
     on an axle without one, the estimator's friction force f_c s_c in the share a described

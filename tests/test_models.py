@@ -188,3 +188,20 @@ def test_hfltm_aero_moves_load_from_front_to_rear_with_the_speed_squared_and_not
     u[10] = 0.0
     np.testing.assert_allclose(model.predict(P, u), HfltmFriction().predict(P[:, :16], u[:10]), rtol=1e-14)
     assert type(hfltm_for(17, 2.8, 1.5)) is HfltmAero
+
+
+@pytest.mark.parametrize("s_f, s_r", [(1.2, 1.2), (1.72, 1.10), (1.49, 1.2), (1.0, 1.6)])
+def test_the_warp_mode_neither_lifts_rolls_nor_pitches_the_body(s_f, s_r):
+    """Strut forces along warp_mode(s_f, s_r), the struts at (+-s_f/2, a) and (+-s_r/2, -b): no net
+    force, roll moment or pitch moment, unit length; with equal spacings the fixed WARP."""
+    from rt.estimation.models import WARP, warp_mode
+    w = np.array(warp_mode(s_f, s_r))
+    y = np.array([s_f / 2, -s_f / 2, s_r / 2, -s_r / 2])           # ISO: left +
+    x = np.array([1.3, 1.3, -1.5, -1.5])
+    assert np.linalg.norm(w) == pytest.approx(1.0)
+    assert abs(w.sum()) < 1e-12 and abs(w @ y) < 1e-12 and abs(w @ x) < 1e-12
+    assert w[0] > 0 and w[3] > 0                                   # front left and rear right up
+    if s_f == s_r:
+        np.testing.assert_allclose(w, WARP, atol=1e-15)
+    else:                                                          # not the equal-spacing pattern: it rolls
+        assert abs(np.array(WARP) @ y) > 1e-3

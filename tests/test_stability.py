@@ -349,3 +349,41 @@ def test_the_trends_lift_counts_while_the_ltr_passes_through_zero():
             assert raised, "the trend's predicted lift was gated by |LTR| < ltr_context"
         else:
             assert not raised
+
+
+def test_a_beam_axles_strut_velocity_takes_the_axle_where_the_strut_meets_it():
+    """The simulated Defender's beam axles carry their springs 1.2 m apart inside a 1.49 m track,
+    and the unsprung accelerometers sit at the wheels.  The strut-velocity filter takes the axle's
+    acceleration where the strut meets it ((1 + s/B)/2 of its own wheel's, (1 - s/B)/2 of the
+    other's): against the displacements' zero-phase derivative (30 Hz) its axle-roll velocity
+    error is smaller on both axles than with each wheel's own accelerometer (0.018 / 0.019 m/s
+    against 0.021 / 0.022 on the lap, out of 0.05 m/s RMS)."""
+    import pathlib
+
+    from scipy.signal import butter, filtfilt
+
+    from rt.logio import read_log
+    log = read_log(pathlib.Path(__file__).parent / "data" / "lap_30s.csv.gz")
+    c = log.columns
+    col = lambda f: np.column_stack([c[f.format(x)] for x in ("fl", "fr", "rl", "rr")])      # noqa: E731
+    D, AB, AU = col("strut_disp_{}_m"), col("az_body_{}_mps2"), col("az_unsprung_{}_mps2")
+    dt = float(np.median(np.diff(log.t_s)))
+    b, a = butter(2, 30 * 2 * dt)
+    ref = np.gradient(filtfilt(b, a, D, axis=0), dt, axis=0)
+    ch = Chassis((("suspension_front", "beam"), ("suspension_rear", "beam"), ("spring_track_front_m", 1.2),
+                  ("spring_track_rear_m", 1.2)))
+    unsprung = (60.0, 60.0, 70.0, 70.0)
+    err = {}
+    for weights in (True, False):
+        m = NormalForceMapping(MappingConfig.physical(ch, 2.79, 1.49, unsprung), 2.79, 1.49, unsprung,
+                               ImuLever.of(ch, 1.49))
+        assert m.unsprung_at_strut == (((1 + 1.2 / 1.49) / 2, (1 - 1.2 / 1.49) / 2),) * 4
+        if not weights:
+            m.unsprung_at_strut = ((1.0, 0.0),) * 4
+        V = np.array([m.strut_velocity(D[k], dt, AB[k], AU[k]).copy() for k in range(len(D))])
+        e = (V - ref)[2000:]
+        err[weights] = np.sqrt(np.mean(np.column_stack([e[:, 0] - e[:, 1], e[:, 2] - e[:, 3]]) ** 2, axis=0))
+    assert np.all(err[True] < 0.92 * err[False]), err
+    # an independent corner: its own wheel's accelerometer, nothing of the other's
+    ind = NormalForceMapping(MappingConfig(coef=((0.0,) * len(FEATURES),) * 4), 2.79, 1.49, unsprung)
+    assert ind.unsprung_at_strut == ((1.0, 0.0),) * 4

@@ -16,7 +16,9 @@ measurement ``z`` (n_out):
 5. gate: rows of ``K`` are zero for parameters that the recent data cannot
    separate (see *Excitation*), which includes the dissertation's rule that a
    roll-centre height does not update while ``|ay|`` is small [8.2];
-6. update ``coef[0] += K (z - Ycoef[0])`` and then, by mode,
+6. update ``coef[0] += K (z - Ycoef[0])`` (with ``unseen_force``, ``z + z_unseen``: a known
+   force on the body that the sensor does not see, such as an anti-roll bar's beside the
+   strut whose load cell gives ``z``) and then, by mode,
 
    * ``seed`` (the dissertation's, faithful): ``coef[1:] -= Ycoef[1:] K^T``
      [37].  This is ``P' = (I - KH) P (I - KH)^T``: it shrinks the covariance by
@@ -294,7 +296,7 @@ class EstimateResult:
     mean: np.ndarray                 # parameter means (n)
     std: np.ndarray                  # parameter standard deviations (n)
     predicted: np.ndarray            # predicted outputs at the mean coefficients, Ycoef[0] (n_out)
-    innovation: np.ndarray           # z - predicted (n_out)
+    innovation: np.ndarray           # z - predicted (n_out); predicted = Ycoef[0] - z_unseen
     converged: np.ndarray            # bool (n)
     excited: np.ndarray              # bool (n)
     nis: float = math.nan            # innovation' S^-1 innovation, ~ chi^2(n_out) when consistent
@@ -338,7 +340,7 @@ class RegressionGpcEkf:
     them (``result.snapshot()``) to keep them.
     """
 
-    def __init__(self, model: Any, config: GpcEkfConfig) -> None:
+    def __init__(self, model: Any, config: GpcEkfConfig, unseen_force: bool = False) -> None:
         cfg = config
         n = len(model.params)
         m = len(model.outputs)
@@ -367,6 +369,11 @@ class RegressionGpcEkf:
         # --- inputs ------------------------------------------------------------------------
         self.u = self._u = np.zeros(len(model.inputs))    # input buffer (see step_in_place)
         self.z = self._z = np.zeros(m)                      # measurement buffer
+        # unseen_force: a known force on the body beside each measured one, which the sensor does
+        # not see (the anti-roll bars beside the struts), written into z_unseen before each step;
+        # the measurement predicted is then the model's output less it
+        self.z_unseen = np.zeros(m) if unseen_force else None
+        self._pred = np.zeros(m)
         # --- samples: N collocation rows, the mean, then mean + delta_d e_d ------------------
         self._P_all = np.zeros((N + 1 + n, n))
         self._P_smp = self._P_all[:N]
@@ -477,7 +484,8 @@ class RegressionGpcEkf:
         self._tmp_n = np.zeros(n)
         self._btmp_n = np.zeros(n, dtype=bool)
         self.result = EstimateResult(
-            mean=self._mean, std=np.zeros(n), predicted=self._Yc0, innovation=self._nu,
+            mean=self._mean, std=np.zeros(n), predicted=self._Yc0 if self.z_unseen is None else self._pred,
+            innovation=self._nu,
             converged=np.zeros(n, dtype=bool), excited=np.zeros(n, dtype=bool),
         )
         self._frozen = False
@@ -582,7 +590,11 @@ class RegressionGpcEkf:
         self._eval()
         # 3. projections Ycoef = A# Y; coef = A# P = coef + A# add
         dot(self._A_pinv, self._Y_smp, out=self._Yc)
-        sub(self._z, self._Yc0, out=self._nu)
+        if self.z_unseen is None:
+            sub(self._z, self._Yc0, out=self._nu)
+        else:                               # as the C step: predicted = Y - unseen, nu = z - predicted
+            sub(self._Yc0, self.z_unseen, out=self._pred)
+            sub(self._z, self._pred, out=self._nu)
         if self._add_on:                    # the projected improvement-2 addition [51]
             add(self.coef, self._add_coef, out=self.coef)
         # 4. gain K = C_py (C_yy + R)^-1   [38], and w = (C_yy + R)^-1 nu for the NIS

@@ -22,6 +22,7 @@ spring-mass [55] and spring-mass-damper [63].
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Callable
 
@@ -39,6 +40,7 @@ __all__ = [
     "HfltmFriction",
     "HfltmAero",
     "WARP",
+    "warp_mode",
     "hfltm_for",
     "Mltm",
     "Ltm",
@@ -255,10 +257,20 @@ class HfltmInertia(Hfltm):
         return run
 
 
-#: the strut forces' warp mode (fl, fr, rl, rr), unit length: a force pattern that neither
-#: moves nor turns the body, so the body's accelerations cannot predict it (it is the
-#: suspension's twist, statically indeterminate); ``[estimator] warp_std_N`` gives it its variance
-WARP = (0.5, -0.5, -0.5, 0.5)
+def warp_mode(strut_track_front_m: float, strut_track_rear_m: float) -> tuple[float, float, float, float]:
+    """The strut forces' warp mode (fl, fr, rl, rr), unit length, for struts ``s_f`` and ``s_r``
+    apart: ``(1/s_f, -1/s_f, -1/s_r, 1/s_r)``, the force pattern that neither lifts, rolls nor
+    pitches the body, so that the body's accelerations cannot predict it (the suspension's twist,
+    statically indeterminate).  With the struts closer together on one axle (a beam axle's
+    springs inside its wheels), that axle's forces are larger for the same twist."""
+    v = (1.0 / strut_track_front_m, -1.0 / strut_track_front_m, -1.0 / strut_track_rear_m, 1.0 / strut_track_rear_m)
+    n = math.sqrt(sum(x * x for x in v))
+    return tuple(x / n for x in v)
+
+
+#: the warp mode of struts equally spaced on both axles; ``[estimator] warp_std_N`` gives the warp
+#: its variance along this, turned to the vehicle's strut spacing by :class:`rt.pipeline.Pipeline`
+WARP = warp_mode(1.0, 1.0)
 
 
 @dataclass(frozen=True)

@@ -187,6 +187,15 @@ def body_roll_rad(disp_m, strut_track_front_m: float, strut_track_rear_m: float)
     return 0.5 * ((disp_m[1] - disp_m[0]) / strut_track_front_m + (disp_m[3] - disp_m[2]) / strut_track_rear_m)
 
 
+def bar_rates(chassis: Chassis) -> tuple[float, float, float, float]:
+    """Each corner's anti-roll-bar rate (N/m, fl fr rl rr): the bar pushes the body up at a
+    corner by ``rate (D_i - D_partner)`` (and the wheel down), beside the strut, so its load
+    cell does not see it.  The mapping's ``arb`` feature is the same force at the tyre; the
+    estimator adds it to the strut force (:class:`rt.pipeline.Pipeline`)."""
+    f, r = float(chassis.get("anti_roll_bar_front_Npm")), float(chassis.get("anti_roll_bar_rear_Npm"))
+    return (f, f, r, r)
+
+
 def acc_at_cg(ax_mps2: float, ay_mps2: float, yaw_rate_radps: float, yaw_acc_radps2: float,
               az_body_mps2, a_m: float, l_m: float, wheelbase_m: float, track_m: float,
               lever: ImuLever) -> tuple[float, float]:
@@ -369,6 +378,12 @@ class NormalForceMapping:
         self.lever = ImuLever(track_front_m=track_m, track_rear_m=track_m) if lever is None else lever
         #: the struts' (and strut-top accelerometers') spacing per axle: body roll from the displacements
         self.strut_track = (self.lever.track_front_m, self.lever.track_rear_m)
+        #: the unsprung accelerometers sit at the wheels; a beam axle's struts sit at its spring
+        #: track ``s`` inside them, where the axle moves by (1 + s/B)/2 of its own wheel's and
+        #: (1 - s/B)/2 of the other's (it rolls): per corner (own, partner) weights (1, 0 independent)
+        self.unsprung_at_strut = tuple(((1 + s / track_m) / 2, (1 - s / track_m) / 2)
+                                       for s in (self.strut_track[0],) * 2 + (self.strut_track[1],) * 2)
+        self._azs = np.zeros(4)
         self.acc_cg = (0.0, 0.0)       # the last step's ax, ay at the CG (acc_at_cg)
         self.coef = np.asarray(config.coef, dtype=float)
         self.L, self.B = wheelbase_m, track_m
@@ -402,7 +417,9 @@ class NormalForceMapping:
         ``az_unsprung - az_body`` integrated (fast, but drifts) and pulled toward the
         differentiated displacement (slow, noisy) with the time constant
         :data:`STRUT_VEL_TAU_S`; without them, the displacement difference low-passed at
-        :data:`STRUT_VEL_LOWPASS_S`.
+        :data:`STRUT_VEL_LOWPASS_S`.  On a beam axle the unsprung acceleration is taken where
+        the strut meets the axle (:attr:`unsprung_at_strut`), not at the wheel: when the axle
+        rolls (one wheel over a bump) the two differ by ``(B - s)/2`` times its roll acceleration.
         """
         if disp_m is None or dt_s <= 0:
             return None
@@ -416,7 +433,12 @@ class NormalForceMapping:
             np.subtract(self._dv, self._vel, out=self._dv)
             np.multiply(self._dv, k, out=self._dv)                    # pull toward the rate
             np.add(self._vel, self._dv, out=self._vel)
-            np.subtract(az_unsprung_mps2, az_body_mps2, out=self._dv)
+            azs, w = self._azs, self.unsprung_at_strut
+            au = az_unsprung_mps2.tolist()
+            for i in range(4):         # as the C step: the partner's share only where there is one
+                wo, wp = w[i]
+                azs[i] = wo * au[i] + wp * au[PARTNER[i]] if wp != 0.0 else au[i]
+            np.subtract(azs, az_body_mps2, out=self._dv)
             np.multiply(self._dv, dt_s, out=self._dv)                 # integrate the relative accel
             np.add(self._vel, self._dv, out=self._vel)
         else:
