@@ -7,8 +7,8 @@ Every error names the key, the bad value and what is allowed.  Sections:
                  body-inertia terms), ``strut_friction`` (16 parameters: and per-corner strut
                  friction), ``aero_pitch`` (17: and the speed's pitch load transfer, from
                  VEHICLE_SPEED; its k_aero is [vehicle]'s, whatever the 17th prior_mean says),
-                 ``warp_std_N`` (the strut forces' warp mode in R; defaults per mode in
-                 :data:`MODEL_TERMS`) and any :class:`GpcEkfConfig` field (per-parameter
+                 ``warp_std_N`` (the strut forces' warp mode in R, its direction from
+                 [vehicle]'s strut spacing; defaults per mode in :data:`MODEL_TERMS`) and any :class:`GpcEkfConfig` field (per-parameter
                  vectors then have 17 values, or 9, 12 or 16 for the smaller models);
                  unset fields take :func:`rt.estimation.hfltm_config`'s defaults.
 ``[stability]``  warning thresholds (:class:`StabilityConfig`).
