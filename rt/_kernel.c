@@ -40,6 +40,8 @@ typedef struct {
     double nis_gate, lam_x, lam_c;
     const double *prior, *A, *Ap, *add, *add_coef, *scale, *R, *sqrtR, *mode, *rwq, *lower, *upper;
     int mode_on;                        /* R = diag(R) + mode mode^T (GpcEkfConfig.meas_mode) */
+    double accel_sigma;                 /* GpcEkfConfig.accel_noise_mps2: R += s^2 G G^T (0: none) */
+    double sG[4][4];                    /* s az_gain at the mean before this step's update */
     const double *rms_min2, *ivif_min, *in_vif, *conv_drift, *conv_std;
     /* estimator state shared with Python */
     double *coef, *u, *z, *std, *pred, *nu, *J, *ema;
@@ -212,6 +214,30 @@ static inline void hfltm_row(const double *p, const Rows *rc, double *y)
         if (rc->aero_on)
             y[c] += rc->aero[c] * p[ROW_AERO];
     }
+}
+
+/* s dF_c/daz_j at the parameters p (Hfltm.az_gain, HfltmInertia.az_gain): a corner's own mass, a
+   quarter of its roll and pitch terms from every accelerometer (zdd), the inertia terms */
+static void az_gain(Kernel *k, const double *p)
+{
+    const double Ay = k->u[5] / G_MPS2, Ax = k->u[4] / G_MPS2, s = k->accel_sigma;
+    double G[4][4];
+    for (int c = 0; c < 4; c++) {
+        double kk = 0.25 * (ROW_SR[c] * (p[ROW_AXLE[c][0]] + p[ROW_AXLE[c][1]]) / k->B * Ay * p[ROW_HR[c]]
+                            + ROW_SP[c] * (p[ROW_SIDE[c][0]] + p[ROW_SIDE[c][1]]) / k->L * Ax * p[ROW_HP[c]]);
+        G[c][0] = G[c][1] = G[c][2] = G[c][3] = kk;
+        G[c][c] += p[c];
+    }
+    if (k->n >= N_PARAMS_INERTIA)
+        for (int c = 0; c < 4; c++) {
+            const int qr = ROW_Q[c][0], partner = ROW_Q[c][1], qp = ROW_Q[c][2], side = ROW_Q[c][3];
+            G[c][c] += 0.5 * (p[qr] + p[qp]);
+            G[c][partner] -= 0.5 * p[qr];
+            G[c][side] -= 0.5 * p[qp];
+        }
+    for (int c = 0; c < 4; c++)
+        for (int j = 0; j < 4; j++)
+            k->sG[c][j] = G[c][j] * s;
 }
 
 static void hfltm_coefs(const Kernel *k, Rows *rc)
@@ -468,13 +494,20 @@ static void est_step(Kernel *k, int frozen)
         for (int i = 0; i < S * n; i++)
             coef[i] += k->add_coef[i];
     const double *Yh = k->Yc + m;
-    /* 4. K = C_py (C_yy + R)^-1 [38], w = (C_yy + R)^-1 nu */
+    /* 4. K = C_py (C_yy + R)^-1 [38], w = (C_yy + R)^-1 nu; R with the accelerometers' noise */
+    const int eiv = k->accel_sigma > 0.0;
+    if (eiv)
+        az_gain(k, mean);
     for (int a = 0; a < m; a++)
         for (int b = 0; b < m; b++) {
             double s = 0.0;
             for (int r = 0; r < H; r++)
                 s += Yh[r * m + a] * Yh[r * m + b];
-            k->Sf[a * m + b] = s + (a == b ? k->R[a] : 0.0) + (k->mode_on ? k->mode[a] * k->mode[b] : 0.0);
+            s = s + (a == b ? k->R[a] : 0.0) + (k->mode_on ? k->mode[a] * k->mode[b] : 0.0);
+            if (eiv)
+                s += k->sG[a][0] * k->sG[b][0] + k->sG[a][1] * k->sG[b][1] + k->sG[a][2] * k->sG[b][2]
+                     + k->sG[a][3] * k->sG[b][3];
+            k->Sf[a * m + b] = s;
         }
     for (int d = 0; d < n; d++) {
         double s0 = 0.0, s1 = 0.0, s2 = 0.0, s3 = 0.0;
@@ -631,6 +664,17 @@ static void est_step(Kernel *k, int frozen)
                     pa[b] += sk[a] * sk[b];
             }
         }
+        if (eiv)                            /* (s G)^T K^T: the accelerometers' noise, one row each */
+            for (int j = 0; j < 4; j++) {
+                for (int b = 0; b < n; b++)
+                    sk[b] = K[b * m + 0] * k->sG[0][j] + K[b * m + 1] * k->sG[1][j] + K[b * m + 2] * k->sG[2][j]
+                            + K[b * m + 3] * k->sG[3][j];
+                for (int a = 0; a < n; a++) {
+                    double *pa = Pc + a * n;
+                    for (int b = 0; b <= a; b++)
+                        pa[b] += sk[a] * sk[b];
+                }
+            }
         for (int a = 0; a < n; a++) {
             double *pa = Pc + a * n;
             for (int b = 0; b <= a; b++)
@@ -1231,7 +1275,8 @@ static int Kernel_init(Kernel *k, PyObject *args, PyObject *kw)
             k->mc[i][f] = mc[i * NF + f];
         k->unsprung[i] = unspr[i];
     }
-    if (spec_f(spec, "nis_gate", &k->nis_gate) || spec_f(spec, "lam_x", &k->lam_x) ||
+    if (spec_f(spec, "nis_gate", &k->nis_gate) || spec_f(spec, "accel_noise", &k->accel_sigma) ||
+        spec_f(spec, "lam_x", &k->lam_x) ||
         spec_f(spec, "lam_c", &k->lam_c) || spec_f(spec, "L", &k->L) || spec_f(spec, "B", &k->B) ||
         spec_f(spec, "std_limit", &k->std_limit) || spec_f(spec, "dt_nom", &k->dt_nom) ||
         spec_f(spec, "h_s", &k->h_s) ||

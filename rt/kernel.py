@@ -100,7 +100,8 @@ def make_kernel(pipe: "Pipeline"):
     spec = {
         "n": n, "m": est.m, "S": est.S, "N": est.N, "sqrt_mode": int(est._sqrt), "add_on": int(est._add_on),
         "vif_on": int(est._vif_on), "decim": est._decim, "every": est._every,
-        "nis_gate": float(cfg.nis_gate), "lam_x": est._lam_x, "lam_c": est._lam_c,
+        "nis_gate": float(cfg.nis_gate), "accel_noise": float(cfg.accel_noise_mps2), "lam_x": est._lam_x,
+        "lam_c": est._lam_c,
         "prior": f64(est._prior), "A": f64(est._A), "A_pinv": f64(est._A_pinv), "add": f64(est._add),
         "add_coef": f64(est._add_coef), "scale": f64(scale), "R": f64(cfg.meas_var),
         "sqrtR": f64(np.sqrt(cfg.meas_var)), "meas_mode": f64(cfg.meas_mode or np.zeros(est.m)),

@@ -61,6 +61,9 @@ def test_general_driving_cg(maneuver, record_property):
     assert e["sprung_mass_pct"] <= 0.5, e
     assert abs(s["sprung_mass_err_pct"]) < 2.0
     record_property("nis_gated_frac", s["nis_health"]["gated_frac"])
+    # issue 17: the NIS gate on <= 5 % of steps (on these drives rural 3.8 / urban 4.8 % without the
+    # accelerometers' noise in R, 0.4 / 1.7 % with it; other seeds in the README, "Errors in the inputs")
+    assert s["nis_health"]["gated_frac"] <= 0.05, s["nis_health"]
     # issue 17: each corner's friction within 20 % of the simulator's where the struts move, over
     # the run (RMS of the relative error after 30 s), in town too since the strut-velocity filter's
     # 0.13 s (with the 50 ms filter the town's were 40 % low: its velocity noise was half the
@@ -101,6 +104,8 @@ def test_van_with_a_narrow_beam_axle_identifies_its_friction():
     s = next(iter(analyze(log, ControllerConfig(vehicle=vehicle_from_sidecar(res.sidecar))).scores.values()))
     e = s["error_rms"]
     print("van rural 3:", s["nis_health"]["gated_frac"], e)
+    # and, with the accelerometers' noise in R, the NIS gate on <= 5 % of steps (15.2 % without it)
+    assert s["nis_health"]["gated_frac"] <= 0.05, s["nis_health"]
     f = e["strut_friction_pct"]
     assert set(f) == {"fl", "fr", "rl", "rr"} and max(f.values()) <= 20.0, f
     assert e["sprung_mass_pct"] <= 0.5 and e["a_cm"] <= 1.0 and e["l_cm"] <= 1.0, e

@@ -210,7 +210,8 @@ def test_nonfinite_state_resets_to_prior_and_is_counted(drive20):
 
 
 def test_nis_is_consistent_in_sqrt_mode_when_r_is_the_true_noise(drive20):
-    f = RegressionGpcEkf(Hfltm(), hfltm_config("sqrt"))   # R = 30^2, the drive's noise
+    # R = 30^2, the drive's noise; its accelerometers are exact (no input noise in R)
+    f = RegressionGpcEkf(Hfltm(), hfltm_config("sqrt", accel_noise_mps2=0.0))
     nis = np.empty(drive20.u.shape[0])
     for k in range(drive20.u.shape[0]):
         nis[k] = f.step(drive20.u[k], drive20.z[k]).nis
@@ -301,3 +302,43 @@ def test_steady_state_step_allocates_nothing(drive20, mode):
     tracemalloc.stop()
     # nothing retained over 10 000 steps (a few hundred bytes are tracemalloc's own frames)
     assert end - start < 1024, f"{(end - start) / 10000:.2f} bytes/step retained"
+
+
+def test_the_accelerometers_noise_in_r_keeps_the_nis_consistent(drive20):
+    """The strut forces come from the true accelerations, the filter reads them with 0.1 m/s^2 of
+    white noise (about 45 N through a 450 kg corner mass, more than the struts' 30 N): with
+    accel_noise_mps2 = 0.1 its NIS averages chi^2_4's 4, without it the innovations are larger
+    than the filter says and it averages over 5.5."""
+    rng = np.random.default_rng(7)
+    u = drive20.u.copy()
+    u[:, 0:4] += rng.normal(0.0, 0.1, (u.shape[0], 4))
+    mean_nis = {}
+    for sigma in (0.1, 0.0):
+        f = RegressionGpcEkf(Hfltm(), hfltm_config("sqrt", accel_noise_mps2=sigma))
+        nis = np.array([f.step(u[k], drive20.z[k]).nis for k in range(u.shape[0])])
+        mean_nis[sigma] = nis[10000:].mean()
+    assert 3.5 < mean_nis[0.1] < 4.6 and mean_nis[0.0] > 5.5, mean_nis
+
+
+def test_sqrt_mode_with_the_accelerometers_noise_is_the_kalman_filter_with_r_eff():
+    """One step from the prior with accel_noise_mps2 = s is the same step with R replaced by
+    R + s^2 G G^T (G = the model's az_gain at the prior mean): mean and covariance to 1e-9."""
+    model = Hfltm()
+    cfg = hfltm_config("sqrt", accel_noise_mps2=0.2, nis_gate=math.inf)
+    f = RegressionGpcEkf(model, cfg)
+    g = RegressionGpcEkf(model, cfg.replace(accel_noise_mps2=0.0))
+    u = np.array([9.9, 9.7, 9.8, 9.6, 1.2, 2.5])
+    z = np.array([4100.0, 3800.0, 3900.0, 3700.0])
+    plain = RegressionGpcEkf(model, cfg.replace(accel_noise_mps2=0.0))
+    G = model.az_gain(np.asarray(cfg.prior_mean), u, np.zeros((4, 4)))
+    R_eff = np.diag(cfg.meas_var) + 0.2 ** 2 * G @ G.T
+    g._R = R_eff                                      # the plain filter, told R_eff
+    g._DsqrtR = np.linalg.cholesky(R_eff).T          # M^T M = R_eff: its Joseph rows
+    for filt in (f, g, plain):
+        filt._gate.fill(1.0)
+        filt._gates_open = True
+        filt.step(u, z)
+    np.testing.assert_allclose(f.result.mean, g.result.mean, rtol=1e-9)
+    np.testing.assert_allclose(f.coef[1:].T @ f.coef[1:], g.coef[1:].T @ g.coef[1:], rtol=1e-9, atol=1e-9)
+    assert f.result.nis == pytest.approx(g.result.nis, rel=1e-9)
+    assert np.abs(f.result.mean - plain.result.mean).max() > 1e-3     # and the noise does something

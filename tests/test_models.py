@@ -205,3 +205,25 @@ def test_the_warp_mode_neither_lifts_rolls_nor_pitches_the_body(s_f, s_r):
         np.testing.assert_allclose(w, WARP, atol=1e-15)
     else:                                                          # not the equal-spacing pattern: it rolls
         assert abs(np.array(WARP) @ y) > 1e-3
+
+
+@pytest.mark.parametrize("n", [9, 12, 16, 17])
+def test_az_gain_is_the_strut_forces_derivative_in_the_corner_accelerations(n):
+    """az_gain (how the accelerometers' noise reaches the predicted strut forces, for R) equals
+    the finite-difference derivative of predict in az_fl..az_rr, for every HFLTM of the family."""
+    from rt.estimation.models import hfltm_for
+    model = hfltm_for(n, 2.79, 1.49)
+    rng = np.random.default_rng(n)
+    p = np.concatenate([rng.uniform(300, 600, 4), rng.uniform(-1, 1.5, 5), rng.uniform(-300, 300, 3),
+                        rng.uniform(0, 200, 4), [0.2]])[:n]
+    u = np.concatenate([G_MPS2 + rng.normal(0, 2, 4), rng.normal(0, 3, 2), rng.uniform(-1, 1, 4), [20.0]])
+    u = u[:len(model.inputs)]
+    G = model.az_gain(p, u, np.zeros((4, 4)))
+    h = 1e-4
+    for j in range(4):
+        up, um = u.copy(), u.copy()
+        up[j] += h
+        um[j] -= h
+        fd = (model.predict(p, up)[0] - model.predict(p, um)[0]) / (2 * h)
+        np.testing.assert_allclose(G[:, j], fd, rtol=1e-6, atol=1e-6)
+    assert np.all(np.diag(G) > 100)                  # the corner masses dominate

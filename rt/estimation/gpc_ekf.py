@@ -125,6 +125,8 @@ class GpcEkfConfig:
     nis_gate: float = math.inf             # NIS above this scales K by nis_gate / NIS (Huber-like)
     meas_mode: tuple[float, ...] = ()      # v, per output: R = diag(meas_var) + v v^T (empty: none);
     #                                        one output direction the model cannot predict (HFLTM: the warp)
+    accel_noise_mps2: float = 0.0          # the corner accelerometers' noise (1 sigma per sample): through
+    #                                        the model's az_gain G it adds s^2 G G^T to R (0: none)
 
     def __post_init__(self) -> None:
         n = len(self.prior_mean)
@@ -165,6 +167,7 @@ class GpcEkfConfig:
             ("excite_every", self.excite_every >= self.excite_decim and self.excite_every % self.excite_decim == 0,
              "a multiple of excite_decim"),
             ("conv_window_s", self.conv_window_s > 0, "> 0"),
+            ("accel_noise_mps2", self.accel_noise_mps2 >= 0 and math.isfinite(self.accel_noise_mps2), ">= 0"),
             ("po", self.po >= 0, ">= 0"),
         ]
         for name, ok, rule in checks:
@@ -232,6 +235,7 @@ def hfltm_config(mode: str = "seed", body_inertia: bool = False, strut_friction:
         excite_inv_vif_min=(0.05,) * 4 + (0.0,) * 5,
         excite_in_vif=(1.0,) * 9,
         nis_gate=math.inf if seed else 18.5,
+        accel_noise_mps2=0.0 if seed else 0.05,
         conv_drift=(2.0,) * 4 + (0.05,) * 5,
         conv_std=(25.0,) * 4 + (0.25,) * 5,
     )
@@ -412,6 +416,17 @@ class RegressionGpcEkf:
         self._mode = np.asarray(cfg.meas_mode, dtype=float) if any(cfg.meas_mode) else None
         if self._mode is not None:
             self._R += np.outer(self._mode, self._mode)
+        # errors in the inputs: the corner accelerometers' noise reaches the predicted strut forces
+        # through the corner masses and inertia terms, G = model.az_gain (m x 4) at the current mean,
+        # so R_eff = R + s^2 G G^T; in sqrt mode four more rows (s G)^T K^T of the Joseph product
+        self._eiv = cfg.accel_noise_mps2 > 0.0
+        self._accel_sigma = float(cfg.accel_noise_mps2)
+        if self._eiv and not hasattr(model, "az_gain"):
+            raise ValueError(f"accel_noise_mps2 needs a model with az_gain (the HFLTM family), not "
+                             f"{type(model).__name__}")
+        self._sG = np.zeros((m, 4))
+        self._sGT = self._sG.T
+        self._GG = np.zeros((m, m))
         self._Sf = np.zeros((m, m), order="F")      # C_yy + R, then its Cholesky factor
         # dposv solves S [K^T | w] = [C_py^T | nu] in one call: K^T and S^-1 nu
         self._B = np.zeros((m, n + 1), order="F")
@@ -434,11 +449,13 @@ class RegressionGpcEkf:
         if self._sqrt:
             # Joseph form as one product: P' = Z^T Z, Z = [(I-KH) factor ; sqrt(R) K^T]
             e = 0 if self._mode is None else 1
-            self._Z = np.zeros((S - 1 + m + e + n, n))
+            g = 4 if self._eiv else 0
+            self._Z = np.zeros((S - 1 + m + e + g + n, n))
             self._Ztop = self._Z[:S - 1]
             self._Zmid = self._Z[S - 1:S - 1 + m]
             self._Zmode = self._Z[S - 1 + m] if e else None
-            self._Z[S - 1 + m + e:] = np.diag(np.sqrt(np.asarray(cfg.rw_rate) * cfg.dt_s))
+            self._Zeiv = self._Z[S - 1 + m + e:S - 1 + m + e + g] if g else None
+            self._Z[S - 1 + m + e + g:] = np.diag(np.sqrt(np.asarray(cfg.rw_rate) * cfg.dt_s))
             self._ZT = self._Z.T
             self._DsqrtR = np.diag(np.sqrt(np.asarray(cfg.meas_var)))
             self._Pc = np.zeros((n, n))
@@ -600,6 +617,11 @@ class RegressionGpcEkf:
         # 4. gain K = C_py (C_yy + R)^-1   [38], and w = (C_yy + R)^-1 nu for the NIS
         dot(self._YhT, self._Yh, out=self._Cyy)
         add(self._Cyy, self._R, out=self._Sf)
+        if self._eiv:                       # + s^2 G G^T at the mean before this update (as the C step)
+            self.model.az_gain(self._mean, self._u, self._sG)
+            mul(self._sG, self._accel_sigma, out=self._sG)
+            dot(self._sG, self._sGT, out=self._GG)
+            add(self._Sf, self._GG, out=self._Sf)
         dot(self._hiT, self._Yh, out=self._K)
         np.copyto(self._w, self._nu)
         # decided on the matrix, as the C step does: LAPACK factors a matrix of infinities
@@ -637,6 +659,8 @@ class RegressionGpcEkf:
             dot(self._DsqrtR, self._KT, out=self._Zmid)                  # sqrt(R) K^T
             if self._Zmode is not None:
                 dot(self._mode, self._KT, out=self._Zmode)               # v^T K^T
+            if self._Zeiv is not None:
+                dot(self._sGT, self._KT, out=self._Zeiv)                 # (s G)^T K^T
             # Z = [(I-KH) factor; sqrt(R) K^T; sqrt(Q dt)]:  Z^T Z = (I-KH)P(I-KH)^T + K R K^T + Q dt
             dot(self._ZT, self._Z, out=self._Pc)
             np.sqrt(self._Pc_diag, out=r.std)

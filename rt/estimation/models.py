@@ -115,6 +115,21 @@ class Hfltm:
                        + sp * (P[:, side[0]] + P[:, side[1]]) * zdd / self.wheelbase_m * Ax * P[:, hp])
         return Y
 
+    def az_gain(self, p: np.ndarray, u: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """``out[c, j] = dF_c / daz_j`` (4 x 4) at the parameters ``p`` and inputs ``u``: how noise
+        on the corner accelerometers reaches the predicted strut forces (the estimator adds it to
+        R, ``GpcEkfConfig.accel_noise_mps2``).  Each corner's own mass, and through ``zdd`` a
+        quarter of its roll and pitch terms from every accelerometer."""
+        Ay, Ax = float(u[5]) / G_MPS2, float(u[4]) / G_MPS2
+        B, L = self.track_m, self.wheelbase_m
+        for c, (axle, hr, sr, side, hp, sp) in enumerate(self._ROWS):
+            k = 0.25 * (sr * (p[axle[0]] + p[axle[1]]) / B * Ay * p[hr]
+                        + sp * (p[side[0]] + p[side[1]]) / L * Ax * p[hp])
+            row = out[c]
+            row[0] = row[1] = row[2] = row[3] = k
+            row[c] += p[c]
+        return out
+
     def predict_scalar(self, p: np.ndarray, u: np.ndarray) -> list[float]:
         """The four equations written out for one parameter vector (reference for tests)."""
         m_fl, m_fr, m_rl, m_rr, h_rfl, h_rfr, h_rr, h_pf, h_pr = (float(v) for v in p)
@@ -214,6 +229,17 @@ class HfltmInertia(Hfltm):
         (10, 3, 11, 0),
         (10, 2, 11, 1),
     )
+
+    def az_gain(self, p: np.ndarray, u: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """:meth:`Hfltm.az_gain` and the inertia terms': ``(q_roll + q_pitch)/2`` on the corner's own
+        accelerometer, ``-q_roll/2`` on its axle partner's, ``-q_pitch/2`` on its side corner's."""
+        super().az_gain(p, u, out)
+        for c, (qr, partner, qp, side) in enumerate(self._INERTIA):
+            row = out[c]
+            row[c] += 0.5 * (p[qr] + p[qp])
+            row[partner] -= 0.5 * p[qr]
+            row[side] -= 0.5 * p[qp]
+        return out
 
     def _terms(self, az: np.ndarray) -> np.ndarray:
         """(3, 4): per corner, the regressor of each inertia parameter."""
