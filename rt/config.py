@@ -8,7 +8,9 @@ Every error names the key, the bad value and what is allowed.  Sections:
                  friction), ``aero_pitch`` (17: and the speed's pitch load transfer, from
                  VEHICLE_SPEED; its k_aero is [vehicle]'s, whatever the 17th prior_mean says),
                  ``warp_std_N`` (the strut forces' warp mode in R, its direction from
-                 [vehicle]'s strut spacing; defaults per mode in :data:`MODEL_TERMS`) and any :class:`GpcEkfConfig` field (per-parameter
+                 [vehicle]'s strut spacing; defaults per mode in :data:`MODEL_TERMS`),
+                 ``accel_noise_mps2`` (the corner accelerometers' noise, added to R through
+                 the model; 0.05 in sqrt mode) and any :class:`GpcEkfConfig` field (per-parameter
                  vectors then have 17 values, or 9, 12 or 16 for the smaller models);
                  unset fields take :func:`rt.estimation.hfltm_config`'s defaults.
 ``[stability]``  warning thresholds (:class:`StabilityConfig`).
