@@ -75,6 +75,7 @@ typedef struct {
     double zoff[4];                     /* the bars' force on the body, unseen by the struts (z_unseen) */
     double lever[6];                    /* ImuLever.as_array: on, x, y, z, front and rear accelerometer spacing */
     double wus[4][2];                   /* NormalForceMapping.unsprung_at_strut: (own, partner) weights */
+    double fsg[2];                      /* the friction sign's gains, compression and rebound (friction_sign_gains) */
     double acc_cg[2];                   /* the last step's ax, ay at the CG (NormalForceMapping.acc_cg) */
     double *force, *band_std;           /* shared (4) */
     int have_prev;
@@ -843,8 +844,10 @@ static void strut_velocity(Kernel *k, const double *azu, const double *disp, dou
         }
     }
     if (k->n >= N_PARAMS_FRICTION)      /* the friction's smooth sign, 0 without displacements */
-        for (int i = 0; i < 4; i++)
-            k->u[6 + i] = disp ? tanh(k->vel[i] / FRICTION_SIGN_VEL_MPS) : 0.0;
+        for (int i = 0; i < 4; i++) {
+            double s = disp ? tanh(k->vel[i] / FRICTION_SIGN_VEL_MPS) : 0.0;
+            k->u[6 + i] = s > 0.0 ? s * k->fsg[0] : s * k->fsg[1];
+        }
 }
 
 static void mapping_map(Kernel *k, const double *azu, const double *disp, double dt, double yaw,
@@ -1270,6 +1273,8 @@ static int Kernel_init(Kernel *k, PyObject *args, PyObject *kw)
     memcpy(k->lever, p, sizeof(double) * 6);
     if (spec_buf(k, spec, "unsprung_at_strut", 8, 8, 0, &p)) return -1;
     memcpy(k->wus, p, sizeof(double) * 8);
+    if (spec_buf(k, spec, "friction_sign_gain", 2, 8, 0, &p)) return -1;
+    memcpy(k->fsg, p, sizeof(double) * 2);
     for (int i = 0; i < 4; i++) {
         for (int f = 0; f < NF; f++)
             k->mc[i][f] = mc[i * NF + f];

@@ -64,6 +64,9 @@ class VehicleConfig:
     #: balances it reaches the body (m); 0: no such term
     aero_cda_m2: float = 0.0
     aero_pitch_arm_m: float = 0.0
+    #: the struts' friction asymmetry, the estimator's friction sign (README "Strut friction"):
+    #: compression friction = (1 + strut_friction_asym) x rebound friction; 0: symmetric
+    strut_friction_asym: float = 0.0
     #: the suspension's description for the normal-force mapping: [vehicle] keys of
     #: rt.stability.mapping.CHASSIS_KEYS (each key's unit, default and how to measure it there)
     chassis: Chassis = field(default_factory=Chassis)
@@ -82,6 +85,7 @@ class VehicleConfig:
         _range(f"{where}.track_m", self.track_m, 0.8, 3.0)
         _range(f"{where}.aero_cda_m2", self.aero_cda_m2, 0.0, 20.0)
         _range(f"{where}.aero_pitch_arm_m", self.aero_pitch_arm_m, -3.0, 5.0)
+        _range(f"{where}.strut_friction_asym", self.strut_friction_asym, 0.0, 3.0)
         for c, m in zip(CORNERS, self.unsprung_mass_kg):
             _range(f"{where}.unsprung_mass_kg.{c}", m, 1.0, 2000.0)
         return self

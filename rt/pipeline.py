@@ -14,7 +14,7 @@ import numpy as np
 from . import kernel as _kn
 from .config import ControllerConfig
 from .estimation import (WARP, EstimateResult, HfltmAero, HfltmFriction, RegressionGpcEkf, derived_geometry,
-                         hfltm_for, warp_mode)
+                         friction_sign_gains, hfltm_for, warp_mode)
 from .layout import REC
 from .stability.mapping import ImuLever, NormalForceMapping, bar_rates, body_roll_rad, static_loads
 from .stability.warnings import StabilityMonitor, StabilityResult
@@ -95,6 +95,9 @@ class Pipeline:
         # with strut friction, the model's four more inputs: the smooth sign of each strut's
         # compression velocity, written here before each estimator step
         self._fsign = self.estimator.u[6:10] if isinstance(self.model, HfltmFriction) else None
+        # its gains in compression and rebound (1, 1 for a symmetric strut)
+        self._fgain = friction_sign_gains(veh.strut_friction_asym)
+        self._fasym = self._fgain != (1.0, 1.0)
         # with the speed's pitch load transfer, one more: the speed (0 when not known)
         self._speed = self.estimator.u[10:11] if isinstance(self.model, HfltmAero) else None
         self._z = self.estimator.z
@@ -206,6 +209,11 @@ class Pipeline:
             else:
                 np.divide(vel, HfltmFriction.SIGN_VEL_MPS, out=self._fsign)       # as the C step
                 np.tanh(self._fsign, out=self._fsign)
+                if self._fasym:             # compression and rebound friction differ (as the C step)
+                    fs, (g_in, g_out) = self._fsign, self._fgain
+                    for i in range(4):
+                        s = float(fs[i])
+                        fs[i] = s * g_in if s > 0.0 else s * g_out
         if self._speed is not None:         # a missing or non-finite speed: no term (as the C step)
             self._speed[0] = speed_mps if speed_mps is not None and math.isfinite(speed_mps) else 0.0
         if self._unseen is not None:        # the bars' force on the body (0 without displacements)

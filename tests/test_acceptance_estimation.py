@@ -21,6 +21,9 @@ def _scores(maneuver, suspension="soft", seed=1):
     log = DriveLog(path=pathlib.Path(f"{maneuver}.csv.gz"), columns=res.columns, sidecar=res.sidecar)
     a = analyze(log, ControllerConfig(vehicle=vehicle_from_sidecar(res.sidecar)))
     s = next(iter(a.scores.values()))
+    run = next(iter(a.runs.values()))
+    m = run.geometry["sprung_mass_kg"][run.t_s >= 30.0]
+    s["mass_mean_err_pct"] = float(100 * (m.mean() / res.sidecar["truth"]["sprung_mass_kg"] - 1))
     # Over the run, not just at the last sample: the mass holds the issue's 2 % all along
     # (README: 0.9-1.2 % RMS on these drives).
     assert s["error_rms"]["sprung_mass_pct"] < 2.0, s["error_rms"]
@@ -59,6 +62,10 @@ def test_general_driving_cg(maneuver, record_property):
     assert e["a_cm"] <= 1.0 and e["l_cm"] <= 1.0, e
     assert e["a_max_abs_cm"] <= 3.0 and e["l_max_abs_cm"] <= 3.0, e
     assert e["sprung_mass_pct"] <= 0.5, e
+    # no bias: the struts' friction is 1.3x in compression, which a symmetric friction model left
+    # in the masses (mean error from 30 s: rural -0.39 %, urban -0.15 %; with the description's
+    # strut_friction_asym -0.06 % on both; seeds no test uses in the README, "Strut friction")
+    assert abs(s["mass_mean_err_pct"]) <= 0.25, s["mass_mean_err_pct"]
     assert abs(s["sprung_mass_err_pct"]) < 2.0
     record_property("nis_gated_frac", s["nis_health"]["gated_frac"])
     # issue 17: the NIS gate on <= 5 % of steps (on these drives rural 3.8 / urban 4.8 % without the
@@ -109,3 +116,4 @@ def test_van_with_a_narrow_beam_axle_identifies_its_friction():
     f = e["strut_friction_pct"]
     assert set(f) == {"fl", "fr", "rl", "rr"} and max(f.values()) <= 20.0, f
     assert e["sprung_mass_pct"] <= 0.5 and e["a_cm"] <= 1.0 and e["l_cm"] <= 1.0, e
+

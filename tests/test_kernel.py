@@ -513,6 +513,35 @@ def test_a_beam_axle_with_its_struts_inside_the_wheels_is_the_same_in_both_backe
     assert Pipeline(cfg_o, backend="numpy").estimator.config.meas_mode == other
 
 
+def test_the_struts_friction_asymmetry_is_the_same_in_both_backends():
+    """[vehicle] strut_friction_asym = 0.3 (the simulator's): the friction's sign is scaled by
+    friction_sign_gains in compression and rebound, the two backends agree step by step, and on
+    the step the displacements first enter (no sign before: the same history) every predicted
+    strut force differs from the symmetric filter's by f_c (s_sym - s_asym)."""
+    from rt.estimation import friction_sign_gains
+    log = read_log(DATA / "lap_30s.csv.gz")
+    cfg, dt = _config(log)
+    cfg_a = dataclasses.replace(cfg, vehicle=dataclasses.replace(cfg.vehicle, strut_friction_asym=0.3))
+    U, Z, A, D, Y, S = _rows(log)
+    pn, pc = Pipeline(cfg_a, backend="numpy"), Pipeline(cfg_a, backend="compiled")
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(0, 6000), every_check=7, S=S)
+    g_in, g_out = friction_sign_gains(0.3)
+    for backend in ("numpy", "compiled"):
+        asym, sym = Pipeline(cfg_a, backend=backend), Pipeline(cfg, backend=backend)
+        for j in range(2000):
+            for p in (asym, sym):
+                p.step(U[j], Z[j], A[j], None, dt, True, float(Y[j]), float(S[j]))
+        j = 2000
+        a = asym.step(U[j], Z[j], A[j], D[j], dt, True, float(Y[j]), float(S[j])).estimate.predicted.copy()
+        s_a = asym.estimator.u[6:10].copy()
+        b = sym.step(U[j], Z[j], A[j], D[j], dt, True, float(Y[j]), float(S[j])).estimate.predicted
+        s_s = sym.estimator.u[6:10]
+        assert np.all(s_s != 0.0) and (s_s > 0).any() and (s_s < 0).any(), s_s
+        np.testing.assert_allclose(s_a, np.where(s_s > 0, s_s * g_in, s_s * g_out), rtol=1e-12), backend
+        f = sym.estimator.result.mean[12:16]
+        np.testing.assert_allclose(b - a, f * (s_a - s_s), rtol=1e-9, atol=1e-9), backend
+
+
 def test_an_axle_without_a_described_friction_takes_the_estimators_in_both_backends():
     """The uncalibrated mapping's friction: the description's strut_friction_*_N where given;
     on an axle without one, the estimator's friction force f_c s_c in the share a described

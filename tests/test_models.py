@@ -227,3 +227,14 @@ def test_az_gain_is_the_strut_forces_derivative_in_the_corner_accelerations(n):
         fd = (model.predict(p, up)[0] - model.predict(p, um)[0]) / (2 * h)
         np.testing.assert_allclose(G[:, j], fd, rtol=1e-6, atol=1e-6)
     assert np.all(np.diag(G) > 100)                  # the corner masses dominate
+
+
+@pytest.mark.parametrize("asym", [0.0, 0.3, 1.0])
+def test_the_friction_signs_gains_keep_the_mean_friction_and_the_asymmetry(asym):
+    """friction_sign_gains: compression over rebound is 1 + asym, their mean 1 (the friction
+    parameter is the mean of the two, what the simulator reports as the truth)."""
+    from rt.estimation.models import friction_sign_gains
+    g_in, g_out = friction_sign_gains(asym)
+    assert g_in / g_out == pytest.approx(1.0 + asym) and (g_in + g_out) / 2 == pytest.approx(1.0)
+    if asym == 0.0:
+        assert (g_in, g_out) == (1.0, 1.0)

@@ -42,6 +42,7 @@ __all__ = [
     "WARP",
     "warp_mode",
     "hfltm_for",
+    "friction_sign_gains",
     "Mltm",
     "Ltm",
     "RollPlane",
@@ -299,15 +300,28 @@ def warp_mode(strut_track_front_m: float, strut_track_rear_m: float) -> tuple[fl
 WARP = warp_mode(1.0, 1.0)
 
 
+def friction_sign_gains(asym: float) -> tuple[float, float]:
+    """The friction sign's gains (compression, rebound) for a strut whose compression friction is
+    ``1 + asym`` times its rebound friction: ``((1 + asym) / (1 + asym/2), 1 / (1 + asym/2))``,
+    whose mean is 1, so that the friction parameter is the mean of the two.  Over a drive a strut
+    compresses about as long as it extends, so an asymmetric friction does not average out: the
+    load cell reads ``asym/2`` of the rebound friction less than the body's share on average, and
+    with a symmetric model the corner masses took it (the simulated Defender's mass 0.4 % low)."""
+    return (1.0 + asym) / (1.0 + 0.5 * asym), 1.0 / (1.0 + 0.5 * asym)
+
+
 @dataclass(frozen=True)
 class HfltmFriction(HfltmInertia):
     """:class:`HfltmInertia` with per-corner strut friction (issue 17): n = 16, the twelve and
     ``f_fl f_fr f_rl f_rr`` (N), Coulomb friction the load cell does not see::
 
-        F_c = HfltmInertia_c - f_c s_c,     s_c = tanh(v_c / SIGN_VEL_MPS)
+        F_c = HfltmInertia_c - f_c s_c,     s_c = tanh(v_c / SIGN_VEL_MPS) x (g_in if v_c > 0 else g_out)
 
     with ``v_c`` the strut's compression velocity (the mapping's strut-velocity filter), given
-    as four more inputs ``s_fl..s_rr`` that the pipeline computes before the estimator's step.
+    as four more inputs ``s_fl..s_rr`` that the pipeline computes before the estimator's step,
+    and ``(g_in, g_out)`` = :func:`friction_sign_gains` of the struts' compression/rebound
+    asymmetry (``[vehicle] strut_friction_asym``; 1, 1 without one), so that ``f_c`` is the mean
+    of the compression and rebound friction.
     The body feels the strut's whole force, spring, damper and friction; the load cell sits
     beside the friction and reads the rest, so the model's prediction of the cell is the
     body's force less the friction, which opposes the compression velocity.  ``s`` is a smooth

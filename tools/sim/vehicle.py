@@ -224,6 +224,8 @@ def _description(v: Vehicle) -> dict[str, Any]:
     # centres, shared as the drive is, with the anti-dive/anti-squat links' vertical part; the body
     # then carries D x aero_pitch_arm_m as a pitch moment, which the struts take as a front-to-rear shift
     sf = v.drive_front_share
+    # the struts' compression/rebound friction asymmetry (the estimator's friction sign)
+    d["strut_friction_asym"] = sp.friction_asym
     d["aero_cda_m2"] = v.aero_cda_m2
     d["aero_pitch_arm_m"] = (v.aero_height_m - sf * v.pitch_centre_front_m - (1 - sf) * v.pitch_centre_rear_m
                              - v.a_m * sf * math.tan(v.anti_dive_rad)
