@@ -2,7 +2,9 @@
 
 Every error names the key, the bad value and what is allowed.  Sections:
 
-``[vehicle]``    geometry the user knows before driving (wheelbase, track, unsprung masses);
+``[vehicle]``    geometry the user knows before driving (wheelbase, track, unsprung masses, the
+                 drag's ``aero_cda_m2``/``aero_pitch_arm_m``, the struts' friction asymmetry
+                 ``strut_friction_asym``, the chassis description);
 ``[estimator]``  HFLTM gPC-EKF tuning: ``mode``, ``body_inertia`` (the 12-parameter model with
                  body-inertia terms), ``strut_friction`` (16 parameters: and per-corner strut
                  friction), ``aero_pitch`` (17: and the speed's pitch load transfer, from
