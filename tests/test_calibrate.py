@@ -75,6 +75,7 @@ def test_a_steady_cornering_calibration_is_refused_with_the_reason(tmp_path, cap
     # the written config keeps the description's drag, and the model that used it
     assert cfg.vehicle.aero_cda_m2 == v.description()["aero_cda_m2"] > 0 and cfg.estimator.n_params == 17
     assert cfg.vehicle.aero_pitch_arm_m == pytest.approx(v.description()["aero_pitch_arm_m"])
+    assert cfg.vehicle.strut_friction_asym == v.description()["strut_friction_asym"] > 0
 
 
 def test_cli_writes_a_config_that_analyze_uses(tmp_path, capsys):

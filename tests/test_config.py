@@ -182,3 +182,18 @@ def test_the_drag_description_gives_the_estimators_speed_term_and_it_holds(tmp_p
     p.write_text("[vehicle]\naero_cd_m2 = 1.0\n")
     with pytest.raises(ConfigError, match="did you mean 'aero_cda_m2'"):
         load_config(p)
+
+
+def test_the_struts_friction_asymmetry_is_a_vehicle_key_with_a_range(tmp_path):
+    """[vehicle] strut_friction_asym: read, 0 when not given, in [0, 3]; a typo names the key."""
+    p = tmp_path / "c.toml"
+    p.write_text("[vehicle]\nstrut_friction_asym = 0.3\n")
+    assert load_config(p).vehicle.strut_friction_asym == 0.3
+    assert load_config(None).vehicle.strut_friction_asym == 0.0
+    for bad in ("-0.1", "5.0", "'big'"):
+        p.write_text(f"[vehicle]\nstrut_friction_asym = {bad}\n")
+        with pytest.raises(ConfigError, match="vehicle.strut_friction_asym = .*: must be a number in"):
+            load_config(p)
+    p.write_text("[vehicle]\nstrut_friction_asymm = 0.3\n")
+    with pytest.raises(ConfigError, match="did you mean 'strut_friction_asym'"):
+        load_config(p)

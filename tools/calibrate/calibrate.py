@@ -249,6 +249,8 @@ def write_toml(path: Path, cfg: ControllerConfig, coef: np.ndarray, pipe: Pipeli
         lines.append(f"{k} = {v!r}" if not isinstance(v, str) else f'{k} = "{v}"')
     if veh.aero_cda_m2 or veh.aero_pitch_arm_m:     # and the drag's, which the estimator's speed term used
         lines += [f"aero_cda_m2 = {veh.aero_cda_m2!r}", f"aero_pitch_arm_m = {veh.aero_pitch_arm_m!r}"]
+    if veh.strut_friction_asym:                      # and the struts' friction asymmetry, its friction sign's
+        lines += [f"strut_friction_asym = {veh.strut_friction_asym!r}"]
     lines += [
         "",
         "[estimator]",
