@@ -133,8 +133,11 @@ def test_the_issue_frame_makes_the_level_invalid_within_one_tick_and_the_outputs
         late = t1 >= t_tick + 1.0
         assert np.array_equal(t1, t0)
         assert np.isfinite(v1[late]).all(), (name, sig)
-        tol = {"LTR": 0.01, "FZ_FL": 20.0, "SPRUNG_MASS": 0.5}[sig]
-        assert np.max(np.abs(v1[late] - v0[late])) <= tol, (name, sig, np.max(np.abs(v1[late] - v0[late])))
+        # within 1, 2 and 5 steps of each signal's scale on the bus (0.01, 10 N, 0.1 kg), counted in
+        # steps: in floating point two LTR codes one step apart differ by 0.010000000000000009
+        lsb, steps = {"LTR": (0.01, 1), "FZ_FL": (10.0, 2), "SPRUNG_MASS": (0.1, 5)}[sig]
+        diff = int(np.max(np.round(np.abs(v1[late] - v0[late]) / lsb)))
+        assert diff <= steps, (name, sig, diff)
     t1, lv1 = _series(out, "STABILITY", "ROLLOVER_LEVEL")
     _, lv0 = _series(clean_out, "STABILITY", "ROLLOVER_LEVEL")
     assert np.array_equal(lv1[t1 >= t_tick + 1.0], lv0[t1 >= t_tick + 1.0])
