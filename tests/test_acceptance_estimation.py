@@ -80,19 +80,26 @@ def test_general_driving_cg(maneuver, record_property):
     assert set(f) == {"fl", "fr", "rl", "rr"} and max(f.values()) <= 20.0, f
 
 
+def _rural(vehicle, seed=3, duration_s=120.0):
+    """A fresh rural drive of one of the simulator's vehicles, analysed with its own description:
+    the summary's NIS health and its errors over the run."""
+    res = simulate(load_vehicle(vehicle), MANEUVERS["rural"](seed=seed, duration_s=duration_s), seed=seed)
+    log = DriveLog(path=pathlib.Path(f"{vehicle}-rural.csv.gz"), columns=res.columns, sidecar=res.sidecar)
+    s = next(iter(analyze(log, ControllerConfig(vehicle=vehicle_from_sidecar(res.sidecar))).scores.values()))
+    print(f"{vehicle} rural {seed}:", s["nis_health"]["gated_frac"], s["error_rms"])
+    return s["nis_health"], s["error_rms"]
+
+
 def test_saloon_with_anti_roll_bars_the_model_explains_the_struts():
     """Issue 17 on a vehicle with anti-roll bars (the simulator's saloon, 26 000 / 11 000 N/m),
     whose force on the body the strut load cells do not see: with the bars' push added to the
     strut forces (``rt.pipeline``), the NIS gate fires on <= 5 % of steps and each corner's
     friction is within 20 %.  Without it, on this drive, the gate fired on 11.7 % and the
     friction was 56-62 % off (the filter took the bars' roll moment into its roll heights and
-    the friction to 0); seed 3 was not looked at before the change (README, "Anti-roll bars")."""
-    res = simulate(load_vehicle("saloon"), MANEUVERS["rural"](seed=3, duration_s=120.0), seed=3)
-    log = DriveLog(path=pathlib.Path("saloon-rural.csv.gz"), columns=res.columns, sidecar=res.sidecar)
-    s = next(iter(analyze(log, ControllerConfig(vehicle=vehicle_from_sidecar(res.sidecar))).scores.values()))
-    e = s["error_rms"]
-    print("saloon rural 3:", s["nis_health"]["gated_frac"], e)
-    assert s["nis_health"]["gated_frac"] <= 0.05, s["nis_health"]
+    the friction to 0); seed 3 was not looked at before the change (README, "What the struts miss
+    on other vehicles")."""
+    nis, e = _rural("saloon")
+    assert nis["gated_frac"] <= 0.05, nis
     f = e["strut_friction_pct"]
     assert set(f) == {"fl", "fr", "rl", "rr"} and max(f.values()) <= 20.0, f
     assert e["sprung_mass_pct"] <= 0.5 and e["a_cm"] <= 1.0 and e["l_cm"] <= 1.0, e
@@ -106,13 +113,9 @@ def test_van_with_a_narrow_beam_axle_identifies_its_friction():
     struts are closer together), and the axle's acceleration where the strut meets it for the
     friction's sign (rt.stability.mapping).  Before them the rear was 58-66 % off on rural seed
     41 (120 s) and the NIS gate fired on 32 % of steps; seed 3 was not looked at before."""
-    res = simulate(load_vehicle("van"), MANEUVERS["rural"](seed=3, duration_s=120.0), seed=3)
-    log = DriveLog(path=pathlib.Path("van-rural.csv.gz"), columns=res.columns, sidecar=res.sidecar)
-    s = next(iter(analyze(log, ControllerConfig(vehicle=vehicle_from_sidecar(res.sidecar))).scores.values()))
-    e = s["error_rms"]
-    print("van rural 3:", s["nis_health"]["gated_frac"], e)
+    nis, e = _rural("van")
     # and, with the accelerometers' noise in R, the NIS gate on <= 5 % of steps (15.2 % without it)
-    assert s["nis_health"]["gated_frac"] <= 0.05, s["nis_health"]
+    assert nis["gated_frac"] <= 0.05, nis
     f = e["strut_friction_pct"]
     assert set(f) == {"fl", "fr", "rl", "rr"} and max(f.values()) <= 20.0, f
     assert e["sprung_mass_pct"] <= 0.5 and e["a_cm"] <= 1.0 and e["l_cm"] <= 1.0, e

@@ -455,6 +455,23 @@ def test_the_drags_load_transfer_is_the_same_in_both_backends_and_moves_front_to
         np.testing.assert_allclose(a - b, np.array([-1, -1, 1, 1]) * k * v * abs(v) / 2, rtol=1e-9), backend
 
 
+def _when_displacements_enter(cfg_x, cfg_0, backend, rows, dt, j=2000):
+    """Two pipelines fed the lap's rows without displacements for j steps (the same history for
+    both: without displacements there is no bar push and no friction sign), then row j with them:
+    per pipeline the step's predicted strut forces and innovation, its friction-sign inputs and
+    the friction estimates the prediction used (copies)."""
+    U, Z, A, D, Y, S = rows
+    out = []
+    for cfg in (cfg_x, cfg_0):
+        p = Pipeline(cfg, backend=backend)
+        for k in range(j):
+            p.step(U[k], Z[k], A[k], None, dt, True, float(Y[k]), float(S[k]))
+        f = p.estimator.result.mean[12:16].copy()
+        r = p.step(U[j], Z[j], A[j], D[j], dt, True, float(Y[j]), float(S[j])).estimate
+        out.append((r.predicted.copy(), r.innovation.copy(), p.estimator.u[6:10].copy(), f))
+    return out
+
+
 def test_the_anti_roll_bars_force_on_the_body_is_added_to_the_struts_in_both_backends():
     """With bars described (the saloon's 26 000 / 11 000 N/m), the two backends agree step by
     step on the lap, and the bar is there: against the same steps without the bars, on the step
@@ -470,19 +487,12 @@ def test_the_anti_roll_bars_force_on_the_body_is_added_to_the_struts_in_both_bac
     pn, pc = Pipeline(cfg_b, backend="numpy"), Pipeline(cfg_b, backend="compiled")
     _compare(pn, pc, U, Z, A, D, Y, dt, range(0, 6000), every_check=7, S=S)
     rate = np.array([26000.0, 26000.0, 11000.0, 11000.0])
+    push = rate * (D[2000] - D[2000][[1, 0, 3, 2]])
+    assert np.abs(push).min() > 1.0, push                      # the body is rolled: the bars push
     for backend in ("numpy", "compiled"):
-        with_b, without = Pipeline(cfg_b, backend=backend), Pipeline(cfg, backend=backend)
-        for j in range(2000):
-            for p in (with_b, without):
-                p.step(U[j], Z[j], A[j], None, dt, True, float(Y[j]), float(S[j]))
-        j = 2000
-        ra = with_b.step(U[j], Z[j], A[j], D[j], dt, True, float(Y[j]), float(S[j])).estimate
-        a, nu_a = ra.predicted.copy(), ra.innovation.copy()
-        rb = without.step(U[j], Z[j], A[j], D[j], dt, True, float(Y[j]), float(S[j])).estimate
-        push = rate * (D[j] - D[j][[1, 0, 3, 2]])
-        assert np.abs(push).min() > 1.0, push                  # the body is rolled: the bars push
-        np.testing.assert_allclose(b := rb.predicted - a, push, rtol=1e-9), (backend, b)
-        np.testing.assert_allclose(nu_a - rb.innovation, push, rtol=1e-9), backend
+        (a, nu_a, _, _), (b, nu_b, _, _) = _when_displacements_enter(cfg_b, cfg, backend, (U, Z, A, D, Y, S), dt)
+        np.testing.assert_allclose(b - a, push, rtol=1e-9), (backend, b - a)
+        np.testing.assert_allclose(nu_a - nu_b, push, rtol=1e-9), backend
 
 
 def test_a_beam_axle_with_its_struts_inside_the_wheels_is_the_same_in_both_backends():
@@ -527,18 +537,9 @@ def test_the_struts_friction_asymmetry_is_the_same_in_both_backends():
     _compare(pn, pc, U, Z, A, D, Y, dt, range(0, 6000), every_check=7, S=S)
     g_in, g_out = friction_sign_gains(0.3)
     for backend in ("numpy", "compiled"):
-        asym, sym = Pipeline(cfg_a, backend=backend), Pipeline(cfg, backend=backend)
-        for j in range(2000):
-            for p in (asym, sym):
-                p.step(U[j], Z[j], A[j], None, dt, True, float(Y[j]), float(S[j]))
-        j = 2000
-        a = asym.step(U[j], Z[j], A[j], D[j], dt, True, float(Y[j]), float(S[j])).estimate.predicted.copy()
-        s_a = asym.estimator.u[6:10].copy()
-        b = sym.step(U[j], Z[j], A[j], D[j], dt, True, float(Y[j]), float(S[j])).estimate.predicted
-        s_s = sym.estimator.u[6:10]
+        (a, _, s_a, f), (b, _, s_s, _) = _when_displacements_enter(cfg_a, cfg, backend, (U, Z, A, D, Y, S), dt)
         assert np.all(s_s != 0.0) and (s_s > 0).any() and (s_s < 0).any(), s_s
         np.testing.assert_allclose(s_a, np.where(s_s > 0, s_s * g_in, s_s * g_out), rtol=1e-12), backend
-        f = sym.estimator.result.mean[12:16]
         np.testing.assert_allclose(b - a, f * (s_a - s_s), rtol=1e-9, atol=1e-9), backend
 
 
