@@ -76,6 +76,7 @@ typedef struct {
     double lever[6];                    /* ImuLever.as_array: on, x, y, z, front and rear accelerometer spacing */
     double wus[4][2];                   /* NormalForceMapping.unsprung_at_strut: (own, partner) weights */
     double fsg[2];                      /* the friction sign's gains, compression and rebound (friction_sign_gains) */
+    double tyre_roll_gain;              /* NormalForceMapping.tyre_roll_gain: 1 / (2 B k_t), 0 = no tyre roll */
     double acc_cg[2];                   /* the last step's ax, ay at the CG (NormalForceMapping.acc_cg) */
     double *force, *band_std;           /* shared (4) */
     int have_prev;
@@ -916,6 +917,24 @@ static void mapping_map(Kernel *k, const double *azu, const double *disp, double
         if (k->n >= N_PARAMS_FRICTION && k->converged[ROW_F[i]])
             k->force[i] += k->fgain[i] * (k->coef[ROW_F[i]] * k->u[6 + i]);
     }
+    /* the tyres' roll from these forces joins the body roll of the gravity term (mapping.py's
+       map: phi_t = phi_0 + kappa phi_t, solved) */
+    double tg = k->tyre_roll_gain;
+    if (tg != 0.0) {
+        const double *mu = k->unsprung, *F = k->force;
+        double kd = G_MPS2 * kk * (2.0 * l - B);
+        double phi0 = tg * ((F[1] - F[0] - kd * b - G_MPS2 * (mu[1] - mu[0]))
+                            + (F[3] - F[2] - kd * a - G_MPS2 * (mu[3] - mu[2])));
+        double gk[4];
+        for (int i = 0; i < 4; i++)
+            gk[i] = k->mc[i][10] * share[i] * G_MPS2;
+        double den = 1.0 - tg * (gk[1] - gk[0] + gk[3] - gk[2]);
+        if (den > 0.5) {
+            double phi_t = phi0 / den;
+            for (int i = 0; i < 4; i++)
+                k->force[i] += gk[i] * phi_t;
+        }
+    }
 }
 
 /* ------------------------------------------------------------------ stability monitor */
@@ -1281,6 +1300,7 @@ static int Kernel_init(Kernel *k, PyObject *args, PyObject *kw)
         k->unsprung[i] = unspr[i];
     }
     if (spec_f(spec, "nis_gate", &k->nis_gate) || spec_f(spec, "accel_noise", &k->accel_sigma) ||
+        spec_f(spec, "tyre_roll_gain", &k->tyre_roll_gain) ||
         spec_f(spec, "lam_x", &k->lam_x) ||
         spec_f(spec, "lam_c", &k->lam_c) || spec_f(spec, "L", &k->L) || spec_f(spec, "B", &k->B) ||
         spec_f(spec, "std_limit", &k->std_limit) || spec_f(spec, "dt_nom", &k->dt_nom) ||

@@ -121,7 +121,7 @@ def make_kernel(pipe: "Pipeline"):
         "dt_nom": float(cfg.dt_s), "map_coef": f64(mp.coef), "map_friction_gain": f64(mp.friction_gain),
         "unsprung": f64(veh.unsprung_mass_kg), "bar": f64(pipe._bar),
         "imu_lever": f64(mp.lever.as_array()), "unsprung_at_strut": f64(mp.unsprung_at_strut),
-        "friction_sign_gain": f64(pipe._fgain),
+        "friction_sign_gain": f64(pipe._fgain), "tyre_roll_gain": float(mp.tyre_roll_gain),
         "h_s": float(mp.config.h_s_m),
     }
     for key in ("caution_ltr", "warning_ltr", "critical_ltr", "caution_ttl_s", "warning_ttl_s",

@@ -579,9 +579,12 @@ def test_an_axle_without_a_described_friction_takes_the_estimators_in_both_backe
     # only in the last swings, the estimates leave the prior for 220-320 N (138 simulated)
     # without converging, and taking them anyway made the rear normal forces worse than none
     # (RL/RR 167/184 N against 114/150 N)
+    # (the tyres' roll off: it couples the wheels, so a converged corner's friction moves the
+    # others' forces by a few hundredths of a newton, which this per-wheel check would read)
     fh = read_log(DATA / "fishhook.csv.gz")
     cfg_f, dt_f = _config(fh)
-    cfg_f = dataclasses.replace(cfg_f, vehicle=dataclasses.replace(cfg_f.vehicle, chassis=veh.chassis),
+    no_tyre = Chassis(veh.chassis.values + (("tyre_rate_Npm", 0.0),))
+    cfg_f = dataclasses.replace(cfg_f, vehicle=dataclasses.replace(cfg_f.vehicle, chassis=no_tyre),
                                 mapping=veh.mapping())
     rms, est = _normal_force_rms(fh, cfg_f, dt_f)
     assert not est.converged[12:16].all() and np.ptp(est.mean[12:16]) > 50

@@ -6,7 +6,7 @@ import pytest
 
 from rt.estimation.models import G_MPS2
 from rt.stability.mapping import (FEATURES, Chassis, ImuLever, MappingConfig, NormalForceMapping, acc_at_cg,
-                                  body_roll_rad, features, static_loads)
+                                  body_roll_rad, features, static_loads, tyre_roll_rad)
 from rt.stability.warnings import Level, StabilityConfig, StabilityMonitor
 
 L, B, MU = 2.794, 1.486, (125.0, 125.0, 125.0, 125.0)
@@ -107,6 +107,40 @@ def test_fast_map_with_the_lever_arm_equals_the_feature_product_at_the_cg():
         assert m.state()["acc_cg"] == (axc, ayc) and (axc, ayc) != (ax, ay)
         features(sf, azu, d, axc, ayc, 1900.0, 1.3, 0.75, L, B, cfg.h_s_m, phi, m._vel, m._racc, MU, (1.2, 1.2))
         np.testing.assert_allclose(got, (phi * coef).sum(axis=1), rtol=1e-12)
+
+
+def test_the_tyres_roll_joins_the_body_roll_of_the_gravity_term():
+    """The struts show the body's roll on its axles; the accelerometer reads gravity through the
+    body's whole roll, the tyres' included.  tyre_roll_rad: 0 at the static loads (whatever the
+    CG's side), 2 dF / (B k_t) for dF more on each right wheel and less on each left; the fast
+    map is the feature product at the tyre roll of its own output (the fixed point, solved), and
+    differs from the map without tyres by the gravity term of that roll."""
+    kt, m, a, l = 260000.0, 1900.0, 1.3, 0.70
+    MU = (110.0, 125.0, 140.0, 165.0)             # unequal: the static difference has the unsprung part too
+    st = static_loads(m, a, l, L, B, MU)
+    assert tyre_roll_rad(st, m, a, l, L, B, MU, kt) == pytest.approx(0.0, abs=1e-15)
+    dF = 800.0
+    assert tyre_roll_rad(st + dF * np.array([-1, 1, -1, 1]), m, a, l, L, B, MU, kt) == pytest.approx(2 * dF / (B * kt))
+    assert tyre_roll_rad(st + 500.0, m, a, l, L, B, MU, kt) == pytest.approx(0.0, abs=1e-15)   # heave: no roll
+    assert tyre_roll_rad(st + dF * np.array([-1, 1, -1, 1]), m, a, l, L, B, MU, 0.0) == 0.0
+    rng = np.random.default_rng(4)
+    coef = rng.normal(size=(4, len(FEATURES)))
+    coef[:, FEATURES.index("body_roll")] = -rng.uniform(0.1, 0.6, 4)       # -h_rc, as the physics gives
+    cfg = MappingConfig(coef=tuple(map(tuple, coef)))
+    with_t, without = NormalForceMapping(cfg, L, B, MU, tyre_rate_Npm=kt), NormalForceMapping(cfg, L, B, MU)
+    phi = np.zeros((4, len(FEATURES)))
+    ib = FEATURES.index("body_roll")
+    for _ in range(20):
+        sf, azu, d = rng.normal(5000, 500, 4), rng.normal(9.8, 1, 4), rng.normal(0, 0.02, 4)
+        ax, ay, r = rng.normal(0, 2), rng.normal(0, 3), rng.normal(0, 0.3)
+        got = with_t.map(sf, azu, d, ax, ay, m, a, l, 0.001, r).copy()
+        base = without.map(sf, azu, d, ax, ay, m, a, l, 0.001, r).copy()
+        phi_t = tyre_roll_rad(got, m, a, l, L, B, MU, kt)
+        features(sf, azu, d, ax, ay, m, a, l, L, B, cfg.h_s_m, phi, with_t._vel, with_t._racc, MU, None, phi_t)
+        np.testing.assert_allclose(got, (phi * coef).sum(axis=1), rtol=1e-12)
+        share = np.array([-(L - a), L - a, -a, a]) * m / (L * B)
+        np.testing.assert_allclose(got - base, coef[:, ib] * share * G_MPS2 * phi_t, rtol=1e-9, atol=1e-9)
+        assert abs(phi_t) > 1e-4
 
 
 def test_static_loads_sum_to_the_weight_and_follow_the_cg():

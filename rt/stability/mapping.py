@@ -106,6 +106,10 @@ CHASSIS_KEYS: dict[str, tuple[str, Any, str]] = {
     "panhard_axle_end_front_m": ("m", 0.0, "lateral position of the rod's axle end from the axle centre, + left"),
     "panhard_axle_end_rear_m": ("m", 0.0, "as panhard_axle_end_front_m"),
     "wheel_radius_m": ("m", 0.35, "loaded tyre radius: height of the wheel centre"),
+    "tyre_rate_Npm": ("N/m", 250000.0, "tyre vertical stiffness at its working pressure: the tyre maker's load/"
+                      "deflection data, or the change of a wheel-scale reading per metre the wheel centre sinks "
+                      "(passenger and light-truck tyres 180 000-320 000); the tyres' own roll adds to what the "
+                      "struts show, so the gravity share of ay is the body's whole roll; 0 leaves it out"),
     "strut_friction_front_N": ("N", 0.0, "Coulomb friction of one strut that its load cell does not see "
                                "(seal and bushing): half the force hysteresis of a slow cycle on a test rig"),
     "strut_friction_rear_N": ("N", 0.0, "as strut_friction_front_N"),
@@ -185,6 +189,21 @@ def body_roll_rad(disp_m, strut_track_front_m: float, strut_track_rear_m: float)
     """The body's roll relative to the axles from the strut displacements (rad, left up +):
     each axle's right-minus-left compression over the spacing of its struts, averaged."""
     return 0.5 * ((disp_m[1] - disp_m[0]) / strut_track_front_m + (disp_m[3] - disp_m[2]) / strut_track_rear_m)
+
+
+def tyre_roll_rad(force_N, sprung_mass_kg: float, a_m: float, l_m: float, wheelbase_m: float,
+                  track_m: float, unsprung_mass_kg, tyre_rate_Npm: float) -> float:
+    """The axles' roll on their tyres (rad, left up +) from the tyre normal forces: each axle's
+    right-minus-left load beyond its static difference, over the tyre rate and the track,
+    averaged.  The struts' displacements (:func:`body_roll_rad`) show only the body's roll
+    relative to the axles; the accelerometer reads gravity through both."""
+    if not tyre_rate_Npm > 0:
+        return 0.0
+    L, B = wheelbase_m, track_m
+    k = G_MPS2 * sprung_mass_kg * (2.0 * l_m - B) / (L * B)     # static right-minus-left per metre of share
+    ds_f = k * (L - a_m) + G_MPS2 * (unsprung_mass_kg[1] - unsprung_mass_kg[0])
+    ds_r = k * a_m + G_MPS2 * (unsprung_mass_kg[3] - unsprung_mass_kg[2])
+    return 0.5 * ((force_N[1] - force_N[0] - ds_f) + (force_N[3] - force_N[2] - ds_r)) / (B * tyre_rate_Npm)
 
 
 def bar_rates(chassis: Chassis) -> tuple[float, float, float, float]:
@@ -324,9 +343,10 @@ def features(sf_N: np.ndarray, az_unsprung_mps2: np.ndarray, disp_m: np.ndarray,
              track_m: float, h_s_m: float, out: np.ndarray, strut_vel_mps: np.ndarray | None = None,
              yaw_acc_radps2: float = 0.0,
              unsprung_mass_kg: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0),
-             strut_track_m: tuple[float, float] | None = None) -> np.ndarray:
+             strut_track_m: tuple[float, float] | None = None, tyre_roll: float = 0.0) -> np.ndarray:
     """Feature matrix (4 x N_FEATURES) for the current sample, written into ``out``;
-    ``strut_track_m`` (front, rear) is the struts' spacing (default the track)."""
+    ``strut_track_m`` (front, rear) is the struts' spacing (default the track); ``tyre_roll``
+    the axles' roll on their tyres (:func:`tyre_roll_rad`), added to the struts' body roll."""
     L, B = wheelbase_m, track_m
     b, r = L - a_m, B - l_m
     m = sprung_mass_kg
@@ -336,7 +356,7 @@ def features(sf_N: np.ndarray, az_unsprung_mps2: np.ndarray, disp_m: np.ndarray,
     d_sum = float(disp_m[0] + disp_m[1] + disp_m[2] + disp_m[3]) if disp_m is not None else 0.0
     d_roll = float(disp_m[2] - disp_m[3]) if disp_m is not None else 0.0
     s_f, s_r = (track_m, track_m) if strut_track_m is None else strut_track_m
-    phi_d = float(body_roll_rad(disp_m, s_f, s_r)) if disp_m is not None else 0.0
+    phi_d = (float(body_roll_rad(disp_m, s_f, s_r)) if disp_m is not None else 0.0) + tyre_roll
     for i in range(4):
         roll = SIGN_Y[i] * roll_share[i] / (L * B) * m * ay_mps2
         row = out[i]
@@ -353,8 +373,8 @@ def features(sf_N: np.ndarray, az_unsprung_mps2: np.ndarray, disp_m: np.ndarray,
         # yaw acceleration: the share of the axles' lateral link forces that turns the body
         # (I_z r' / L) rather than accelerating it, which ay does not carry
         row[9] = yaw_acc_radps2
-        # body roll from the displacements: the share of the measured ay that is gravity
-        # (g sin phi) rather than lateral acceleration
+        # body roll (from the displacements, and the tyres' from the loads): the share of the
+        # measured ay that is gravity (g sin phi) rather than lateral acceleration
         row[10] = SIGN_Y[i] * roll_share[i] / (L * B) * m * G_MPS2 * phi_d
         row[11] = float(disp_m[i] - disp_m[PARTNER[i]]) if disp_m is not None else 0.0
         row[12] = SIGN_Y[i] * (unsprung_mass_kg[i] + unsprung_mass_kg[PARTNER[i]]) * ay_mps2 / B
@@ -373,8 +393,11 @@ class NormalForceMapping:
     """``map(...)`` -> per-wheel normal force; ``band(samples)`` -> its spread over gPC samples."""
 
     def __init__(self, config: MappingConfig, wheelbase_m: float, track_m: float,
-                 unsprung_mass_kg: tuple[float, float, float, float], lever: ImuLever | None = None) -> None:
+                 unsprung_mass_kg: tuple[float, float, float, float], lever: ImuLever | None = None,
+                 tyre_rate_Npm: float = 0.0) -> None:
         self.config = config.validate()
+        #: the tyres' roll per newton of right-minus-left load (tyre_roll_rad): 1 / (2 B k_t) per axle
+        self.tyre_roll_gain = 0.5 / (track_m * tyre_rate_Npm) if tyre_rate_Npm > 0 else 0.0
         self.lever = ImuLever(track_front_m=track_m, track_rear_m=track_m) if lever is None else lever
         #: the struts' (and strut-top accelerometers') spacing per axle: body roll from the displacements
         self.strut_track = (self.lever.track_front_m, self.lever.track_rear_m)
@@ -529,6 +552,20 @@ class NormalForceMapping:
                       + c[5] * pitch[i] + c[6] * ro * eh + c[7] * ro * er + c[8] * fr[i] + c[9] * racc
                       + c[10] * share[i] * phi_g + c[11] * tw[i] + c[12] * ul[i] * ay_mps2 + c[13]
                       + fg[i] * ff[i])
+        tg = self.tyre_roll_gain
+        if tg:
+            # the tyres' roll from these forces adds to the body roll of the gravity term, whose
+            # force moves the roll in turn: phi_t = phi_0 + kappa phi_t, solved (kappa ~ -0.02)
+            mu = self.unsprung
+            kd = G_MPS2 * k * (2.0 * l_m - B)
+            phi0 = tg * ((out[1] - out[0] - kd * b - G_MPS2 * (mu[1] - mu[0]))
+                         + (out[3] - out[2] - kd * a_m - G_MPS2 * (mu[3] - mu[2])))
+            gk = [C[i][10] * share[i] * G_MPS2 for i in range(4)]
+            den = 1.0 - tg * (gk[1] - gk[0] + gk[3] - gk[2])
+            if den > 0.5:              # always, for a tyre rate in its range; else no term
+                phi_t = phi0 / den
+                for i in range(4):
+                    out[i] += gk[i] * phi_t
         return out
 
     def band(self, sf_N, az_unsprung_mps2, disp_m, ax_mps2, ay_mps2, sprung_kg: np.ndarray,

@@ -23,7 +23,7 @@ import numpy as np
 from rt.config import ConfigError, ControllerConfig, load_config, vehicle_from_sidecar
 from rt.logio import CORNERS, LogError, read_log
 from rt.pipeline import Pipeline
-from rt.stability.mapping import FEATURES, N_FEATURES, VALIDATION_MAX_ERROR_PCT, MappingConfig, features
+from rt.stability.mapping import FEATURES, N_FEATURES, VALIDATION_MAX_ERROR_PCT, MappingConfig, features, tyre_roll_rad
 
 WARMUP_S = 10.0
 
@@ -51,6 +51,7 @@ def collect(log, config: ControllerConfig, every: int = 5):
     phi = np.zeros((4, N_FEATURES))
     h_s = config.mapping.h_s_m
     veh = config.vehicle
+    tyre_rate = float(veh.chassis.get("tyre_rate_Npm"))
     for k in range(first, arr.shape[0]):
         row = arr[k]
         res = pipe.step(row[4:10], row[0:4], row[10:14], row[14:18], config.estimator.dt_s, yaw_rate=float(row[18]),
@@ -59,10 +60,13 @@ def collect(log, config: ControllerConfig, every: int = 5):
             continue
         ms = pipe.state()["mapping"]
         ax, ay = ms["acc_cg"]           # the IMU's ax, ay at the CG, as the step mapped them
+        # the tyres' roll from the wheel-force truth (the step takes it from its own mapped forces)
+        phi_t = tyre_roll_rad(truth[k], res.sprung_mass_kg, res.a_m, res.l_m, veh.wheelbase_m, veh.track_m,
+                              veh.unsprung_mass_kg, tyre_rate)
         features(row[0:4], row[10:14], row[14:18], ax, ay,
                  res.sprung_mass_kg, res.a_m, res.l_m, veh.wheelbase_m,
                  veh.track_m, h_s, phi, np.asarray(ms["strut_vel_mps"]), ms["yaw_acc"], veh.unsprung_mass_kg,
-                 pipe.mapping.strut_track)
+                 pipe.mapping.strut_track, phi_t)
         X.append(phi.copy())
         Y.append(truth[k])
         S.append(res.static_N.copy())

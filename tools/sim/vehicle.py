@@ -196,7 +196,7 @@ def _description(v: Vehicle) -> dict[str, Any]:
     terms the mapping and the estimator use."""
     sp = v.suspension
     M, ms = v.total_mass_kg, v.sprung_mass_kg
-    d: dict[str, Any] = {"wheel_radius_m": v.wheel_radius_m,
+    d: dict[str, Any] = {"wheel_radius_m": v.wheel_radius_m, "tyre_rate_Npm": v.tyre_rate_Npm,
                          "yaw_inertia_kgm2": v.yaw_inertia_kgm2 * ms / M}     # the sprung body's share
     for axle, indep, hrc, arb, tan_pc, share in (
             ("front", v.front_independent, v.roll_centre_front_m, v.arb_front_Npm, math.tan(v.anti_dive_rad),
