@@ -283,7 +283,14 @@ def physical_coefficients(chassis: Chassis, wheelbase_m: float, track_m: float,
         c[fi["roll"]] += h_rc
         c[fi["body_roll"]] = -h_rc
         c[fi["pitch"]] = float(chassis.get(f"pitch_centre_{axle}_m"))
-        c[fi["yaw_acc"]] = -SIGN_Y[i] * SIGN_X[i] * h_rc * iz / (L * B)
+        # yaw acceleration: the axle's link force carries I_z r' / L of the body's turning, and
+        # reaches the wheels as its ay share does (the roll coefficient, a Panhard rod's vertical
+        # part included); a beam axle's own mass, L/2 from the CG, is turned by its tyres, whose
+        # force acts the wheel radius below the axle (as unsprung_lat carries its ay)
+        yaw = c[fi["roll"]] * iz
+        if chassis.get(f"suspension_{axle}") == "beam":
+            yaw += float(chassis.get("wheel_radius_m")) * (m_i + m_j) * L * L / 2
+        c[fi["yaw_acc"]] = -SIGN_Y[i] * SIGN_X[i] * yaw / (L * B)
         rows.append(tuple(float(v) for v in c))
     return tuple(rows)
 
