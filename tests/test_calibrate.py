@@ -47,6 +47,25 @@ def test_the_fit_keeps_unexcited_features_at_the_prior_and_has_no_free_constant(
     assert "yaw_acc" not in not_excited(f) and "const" not in not_excited(f)
 
 
+def test_an_axle_without_an_anti_roll_bar_keeps_none():
+    """A bar rate of 0 stays 0 however the data pull (on a lap the struts' displacement
+    difference follows ay, and a fit gave barless axles 2600-6600 N/m that missed a loaded ramp
+    to lift); a described bar is fitted within its prior."""
+    rng = np.random.default_rng(2)
+    n, F = 4000, len(FEATURES)
+    X = rng.normal(size=(n, 4, F)) * 1000.0
+    X[:, :, FEATURES.index("arb")] = rng.normal(size=(n, 4)) * 0.02        # metres of travel difference
+    ja = FEATURES.index("arb")
+    prior = np.abs(rng.normal(size=(4, F)))
+    prior[:, ja] = (20000.0, 20000.0, 0.0, 0.0)                          # a front bar, none at the rear
+    true = prior.copy()
+    true[:, ja] = (24000.0, 24000.0, 3000.0, 3000.0)
+    f = fit(X, np.einsum("kif,if->ki", X, true), prior)
+    np.testing.assert_array_equal(f.coef[2:, ja], 0.0)
+    assert f.excited[:2, ja].all() and not f.excited[2:, ja].any()
+    np.testing.assert_allclose(f.coef[:2, ja], 24000.0, rtol=0.02)
+
+
 def test_a_steady_cornering_calibration_is_refused_with_the_reason(tmp_path, capsys):
     """Issue 12: a constant-radius run fits its own data and misses every other drive: refused,
     nothing written, the unexcited features named; --force writes it marked validated = false."""

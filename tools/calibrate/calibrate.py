@@ -82,7 +82,11 @@ def collect(log, config: ControllerConfig, every: int = 5):
 PRIOR_STD = {"sf_own": (0.0, 0.05), "sf_partner": (0.0, 0.05), "az_unsprung": (0.3, 10.0),
              "az_unsprung_partner": (0.3, 10.0), "roll": (0.0, 0.15), "pitch": (0.0, 0.15),
              "eta_height": (0.0, 0.3), "eta_roll": (0.0, 0.3), "friction": (0.5, 60.0), "yaw_acc": (0.0, 0.0),
-             "body_roll": (0.0, 0.15), "arb": (0.3, 4000.0), "unsprung_lat": (0.0, 0.15), "const": (0.0, 0.0)}
+             "body_roll": (0.0, 0.15), "arb": (0.3, 0.0), "unsprung_lat": (0.0, 0.15), "const": (0.0, 0.0)}
+# ``arb`` has no floor: an axle without a bar (rate 0, given or defaulted) keeps none.  With a
+# 4000 N/m floor a lap's fit gave the Defender's barless axles 2600-6600 N/m (VIF 300-2700 against
+# the roll terms: on a lap the struts' displacement difference follows ay), which then missed the
+# loaded ramp to lift by 2.9 % of static (1.7 % without it; README, Stability).
 #: Features never fitted (prior std 0 above), and why: they stay at the vehicle description.
 NOT_FITTED = {
     "const": "a free constant would carry the static load and break with payload",
