@@ -96,3 +96,19 @@ def test_no_false_rollover_warnings_in_general_driving(calibrated, maneuver):
     assert w["first_warning_s"] is None and w["first_critical_s"] is None
     if maneuver == "urban":
         assert w["first_caution_s"] is None
+
+
+@pytest.mark.parametrize("maneuver", ["fishhook", "ramp-to-lift"])
+def test_the_description_alone_holds_the_defender_to_the_lift(maneuver, record_property):
+    """Uncalibrated, from the unloaded vehicle's description: within 2 % of static up to the lift,
+    unloaded and +250 kg. It needs the tyres' roll in the gravity term (ramp: 2.96 % without) and
+    the yaw acceleration through the Panhard rod and the beam axles' own mass (fishhook: 2.47 %
+    loaded without). These seeds informed both: a regression guard (fresh seeds: README)."""
+    from rt.tools.holdout import holdout as ho
+
+    desc = ControllerConfig(vehicle=vehicle_from_sidecar(ho._log("defender", maneuver, 1, False).sidecar))
+    for loaded in (False, True):
+        r = ho.score_drive(ho._log("defender", maneuver, 1, loaded), desc)
+        record_property(f"{maneuver}{'_loaded' if loaded else ''}_nf_rms_pct", r["nf_rms_pct"])
+        assert r["lift_s"] is not None
+        assert max(r["nf_rms_pct"]) <= 2.0, (loaded, r["nf_rms_pct"])
