@@ -68,6 +68,8 @@ typedef struct {
     double *Pm, *Pa, *Pl, *F3;         /* N, N, N, N*4 */
     /* mapping */
     double mc[4][NF];
+    double mc_prior[4][NF];             /* MappingConfig.prior_coef: the description's, beyond ay_range */
+    double ay_range;                    /* MappingConfig.ay_range_mps2: the calibration's lateral range, 0 = none */
     double fgain[4];                    /* MappingConfig.friction_gain: share of the estimated f_c s_c */
     double h_s, unsprung[4];
     double bar[4];                      /* anti-roll-bar rate per corner (mapping.bar_rates), N/m */
@@ -904,8 +906,19 @@ static void mapping_map(Kernel *k, const double *azu, const double *disp, double
         phi_g = G_MPS2 * 0.5 * ((disp[1] - disp[0]) / k->lever[4] + (disp[3] - disp[2]) / k->lever[5]);
     }
     static const double SY[4] = {-1.0, 1.0, -1.0, 1.0};
+    /* beyond the calibration's lateral range, toward the description (mapping.calibration_weight) */
+    double (*mc)[NF] = k->mc, blend[4][NF];
+    double R = k->ay_range;
+    if (R > 0.0 && fabs(ay) > R) {
+        double w = 1.0 - (fabs(ay) - R) / (CAL_BLEND_SPAN * R);
+        w = w > 0.0 ? w : 0.0;
+        for (int i = 0; i < 4; i++)
+            for (int f = 0; f < NF; f++)
+                blend[i][f] = k->mc_prior[i][f] + w * (k->mc[i][f] - k->mc_prior[i][f]);
+        mc = blend;
+    }
     for (int i = 0; i < 4; i++) {
-        const double *c = k->mc[i];
+        const double *c = mc[i];
         int j = PARTNER[i];
         double ro = share[i] * ay;
         double ul = SY[i] * (k->unsprung[i] + k->unsprung[j]) / B;
@@ -927,7 +940,7 @@ static void mapping_map(Kernel *k, const double *azu, const double *disp, double
                             + (F[3] - F[2] - kd * a - G_MPS2 * (mu[3] - mu[2])));
         double gk[4];
         for (int i = 0; i < 4; i++)
-            gk[i] = k->mc[i][10] * share[i] * G_MPS2;
+            gk[i] = mc[i][10] * share[i] * G_MPS2;
         double den = 1.0 - tg * (gk[1] - gk[0] + gk[3] - gk[2]);
         if (den > 0.5) {
             double phi_t = phi0 / den;
@@ -1277,6 +1290,10 @@ static int Kernel_init(Kernel *k, PyObject *args, PyObject *kw)
     const double *mc, *unspr;
     if (spec_buf(k, spec, "map_coef", 4 * NF, 8, 0, &p)) return -1;
     mc = p;
+    if (spec_buf(k, spec, "map_prior_coef", 4 * NF, 8, 0, &p)) return -1;
+    for (int i = 0; i < 4; i++)
+        for (int f = 0; f < NF; f++)
+            k->mc_prior[i][f] = ((const double *)p)[i * NF + f];
     if (spec_buf(k, spec, "map_friction_gain", 4, 8, 0, &p)) return -1;
     memcpy(k->fgain, p, sizeof(double) * 4);
     if (spec_buf(k, spec, "unsprung", 4, 8, 0, &p)) return -1;
@@ -1300,7 +1317,7 @@ static int Kernel_init(Kernel *k, PyObject *args, PyObject *kw)
         k->unsprung[i] = unspr[i];
     }
     if (spec_f(spec, "nis_gate", &k->nis_gate) || spec_f(spec, "accel_noise", &k->accel_sigma) ||
-        spec_f(spec, "tyre_roll_gain", &k->tyre_roll_gain) ||
+        spec_f(spec, "tyre_roll_gain", &k->tyre_roll_gain) || spec_f(spec, "map_ay_range", &k->ay_range) ||
         spec_f(spec, "lam_x", &k->lam_x) ||
         spec_f(spec, "lam_c", &k->lam_c) || spec_f(spec, "L", &k->L) || spec_f(spec, "B", &k->B) ||
         spec_f(spec, "std_limit", &k->std_limit) || spec_f(spec, "dt_nom", &k->dt_nom) ||

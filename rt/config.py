@@ -466,7 +466,7 @@ def _dataclass_from(cls, table: dict[str, Any], where: str):
 def _mapping_from(table: dict[str, Any] | None, veh: VehicleConfig, where: str) -> MappingConfig:
     if not table:
         return veh.mapping()
-    top = set(CORNERS) | {"h_s_m", "source", "validated"}
+    top = set(CORNERS) | {"h_s_m", "source", "validated", "ay_range_mps2"}
     for k in table:
         if k not in top:
             raise _unknown(where, k, top)
@@ -491,5 +491,10 @@ def _mapping_from(table: dict[str, Any] | None, veh: VehicleConfig, where: str) 
     validated = table.get("validated", False)
     if not isinstance(validated, bool):
         raise ConfigError(f"{where}.validated = {validated!r}: must be true or false (rt calibrate writes it)")
+    # the lateral range its training drives reached: beyond it the description's coefficients
+    # take over (0 or absent, as before rt calibrate wrote it: the coefficients everywhere)
+    ay_range = table.get("ay_range_mps2", 0.0)
+    _range(f"{where}.ay_range_mps2", ay_range, 0.0, 100.0)
     return MappingConfig(coef=tuple(rows), h_s_m=float(h_s), source=str(table.get("source", where)),
-                         calibrated=validated)
+                         calibrated=validated, ay_range_mps2=float(ay_range),
+                         prior_coef=veh.mapping().coef if ay_range else ())

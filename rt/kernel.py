@@ -119,6 +119,7 @@ def make_kernel(pipe: "Pipeline"):
         # pipeline, mapping and monitor constants
         "L": float(veh.wheelbase_m), "B": float(veh.track_m), "std_limit": pipe._std_limit,
         "dt_nom": float(cfg.dt_s), "map_coef": f64(mp.coef), "map_friction_gain": f64(mp.friction_gain),
+        "map_prior_coef": f64(mp.config.prior_coef or mp.coef), "map_ay_range": float(mp.config.ay_range_mps2),
         "unsprung": f64(veh.unsprung_mass_kg), "bar": f64(pipe._bar),
         "imu_lever": f64(mp.lever.as_array()), "unsprung_at_strut": f64(mp.unsprung_at_strut),
         "friction_sign_gain": f64(pipe._fgain), "tyre_roll_gain": float(mp.tyre_roll_gain),

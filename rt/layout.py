@@ -136,6 +136,7 @@ def _constants() -> list[str]:
         "/* constants: rt.estimation.models, rt.stability.mapping, rt.pipeline, rt.estimation.gpc_ekf */",
         f"#define G_MPS2 {G_MPS2!r}",
         f"#define FRICTION_VEL_MPS {mapping.FRICTION_VEL_MPS!r}",
+        f"#define CAL_BLEND_SPAN {mapping.CAL_BLEND_SPAN!r}",
         f"#define STRUT_VEL_TAU_S {mapping.STRUT_VEL_TAU_S!r}",
         f"#define STRUT_VEL_LOWPASS_S {mapping.STRUT_VEL_LOWPASS_S!r}",
         f"#define NF {mapping.N_FEATURES}",

@@ -12,7 +12,7 @@ import pytest
 from rt.config import ControllerConfig, load_config, vehicle_from_sidecar
 from rt.logio import DriveLog
 from rt.tools.analysis.analyze import analyze
-from rt.tools.calibrate.calibrate import collect, errors, fit, write_toml
+from rt.tools.calibrate.calibrate import collect, errors, fit, lateral_range, write_toml
 from rt.tools.sim.maneuvers import MANEUVERS
 from rt.tools.sim.simulator import simulate
 from rt.tools.sim.vehicle import load_vehicle
@@ -30,7 +30,8 @@ def calibrated(tmp_path_factory):
     X, Y, S, _, pipe = collect(train, cfg)
     coef = fit(X, Y, np.asarray(cfg.mapping.coef)).coef
     path = tmp_path_factory.mktemp("cal") / "vehicle.toml"
-    write_toml(path, cfg, coef, pipe, train.path.name)
+    write_toml(path, cfg, coef, pipe, train.path.name,
+               ay_range_mps2=lateral_range(X, S, cfg.vehicle.track_m, cfg.vehicle.unsprung_mass_kg))
     return load_config(path)
 
 
@@ -67,7 +68,8 @@ def test_vehicles_unlike_the_defender_hold_out(vehicle, tmp_path, record_propert
     desc = ControllerConfig(vehicle=vehicle_from_sidecar(train.sidecar))
     X, Y, S, _, pipe = collect(train, desc)
     path = tmp_path / f"{vehicle}.toml"
-    write_toml(path, desc, fit(X, Y, np.asarray(desc.mapping.coef)).coef, pipe, train.path.name)
+    write_toml(path, desc, fit(X, Y, np.asarray(desc.mapping.coef)).coef, pipe, train.path.name,
+               ay_range_mps2=lateral_range(X, S, desc.vehicle.track_m, desc.vehicle.unsprung_mass_kg))
     cal = load_config(path)
     for maneuver, loaded in (("sine-sweep", True), ("double-lane-change-70", False)):
         r = ho.score_drive(ho._log(vehicle, maneuver, 1, loaded), cal)

@@ -110,6 +110,46 @@ def test_cli_writes_a_config_that_analyze_uses(tmp_path, capsys):
                  "-o", str(tmp_path / "a")]) == 0
 
 
+def test_the_lateral_range_is_what_the_training_drive_reached_and_the_config_carries_it(tmp_path, capsys):
+    """The ay at the CG that each sample's features were made with comes back out of them; the
+    range is its RANGE_PERCENTILE; rt calibrate writes it and the config's mapping uses it with
+    the description's coefficients beyond it; validation scores the blend, as the step maps."""
+    from rt.config import ControllerConfig, vehicle_from_sidecar
+    from rt.logio import read_log
+    from rt.tools.calibrate import calibrate as cal
+
+    log = read_log(DATA / "lap_30s.csv.gz")
+    desc = ControllerConfig(vehicle=vehicle_from_sidecar(log.sidecar))
+    X, Y, S, t, _ = cal.collect(log, desc)
+    veh = desc.vehicle
+    ay = cal.lateral_acceleration(X, S, veh.track_m, veh.unsprung_mass_kg)
+    # this lap's IMU is at the CG: the features' ay is the logged one (to the static loads' mass,
+    # refreshed at 10 Hz: within a few tenths of a percent)
+    logged = np.interp(t, log.t_s, log.columns["ay_mps2"])
+    np.testing.assert_allclose(ay, logged, rtol=5e-3, atol=1e-6)
+    assert np.abs(logged).max() > 4.0
+    R = cal.lateral_range(X, S, veh.track_m, veh.unsprung_mass_kg)
+    assert R == pytest.approx(np.percentile(np.abs(ay), cal.RANGE_PERCENTILE)) and 1.0 < R < np.abs(ay).max()
+    prior = np.asarray(desc.mapping.coef)
+    coef = prior * 1.05 + 40.0 * (np.arange(len(FEATURES)) == FEATURES.index("const"))
+    inside, far = np.abs(ay) <= R, np.abs(ay) >= 0.75 * R
+    assert far.sum() > 100
+    np.testing.assert_array_equal(cal.predict(X, coef, prior, ay, R)[inside], cal.predict(X, coef)[inside])
+    np.testing.assert_allclose(cal.predict(X, coef, prior, ay, 0.5 * R)[far], cal.predict(X, prior)[far])
+    assert np.abs(cal.predict(X, coef) - cal.predict(X, prior))[far].min() > 10.0
+    out = tmp_path / "vehicle.toml"
+    assert main(["calibrate", str(DATA / "lap_30s.csv.gz"), "--validate", str(DATA / "urban_20s_200hz.csv.gz"),
+                 "-o", str(out), "--force"]) == 0
+    assert f"|ay| <= {R:.2f} m/s^2" in capsys.readouterr().out
+    cfg = load_config(out)
+    assert cfg.mapping.ay_range_mps2 == pytest.approx(R, rel=1e-3)
+    np.testing.assert_array_equal(cfg.mapping.prior_coef, cfg.vehicle.mapping().coef)
+    bad = tmp_path / "bad.toml"
+    bad.write_text(out.read_text().replace(f"ay_range_mps2 = ", "ay_range_mps2 = -"))
+    with pytest.raises(ValueError, match="ay_range_mps2"):
+        load_config(bad)
+
+
 def test_cli_errors(tmp_path, capsys):
     # a log without wheel-force truth cannot calibrate
     from rt.logio import read_log, write_log

@@ -608,3 +608,36 @@ def _normal_force_rms(log, cfg, dt, first=5000):
         rms[name] = np.sqrt(np.mean(np.square(err), axis=0))
         est = est or p.result.estimate
     return rms, est
+
+
+def test_a_calibrations_lateral_range_hands_over_to_the_description_in_both_backends():
+    """A calibration with its training range recorded (ay_range_mps2): both backends blend its
+    coefficients toward the description's beyond the range alike, step by step on the lap, and
+    the blend is there: where |ay| passes 1.5x the range the forces are the description's, where
+    it stays inside, the calibration's."""
+    log = read_log(DATA / "lap_30s.csv.gz")
+    cfg, dt = _config(log)
+    desc = cfg.vehicle.mapping()
+    cal = np.asarray(desc.coef) * 1.05
+    cal[:, FEATURES.index("const")] += 80.0
+    R = 1.5
+    mk = lambda **kw: dataclasses.replace(cfg, mapping=dataclasses.replace(desc, coef=tuple(map(tuple, cal)), **kw))
+    cfg_r = mk(ay_range_mps2=R, prior_coef=desc.coef)
+    U, Z, A, D, Y, S = _rows(log)
+    pn, pc = Pipeline(cfg_r, backend="numpy"), Pipeline(cfg_r, backend="compiled")
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(0, 8000), every_check=7, S=S)
+    for backend in ("numpy", "compiled"):
+        runs = {}
+        for name, c in (("range", cfg_r), ("cal", mk()), ("desc", dataclasses.replace(cfg, mapping=desc))):
+            p = Pipeline(c, backend=backend)
+            f = []
+            for k in range(8000):
+                r = p.step(U[k], Z[k], A[k], D[k], dt, True, float(Y[k]), float(S[k]))
+                f.append(r.normal_force_N.copy())
+            runs[name] = np.array(f)
+        ay = np.abs(U[:8000, 5])                  # the lap's IMU is at the CG (no lever arm)
+        far, near = ay > 1.6 * R, ay < 0.9 * R
+        assert far.sum() > 100 and near.sum() > 100, backend
+        np.testing.assert_allclose(runs["range"][far], runs["desc"][far], rtol=1e-9)
+        np.testing.assert_allclose(runs["range"][near], runs["cal"][near], rtol=1e-9)
+        assert np.abs(runs["cal"][far] - runs["desc"][far]).max() > 50.0

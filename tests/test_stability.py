@@ -5,8 +5,9 @@ import numpy as np
 import pytest
 
 from rt.estimation.models import G_MPS2
-from rt.stability.mapping import (FEATURES, Chassis, ImuLever, MappingConfig, NormalForceMapping, acc_at_cg,
-                                  body_roll_rad, features, static_loads, tyre_roll_rad)
+from rt.stability.mapping import (CAL_BLEND_SPAN, FEATURES, Chassis, ImuLever, MappingConfig, NormalForceMapping,
+                                  acc_at_cg, body_roll_rad, calibration_weight, features, static_loads,
+                                  tyre_roll_rad)
 from rt.stability.warnings import Level, StabilityConfig, StabilityMonitor
 
 L, B, MU = 2.794, 1.486, (125.0, 125.0, 125.0, 125.0)
@@ -141,6 +142,49 @@ def test_the_tyres_roll_joins_the_body_roll_of_the_gravity_term():
         share = np.array([-(L - a), L - a, -a, a]) * m / (L * B)
         np.testing.assert_allclose(got - base, coef[:, ib] * share * G_MPS2 * phi_t, rtol=1e-9, atol=1e-9)
         assert abs(phi_t) > 1e-4
+
+
+def test_beyond_the_calibrations_lateral_range_the_description_takes_over():
+    """A calibration knows only the |ay| its training drives reached: up to that range the map is
+    the calibrated coefficients' feature product, from (1 + CAL_BLEND_SPAN) x the range the
+    description's, linearly between (the blend of the two coefficient sets, so the tyres' roll
+    term, which depends on the coefficients, blends with them); no range: the calibration
+    everywhere.  A range needs the description's coefficients."""
+    R = 3.0
+    assert calibration_weight(2.9, R) == 1.0 and calibration_weight(-R * (1 + CAL_BLEND_SPAN), R) == 0.0
+    assert calibration_weight(R * (1 + CAL_BLEND_SPAN / 2), R) == pytest.approx(0.5)
+    np.testing.assert_array_equal(calibration_weight(np.array([0.0, 9.0, -9.0]), 0.0), [1.0, 1.0, 1.0])
+    rng = np.random.default_rng(5)
+    coef, prior = rng.normal(size=(4, len(FEATURES))), rng.normal(size=(4, len(FEATURES)))
+    coef[:, FEATURES.index("body_roll")] = -rng.uniform(0.1, 0.6, 4)
+    prior[:, FEATURES.index("body_roll")] = -rng.uniform(0.1, 0.6, 4)
+    rows = lambda c: tuple(map(tuple, c))
+    with pytest.raises(ValueError, match="needs prior_coef"):
+        MappingConfig(coef=rows(coef), ay_range_mps2=R).validate()
+    with pytest.raises(ValueError, match="ay_range_mps2"):
+        MappingConfig(coef=rows(coef), ay_range_mps2=-1.0, prior_coef=rows(prior)).validate()
+    cfg = MappingConfig(coef=rows(coef), ay_range_mps2=R, prior_coef=rows(prior)).validate()
+    for kt in (0.0, 260000.0):
+        m = NormalForceMapping(cfg, L, B, MU, tyre_rate_Npm=kt)
+        phi = np.zeros((4, len(FEATURES)))
+        seen = set()
+        for ay in (0.5, -2.9, 3.2, -3.7, 4.2, -4.5, 6.0, -9.0):
+            sf, azu, d = rng.normal(5000, 500, 4), rng.normal(9.8, 1, 4), rng.normal(0, 0.02, 4)
+            ax, r = rng.normal(0, 2), rng.normal(0, 0.3)
+            got = m.map(sf, azu, d, ax, ay, 1900.0, 1.3, 0.75, 0.001, r).copy()
+            w = calibration_weight(ay, R)
+            seen.add(float(w) if w in (0.0, 1.0) else "between")
+            blended = prior + w * (coef - prior)
+            if kt:                   # the tyres' roll: the fixed point of the blended coefficients
+                features(sf, azu, d, ax, ay, 1900.0, 1.3, 0.75, L, B, cfg.h_s_m, phi, m._vel, m._racc, MU, None,
+                         tyre_roll_rad(got, 1900.0, 1.3, 0.75, L, B, MU, kt))
+                np.testing.assert_allclose(got, (phi * blended).sum(axis=1), rtol=1e-12)
+            else:
+                features(sf, azu, d, ax, ay, 1900.0, 1.3, 0.75, L, B, cfg.h_s_m, phi, m._vel, m._racc, MU)
+                np.testing.assert_allclose(got, (phi * blended).sum(axis=1), rtol=1e-12)
+                if w == 1.0:
+                    assert not np.allclose(got, (phi * prior).sum(axis=1))
+        assert seen == {0.0, 1.0, "between"}
 
 
 def test_static_loads_sum_to_the_weight_and_follow_the_cg():

@@ -70,6 +70,9 @@ N_FEATURES = len(FEATURES)
 # is refused (rt calibrate --max-error, its validate(), rt fleet analyze, the hold-out tool)
 VALIDATION_MAX_ERROR_PCT = 3.0
 FRICTION_VEL_MPS = 0.02          # tanh scale of the strut-velocity friction feature
+#: beyond its training drives' lateral range (MappingConfig.ay_range_mps2) a calibration hands
+#: over to the description: fully at (1 + CAL_BLEND_SPAN) x the range (calibration_weight)
+CAL_BLEND_SPAN = 0.5
 # the strut-velocity filter (NormalForceMapping.strut_velocity): the complementary filter's time
 # constant with both accelerometers, and the displacement rate's low-pass without them
 STRUT_VEL_TAU_S = 0.13
@@ -206,6 +209,16 @@ def tyre_roll_rad(force_N, sprung_mass_kg: float, a_m: float, l_m: float, wheelb
     return 0.5 * ((force_N[1] - force_N[0] - ds_f) + (force_N[3] - force_N[2] - ds_r)) / (B * tyre_rate_Npm)
 
 
+def calibration_weight(ay_mps2, ay_range_mps2: float):
+    """The calibration's share of the mapping's coefficients at this lateral acceleration (at the
+    CG), the description's the rest: 1 within the training drives' range, falling linearly to 0
+    at (1 + CAL_BLEND_SPAN) x the range (a fit has no evidence beyond what it was fitted on);
+    1 everywhere for a range of 0 (none recorded).  Scalars or arrays."""
+    if not ay_range_mps2 > 0:
+        return np.ones_like(ay_mps2, dtype=float) if np.ndim(ay_mps2) else 1.0
+    return np.clip(1.0 - (np.abs(ay_mps2) - ay_range_mps2) / (CAL_BLEND_SPAN * ay_range_mps2), 0.0, 1.0)
+
+
 def bar_rates(chassis: Chassis) -> tuple[float, float, float, float]:
     """Each corner's anti-roll-bar rate (N/m, fl fr rl rr): the bar pushes the body up at a
     corner by ``rate (D_i - D_partner)`` (and the wheel down), beside the strut, so its load
@@ -308,6 +321,11 @@ class MappingConfig:
     #: wheel's normal force takes; nonzero on an axle whose friction the description does not
     #: give (the uncalibrated mapping then uses the estimate); () or zeros: none
     friction_gain: tuple[float, ...] = ()
+    #: a calibration's lateral range: the |ay| (m/s^2, at the CG) its training drives reached
+    #: (rt calibrate: their 99th percentile); beyond it the coefficients return to ``prior_coef``,
+    #: the description's, by calibration_weight.  0: the coefficients everywhere
+    ay_range_mps2: float = 0.0
+    prior_coef: tuple[tuple[float, ...], ...] = ()
 
     @staticmethod
     def physical(chassis: Chassis, wheelbase_m: float, track_m: float,
@@ -342,6 +360,13 @@ class MappingConfig:
             raise ValueError(f"mapping h_s_m = {self.h_s_m}: must be in (0.01, 2) m")
         if len(self.friction_gain) not in (0, 4) or not all(map(math.isfinite, self.friction_gain)):
             raise ValueError(f"mapping friction_gain must be empty or 4 finite numbers, got {self.friction_gain!r}")
+        if not (math.isfinite(self.ay_range_mps2) and 0.0 <= self.ay_range_mps2 <= 100.0):
+            raise ValueError(f"mapping ay_range_mps2 = {self.ay_range_mps2}: must be in [0, 100] m/s^2")
+        pc = np.asarray(self.prior_coef, dtype=float)
+        if self.prior_coef and (pc.shape != (4, N_FEATURES) or not np.all(np.isfinite(pc))):
+            raise ValueError(f"mapping prior_coef must be empty or 4 rows of {N_FEATURES} finite numbers")
+        if self.ay_range_mps2 > 0 and not self.prior_coef:
+            raise ValueError("mapping ay_range_mps2 needs prior_coef: the coefficients beyond the range")
         return self
 
 
@@ -425,6 +450,8 @@ class NormalForceMapping:
         self._tmp = np.zeros((4, N_FEATURES))
         self._ones = np.ones(N_FEATURES)
         self._coef_rows = [list(map(float, row)) for row in self.coef]
+        self._ay_range = float(config.ay_range_mps2)
+        self._prior_rows = [list(map(float, row)) for row in config.prior_coef] if self._ay_range > 0 else None
         self.friction_gain = tuple(float(g) for g in (config.friction_gain or (0.0,) * 4))
         self._prev_d = np.zeros(4)
         self._dv = np.zeros(4)
@@ -548,6 +575,11 @@ class NormalForceMapping:
             tw = (0.0, 0.0, 0.0, 0.0)
         out = self.result.force_N
         C = self._coef_rows
+        R = self._ay_range
+        if R > 0.0 and abs(ay_mps2) > R:     # beyond the calibration's range: toward the description
+            w = 1.0 - (abs(ay_mps2) - R) / (CAL_BLEND_SPAN * R)           # calibration_weight
+            w = w if w > 0.0 else 0.0
+            C = [[p + w * (c - p) for c, p in zip(rc, rp)] for rc, rp in zip(C, self._prior_rows)]
         ul = self._ulat
         fg = self.friction_gain
         ff = friction_force_N if friction_force_N is not None else (0.0, 0.0, 0.0, 0.0)

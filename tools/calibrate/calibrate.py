@@ -23,7 +23,9 @@ import numpy as np
 from rt.config import ConfigError, ControllerConfig, load_config, vehicle_from_sidecar
 from rt.logio import CORNERS, LogError, read_log
 from rt.pipeline import Pipeline
-from rt.stability.mapping import FEATURES, N_FEATURES, VALIDATION_MAX_ERROR_PCT, MappingConfig, features, tyre_roll_rad
+from rt.estimation.models import G_MPS2
+from rt.stability.mapping import (CAL_BLEND_SPAN, FEATURES, N_FEATURES, VALIDATION_MAX_ERROR_PCT, MappingConfig,
+                                  calibration_weight, features, tyre_roll_rad)
 
 WARMUP_S = 10.0
 
@@ -181,8 +183,39 @@ def fit(X: np.ndarray, Y: np.ndarray, prior: np.ndarray | None = None) -> Fit:
     return Fit(coef, excited, shrink, vif, cond)
 
 
-def errors(X: np.ndarray, Y: np.ndarray, S: np.ndarray, coef: np.ndarray) -> dict:
+#: the share of the training samples whose |ay| sets a calibration's lateral range (percentile)
+RANGE_PERCENTILE = 99.0
+
+
+def lateral_acceleration(X: np.ndarray, S: np.ndarray, track_m: float, unsprung_mass_kg) -> np.ndarray:
+    """Each sample's ay at the CG (m/s^2) from its features, as the step had it: the front-left
+    and rear-left roll features (shares b and a) sum to ``-m ay / B``, the static loads to
+    ``g (m + m_u)`` (refreshed at 10 Hz: the mass, and so this ay, within a few tenths of a
+    percent of the step's)."""
+    ir = FEATURES.index("roll")
+    m = S.sum(axis=1) / G_MPS2 - float(sum(unsprung_mass_kg))
+    return -track_m * (X[:, 0, ir] + X[:, 2, ir]) / m
+
+
+def lateral_range(X: np.ndarray, S: np.ndarray, track_m: float, unsprung_mass_kg) -> float:
+    """A calibration's lateral range: the RANGE_PERCENTILE of the training samples' |ay|."""
+    return float(np.percentile(np.abs(lateral_acceleration(X, S, track_m, unsprung_mass_kg)), RANGE_PERCENTILE))
+
+
+def predict(X: np.ndarray, coef: np.ndarray, prior: np.ndarray | None = None, ay: np.ndarray | None = None,
+            ay_range_mps2: float = 0.0) -> np.ndarray:
+    """The mapped forces (k, 4) as the step maps them: beyond ``ay_range_mps2`` the coefficients
+    go toward ``prior`` (calibration_weight)."""
     pred = np.einsum("kif,if->ki", X, coef)
+    if prior is not None and ay is not None and ay_range_mps2 > 0:
+        w = calibration_weight(ay, ay_range_mps2)[:, None]
+        pred = w * pred + (1.0 - w) * np.einsum("kif,if->ki", X, prior)
+    return pred
+
+
+def errors(X: np.ndarray, Y: np.ndarray, S: np.ndarray, coef: np.ndarray, prior: np.ndarray | None = None,
+           ay: np.ndarray | None = None, ay_range_mps2: float = 0.0) -> dict:
+    pred = predict(X, coef, prior, ay, ay_range_mps2)
     e = pred - Y
     rms = np.sqrt(np.mean(e ** 2, axis=0))
     static = np.median(S, axis=0)
@@ -191,13 +224,17 @@ def errors(X: np.ndarray, Y: np.ndarray, S: np.ndarray, coef: np.ndarray) -> dic
 
 def validate(log, config: ControllerConfig, coef: np.ndarray, prior: np.ndarray,
              max_error_pct: float = VALIDATION_MAX_ERROR_PCT,
-             train_err: dict | None = None, every: int = 5) -> tuple[dict, dict, list[str]]:
-    """A calibration's validation on one drive: its errors, the description's (``prior``)
-    errors, and the reasons ``rt calibrate`` would refuse it for (empty: it holds).  The rules:
-    a wheel above ``max_error_pct`` % of static; more than 3x its training error (when
-    ``train_err`` is known) and above 1 %; worse than the uncalibrated description."""
+             train_err: dict | None = None, every: int = 5,
+             ay_range_mps2: float = 0.0) -> tuple[dict, dict, list[str]]:
+    """A calibration's validation on one drive: its errors (as the step maps them, toward the
+    description beyond ``ay_range_mps2``), the description's (``prior``) errors, and the reasons
+    ``rt calibrate`` would refuse it for (empty: it holds).  The rules: a wheel above
+    ``max_error_pct`` % of static; more than 3x its training error (when ``train_err`` is known)
+    and above 1 %; worse than the uncalibrated description."""
     X, Y, S, _, _ = collect(log, config, every)
-    ev, e0 = errors(X, Y, S, coef), errors(X, Y, S, prior)
+    veh = config.vehicle
+    ay = lateral_acceleration(X, S, veh.track_m, veh.unsprung_mass_kg)
+    ev, e0 = errors(X, Y, S, coef, prior, ay, ay_range_mps2), errors(X, Y, S, prior)
     reasons = []
     for i, c in enumerate(CORNERS):
         pv, p0 = ev["rms_pct_static"][i], e0["rms_pct_static"][i]
@@ -243,7 +280,7 @@ def _table(name: str, err: dict) -> str:
 
 
 def write_toml(path: Path, cfg: ControllerConfig, coef: np.ndarray, pipe: Pipeline, source: str,
-               validated: bool = True) -> None:
+               validated: bool = True, ay_range_mps2: float = 0.0) -> None:
     veh = cfg.vehicle
     est = pipe.estimator.result
     lines = [
@@ -276,6 +313,9 @@ def write_toml(path: Path, cfg: ControllerConfig, coef: np.ndarray, pipe: Pipeli
         f'source = "{source}"',
         f"validated = {'true' if validated else 'false'}",
         f"h_s_m = {cfg.mapping.h_s_m!r}",
+        "# the training drives' lateral range (|ay| at the CG, m/s^2): beyond it the mapping returns to the",
+        f"# [vehicle] description's coefficients, fully at {1 + CAL_BLEND_SPAN:g} x",
+        f"ay_range_mps2 = {ay_range_mps2:.4g}",
     ]
     for i, c in enumerate(CORNERS):
         lines.append(f"[calibration.{c}]")
@@ -331,7 +371,11 @@ def run(args: argparse.Namespace) -> int:
         f = fit(X, Y, prior)
         names = ", ".join(log.path.name for log in logs)
         train_err = errors(X, Y, S, f.coef)
+        veh = cfg.vehicle
+        ay_range = lateral_range(X, S, veh.track_m, veh.unsprung_mass_kg)
         print(_table(f"training: {names} ({X.shape[0]} samples)", train_err))
+        print(f"lateral range of the training drives: |ay| <= {ay_range:.2f} m/s^2 ({RANGE_PERCENTILE:g}th percentile); "
+              f"beyond it the mapping returns to the vehicle description, fully at {(1 + CAL_BLEND_SPAN) * ay_range:.2f}")
         print(excitation_table(f))
         reasons = []
         missing = not_excited(f, REQUIRED)
@@ -344,7 +388,7 @@ def run(args: argparse.Namespace) -> int:
                 f"{n} (needs {EXCITE_HINT[n]})" for n in held))
         for v in args.validate:
             vlog = read_log(v)
-            ev, e0, why = validate(vlog, cfg, f.coef, prior, args.max_error, train_err, args.every)
+            ev, e0, why = validate(vlog, cfg, f.coef, prior, args.max_error, train_err, args.every, ay_range)
             print(_table(f"validation: {vlog.path.name}", ev))
             print("  uncalibrated (vehicle description): RMS % static "
                   + ", ".join(f"{c} {x:.2f}" for c, x in zip(CORNERS, e0["rms_pct_static"])))
@@ -356,7 +400,7 @@ def run(args: argparse.Namespace) -> int:
                 print(f"rt calibrate: nothing written to {out} (--force writes it marked validated = false)",
                       file=sys.stderr)
                 return 1
-        write_toml(out, cfg, f.coef, pipe, names, validated=not reasons)
+        write_toml(out, cfg, f.coef, pipe, names, validated=not reasons, ay_range_mps2=ay_range)
         load_config(out)                       # what we wrote must load
         print(f"wrote {out}" + (" (validated = false: refused, written because of --force)" if reasons else ""))
     except (LogError, ConfigError, ValueError) as e:

@@ -155,7 +155,7 @@ def _validate(log, toml: str, max_error_pct: float) -> dict[str, Any]:
     desc = ControllerConfig(vehicle=cc.vehicle)
     try:
         ev, e0, why = cal.validate(log, desc, np.asarray(cc.mapping.coef), np.asarray(cc.vehicle.mapping().coef),
-                                   max_error_pct)
+                                   max_error_pct, ay_range_mps2=cc.mapping.ay_range_mps2)
     except LogError as e:                        # too short, no wheel-force truth: the analysis still stands
         return {"toml": str(toml), "validated_when_written": cc.mapping.calibrated, "rms_pct_static": None,
                 "uncalibrated_pct_static": None, "refused": [], "not_validated": str(e)}

@@ -102,11 +102,12 @@ def _vehicle(vehicle: str, out_dir: pathlib.Path, ttl_model: str) -> dict:
     # rt calibrate's own refusal rules (identified; validation within 3 %, not far above training,
     # not worse than the description); the calibration is scored either way, and the table says
     refused = [f"not identified: {n}" for n in cal.not_excited(f, cal.REQUIRED)]
-    ev, _, why = cal.validate(val, desc, f.coef, prior, train_err=cal.errors(X, Y, S, f.coef))
+    ay_range = cal.lateral_range(X, S, desc.vehicle.track_m, desc.vehicle.unsprung_mass_kg)
+    ev, _, why = cal.validate(val, desc, f.coef, prior, train_err=cal.errors(X, Y, S, f.coef), ay_range_mps2=ay_range)
     refused += why
     validated = not refused
     path = out_dir / f"{vehicle}.toml"
-    cal.write_toml(path, desc, f.coef, pipe, train.path.name, validated=validated)
+    cal.write_toml(path, desc, f.coef, pipe, train.path.name, validated=validated, ay_range_mps2=ay_range)
     calibrated = dataclasses.replace(load_config(path), stability=stab)
     rows = []
     for maneuver, seed in DRIVES:
