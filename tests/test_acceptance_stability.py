@@ -12,7 +12,7 @@ import pytest
 from rt.config import ControllerConfig, load_config, vehicle_from_sidecar
 from rt.logio import DriveLog
 from rt.tools.analysis.analyze import analyze
-from rt.tools.calibrate.calibrate import collect, errors, fit, lateral_range, write_toml
+from rt.tools.calibrate.calibrate import collect, errors, fit, lateral_acceleration, lateral_range, write_toml
 from rt.tools.sim.maneuvers import MANEUVERS
 from rt.tools.sim.simulator import simulate
 from rt.tools.sim.vehicle import load_vehicle
@@ -41,7 +41,9 @@ def _scores(log, cfg):
 
 def _pct_static(log, cfg, record_property, name):
     X, Y, S, _, _ = collect(log, cfg, every=5)
-    e = errors(X, Y, S, np.asarray(cfg.mapping.coef))
+    mp, veh = cfg.mapping, cfg.vehicle          # as the step maps: the description's beyond the range
+    e = errors(X, Y, S, np.asarray(mp.coef), np.asarray(mp.prior_coef or mp.coef),
+               lateral_acceleration(X, S, veh.track_m, veh.unsprung_mass_kg), mp.ay_range_mps2)
     record_property(f"{name}_nf_rms_pct", [round(float(v), 2) for v in e["rms_pct_static"]])
     print(name, "normal-force RMS % of static:", np.round(e["rms_pct_static"], 2), "N:", np.round(e["rms_N"]))
     return e["rms_pct_static"]
@@ -98,6 +100,21 @@ def test_no_false_rollover_warnings_in_general_driving(calibrated, maneuver):
     assert w["first_warning_s"] is None and w["first_critical_s"] is None
     if maneuver == "urban":
         assert w["first_caution_s"] is None
+
+
+def test_the_lap_calibration_holds_the_ramp_to_lift_beyond_its_lateral_range(calibrated, record_property):
+    """The lap it was fitted on peaks at |LTR| 0.73, the ramp goes to the lift: beyond the lap's
+    |ay| the map hands back to the description (ay_range_mps2), and the ramp stays within 2 % of
+    static to the lift, unloaded and +250 kg (2.37 / 2.90 % with the lap's coefficients
+    everywhere). These seeds informed the range's percentile and span: a regression guard."""
+    from rt.tools.holdout import holdout as ho
+
+    assert calibrated.mapping.ay_range_mps2 > 0
+    for loaded in (False, True):
+        r = ho.score_drive(ho._log("defender", "ramp-to-lift", 1, loaded), calibrated)
+        record_property(f"ramp{'_loaded' if loaded else ''}_nf_rms_pct", r["nf_rms_pct"])
+        assert r["lift_s"] is not None
+        assert max(r["nf_rms_pct"]) <= 2.0, (loaded, r["nf_rms_pct"])
 
 
 @pytest.mark.parametrize("maneuver", ["fishhook", "ramp-to-lift"])

@@ -64,6 +64,9 @@ def test_an_axle_without_an_anti_roll_bar_keeps_none():
     np.testing.assert_array_equal(f.coef[2:, ja], 0.0)
     assert f.excited[:2, ja].all() and not f.excited[2:, ja].any()
     np.testing.assert_allclose(f.coef[:2, ja], 24000.0, rtol=0.02)
+    # and rt calibrate says why it is held: none described, not a drive that would excite it
+    from rt.tools.calibrate.calibrate import _held_reason
+    assert _held_reason("arb", f, prior) == "arb (none described on rl rr: kept at 0)"
 
 
 def test_a_steady_cornering_calibration_is_refused_with_the_reason(tmp_path, capsys):

@@ -267,6 +267,18 @@ def excitation_table(f: Fit) -> str:
     return "\n".join(lines)
 
 
+def _held_reason(name: str, f: Fit, prior: np.ndarray) -> str:
+    """Why a feature stayed at the description: the drive that would excite it, or, on wheels
+    whose prior has no spread (a barless axle's ``arb``), that the description has none."""
+    j = FEATURES.index(name)
+    fixed = [c for i, c in enumerate(CORNERS) if not f.excited[i, j] and prior_std(prior)[i, j] == 0.0]
+    unexcited = [c for i, c in enumerate(CORNERS) if not f.excited[i, j] and c not in fixed]
+    parts = [f"needs {EXCITE_HINT[name]}"] if unexcited else []
+    if fixed:
+        parts.append(f"none described on {' '.join(fixed)}: kept at {prior[CORNERS.index(fixed[0]), j]:g}")
+    return f"{name} ({'; '.join(parts)})"
+
+
 def not_excited(f: Fit, names=FEATURES) -> list[str]:
     return [n for j, n in enumerate(FEATURES) if n in names and n not in NOT_FITTED and not f.excited[:, j].all()]
 
@@ -385,7 +397,7 @@ def run(args: argparse.Namespace) -> int:
         held = [n for n in not_excited(f) if n not in missing]
         if held:
             print("held at the vehicle description (not excited): " + "; ".join(
-                f"{n} (needs {EXCITE_HINT[n]})" for n in held))
+                _held_reason(n, f, prior) for n in held))
         for v in args.validate:
             vlog = read_log(v)
             ev, e0, why = validate(vlog, cfg, f.coef, prior, args.max_error, train_err, args.every, ay_range)
