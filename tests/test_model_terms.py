@@ -48,3 +48,29 @@ def test_fixed_inertia_terms_are_held_and_the_friction_truth_is_read_per_corner(
     got = friction_truth(types.SimpleNamespace(columns=cols))
     assert got == pytest.approx({"f_fl": 100.0, "f_fr": 120.0, "f_rl": 140.0, "f_rr": 160.0}, rel=0.03)
     assert friction_truth(types.SimpleNamespace(columns={})) == {}
+
+
+def test_the_dynamic_index_studys_body_is_the_one_four_masses_at_the_struts_describe():
+    """tools/experiments/dynamic_index.py: its index-1 body has the inertias of four point masses at
+    the struts that carry the body's mass at its CG (what HFLTM's corner masses assume), its other
+    variants only the friction changed, and each model row the number of parameters it names."""
+    from rt.config import MODEL_TERMS
+    from rt.estimation import hfltm_config
+    from rt.tools.experiments.dynamic_index import MODELS, index_one, variants
+    from rt.tools.sim.vehicle import load_vehicle
+
+    v = load_vehicle()
+    m, s, y_cg = v.sprung_mass_kg, v.suspension.spring_track_m, v.track_m / 2 - v.l_m
+    left = (s / 2 + y_cg) / s                           # the left struts' share: the masses' CG at y_cg
+    ys = np.array([s / 2, -s / 2, s / 2, -s / 2]) - y_cg
+    xs = np.array([v.a_m, v.a_m, -v.b_m, -v.b_m])
+    mc = m * np.array([v.b_m * left, v.b_m * (1 - left), v.a_m * left, v.a_m * (1 - left)]) / v.wheelbase_m
+    assert mc @ ys == pytest.approx(0.0, abs=1e-9) and mc @ xs == pytest.approx(0.0, abs=1e-9)
+    one = index_one(v)
+    assert one.roll_inertia_kgm2 == pytest.approx(mc @ ys ** 2, rel=1e-12)
+    assert one.pitch_inertia_kgm2 == pytest.approx(mc @ xs ** 2, rel=1e-12)
+    vs = list(variants(v).values())
+    assert [x.suspension.friction_N for x in vs] == [v.suspension.friction_N, 0.0] * 2
+    assert vs[0] == v and vs[2] == one
+    sizes = [len(hfltm_config("sqrt", **dict(MODEL_TERMS["sqrt"], **t)).prior_mean) for t in MODELS.values()]
+    assert sizes == [9, 12, 16, 17]
