@@ -430,6 +430,7 @@ class NormalForceMapping:
         self.config = config.validate()
         #: the tyres' roll per newton of right-minus-left load (tyre_roll_rad): 1 / (2 B k_t) per axle
         self.tyre_roll_gain = 0.5 / (track_m * tyre_rate_Npm) if tyre_rate_Npm > 0 else 0.0
+        self.tyre_rate_Npm = float(tyre_rate_Npm)
         self.lever = ImuLever(track_front_m=track_m, track_rear_m=track_m) if lever is None else lever
         #: the struts' (and strut-top accelerometers') spacing per axle: body roll from the displacements
         self.strut_track = (self.lever.track_front_m, self.lever.track_rear_m)
@@ -577,8 +578,7 @@ class NormalForceMapping:
         C = self._coef_rows
         R = self._ay_range
         if R > 0.0 and abs(ay_mps2) > R:     # beyond the calibration's range: toward the description
-            w = 1.0 - (abs(ay_mps2) - R) / (CAL_BLEND_SPAN * R)           # calibration_weight
-            w = w if w > 0.0 else 0.0
+            w = float(calibration_weight(ay_mps2, R))
             C = [[p + w * (c - p) for c, p in zip(rc, rp)] for rc, rp in zip(C, self._prior_rows)]
         ul = self._ulat
         fg = self.friction_gain
@@ -595,10 +595,7 @@ class NormalForceMapping:
         if tg:
             # the tyres' roll from these forces adds to the body roll of the gravity term, whose
             # force moves the roll in turn: phi_t = phi_0 + kappa phi_t, solved (kappa ~ -0.02)
-            mu = self.unsprung
-            kd = G_MPS2 * k * (2.0 * l_m - B)
-            phi0 = tg * ((out[1] - out[0] - kd * b - G_MPS2 * (mu[1] - mu[0]))
-                         + (out[3] - out[2] - kd * a_m - G_MPS2 * (mu[3] - mu[2])))
+            phi0 = tyre_roll_rad(out, m, a_m, l_m, L, B, self.unsprung, self.tyre_rate_Npm)
             gk = [C[i][10] * share[i] * G_MPS2 for i in range(4)]
             den = 1.0 - tg * (gk[1] - gk[0] + gk[3] - gk[2])
             if den > 0.5:              # always, for a tyre rate in its range; else no term
