@@ -13,6 +13,7 @@ import math
 import json
 import os
 import pathlib
+import signal
 import socket
 import subprocess
 import sys
@@ -27,7 +28,7 @@ from rt.diag_schema import KINDS, SCHEMA_VERSION, decode, encode, field_codes
 from rt.diagnostics import Diagnostics, DiagError, config_digest
 from rt.drivers.codec import Codec
 from rt.logio import read_log
-from rt.runtime import Controller
+from rt.runtime import Controller, LoopStats
 from rt.tools.replay.encode import encode_log
 from rt.tools.replay.lockstep import run_lockstep
 from rt.tools.ports import free_tcp_port
@@ -236,6 +237,7 @@ import sys, time, zenoh, json
 c = zenoh.Config()
 c.insert_json5("mode", '"peer"'); c.insert_json5("scouting/multicast/enabled", "false")
 c.insert_json5("connect/endpoints", json.dumps([sys.argv[1]])); c.insert_json5("listen/endpoints", "[]")
+c.insert_json5("transport/link/tcp", '{so_rcvbuf: 4096}')
 s = zenoh.open(c)
 n = [0]
 def slow(sample):
@@ -243,47 +245,98 @@ def slow(sample):
     time.sleep(0.010)          # 10 ms per sample: far slower than the 150 samples/s published
 sub = s.declare_subscriber("rt/**", slow)
 print("ready", flush=True)
-time.sleep(float(sys.argv[2]))
+sys.stdin.read()               # until the test closes our stdin
 print(n[0], flush=True)
 import os
 os._exit(0)                    # closing a session with a callback backlog waits for the backlog
 """
 
 
-def _run_realtime(ctrl, seconds):
-    ctrl.run(seconds)
+def _held_up(ctrl, seconds):
+    """What says the loop was held up in one window: fewer than 90 % of its ticks (the
+    watchdog's criterion, rt/service.py) or a p99 lateness above the GIL's 5 ms switch
+    interval, which any Python callback holding the loop would show."""
     st = ctrl.stats
-    # held up = deadlines missed or met late: at least 90 % of the ticks (the watchdog's
-    # criterion, rt/service.py) and a p99 lateness below the GIL's 5 ms switch interval,
-    # which any Python callback holding the loop would show
-    assert st.ticks >= 0.9 * seconds * ctrl.config.loop.rate_hz, (st.ticks, st.skipped_ticks)
     late_us = st.percentiles()["lateness_p99_us"]
-    assert late_us < 5000.0, late_us
-    return st
+    why = []
+    if st.ticks < 0.9 * seconds * ctrl.config.loop.rate_hz:
+        why.append(f"ticks {st.ticks} (skipped {st.skipped_ticks})")
+    if late_us >= 5000.0:
+        why.append(f"lateness p99 {late_us:.0f} us")
+    return why
 
 
-def test_slow_subscriber_in_another_process_does_not_hold_the_loop():
+def _run_realtime(ctrl, seconds, windows=3):
+    """Run the loop in windows of ``seconds`` until one is not held up; fail if none.
+
+    A hold that the code causes on every tick is in every window; a pause of the machine
+    is not: CI once ran the host tests at half this VM's speed and one 4 s window lost 938
+    ticks (max lateness 0.30 s) with nothing holding the loop.  A hold that comes once (a
+    put that blocks) is for the caller to judge over the whole run."""
+    tried = []
+    for _ in range(windows):
+        ctrl.stats = LoopStats()
+        ctrl.run(seconds)
+        why = _held_up(ctrl, seconds)
+        if not why:
+            return ctrl.stats
+        tried.append(why)
+    pytest.fail(f"held up in each of {windows} windows of {seconds} s: {tried}")
+
+
+def _small_buffers(monkeypatch):
+    """The controller's zenoh with small send buffers (a 4 KiB socket, 1 KiB batches), so
+    that a subscriber which stops reading fills them within a second instead of the minutes
+    the default megabytes take at diagnostics' 30 kB/s: measured with BLOCK, the first put
+    then froze for 5 s after 0.4 s; with DROP the worst put was 1.3 ms."""
+    import rt.diagnostics as rd
+    orig = rd.zenoh_config
+
+    def small(cfg, listen=True):
+        c = orig(cfg, listen)
+        c.insert_json5("transport/link/tcp", "{so_sndbuf: 4096}")
+        c.insert_json5("transport/link/tx/batch_size", "1024")
+        return c
+    monkeypatch.setattr(rd, "zenoh_config", small)
+
+
+@pytest.mark.parametrize("subscriber", ["slow", "frozen"])
+def test_slow_subscriber_in_another_process_does_not_hold_the_loop(subscriber, monkeypatch):
+    """A subscriber in another process that takes 10 ms a sample (issue 7), or that stops
+    reading altogether (kill -STOP: a laptop suspended while subscribed)."""
+    _small_buffers(monkeypatch)
     port = free_tcp_port()
     dcfg = DiagConfig(enabled=True, vehicle_id="slow", listen=(f"tcp/127.0.0.1:{port}",))
     ctrl = _controller(dcfg)
     diag = Diagnostics(dcfg, ctrl)
     diag.start()
     ctrl.diag = diag
-    sub = subprocess.Popen([sys.executable, "-c", SLOW_SUB, f"tcp/127.0.0.1:{port}", "6"], stdout=subprocess.PIPE,
-                           text=True, env=ENV)
+    sub = subprocess.Popen([sys.executable, "-c", SLOW_SUB, f"tcp/127.0.0.1:{port}"], stdin=subprocess.PIPE,
+                           stdout=subprocess.PIPE, text=True, env=ENV)
     assert sub.stdout.readline().strip() == "ready"
     time.sleep(0.5)
-    st = _run_realtime(ctrl, 4.0)
-    got = int(sub.stdout.readline())
-    sub.wait(timeout=30)
+    if subscriber == "frozen":
+        os.kill(sub.pid, signal.SIGSTOP)
+    t0 = time.monotonic()
+    try:
+        _run_realtime(ctrl, 4.0)
+    finally:
+        ran_ms = (time.monotonic() - t0) * 1e3
+        if subscriber == "frozen":
+            os.kill(sub.pid, signal.SIGCONT)
+        sub.stdin.close()
+        got = int(sub.stdout.readline() or -1)
+        sub.wait(timeout=30)
+        diag.close()
+        ctrl.close()
     put_ms = diag.put_ns[:min(diag._np, diag.put_ns.size)] / 1e6
-    diag.close()
-    ctrl.close()
-    assert diag.puts > 400 and got > 50                   # it was publishing, and the subscriber was slow
-    # with BLOCK a slow remote subscriber froze put for 5 s at a time (issue 7); with DROP
-    # the worst put stays far below that.  The bound is loose: this VM pauses for tens of
-    # ms now and then (timing figures are in tools/bench/bench_diag.py, not here)
-    assert put_ms.max() < 250.0 and put_ms.sum() < 0.05 * 4000.0
+    # over the whole run, not per window: with BLOCK the frozen subscriber froze one put for
+    # 5 s (zenoh then closed the link, and the windows after it were fine); with DROP the
+    # worst put stays far below that.  The bound is loose: this VM pauses for tens of ms
+    # now and then (timing figures are in tools/bench/bench_diag.py, not here)
+    assert put_ms.max() < 250.0 and put_ms.sum() < 0.05 * ran_ms, (put_ms.max(), put_ms.sum(), ran_ms)
+    assert diag.puts > 400                                # it was publishing
+    assert got > 50 if subscriber == "slow" else got >= 0  # the slow one was receiving; the frozen one answers
 
 
 def test_missing_router_in_client_mode_is_bounded_and_the_loop_runs():
