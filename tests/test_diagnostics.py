@@ -252,36 +252,42 @@ os._exit(0)                    # closing a session with a callback backlog waits
 """
 
 
-def _held_up(ctrl, seconds):
-    """What says the loop was held up in one window: fewer than 90 % of its ticks (the
-    watchdog's criterion, rt/service.py) or a p99 lateness above the GIL's 5 ms switch
-    interval, which any Python callback holding the loop would show."""
-    st = ctrl.stats
-    late_us = st.percentiles()["lateness_p99_us"]
-    why = []
-    if st.ticks < 0.9 * seconds * ctrl.config.loop.rate_hz:
-        why.append(f"ticks {st.ticks} (skipped {st.skipped_ticks})")
-    if late_us >= 5000.0:
-        why.append(f"lateness p99 {late_us:.0f} us")
-    return why
+def _window(ctrl, seconds, diag):
+    """One window of the loop with ``diag`` as its publisher (None: none): ticks, p99 lateness."""
+    ctrl.diag = diag
+    ctrl.stats = LoopStats()
+    ctrl.run(seconds)
+    return ctrl.stats.ticks, ctrl.stats.percentiles()["lateness_p99_us"]
 
 
-def _run_realtime(ctrl, seconds, windows=3):
-    """Run the loop in windows of ``seconds`` until one is not held up; fail if none.
+def _run_realtime(ctrl, seconds, rounds=3):
+    """Run the loop with its diagnostics until a window shows it was not held up; fail if none.
 
-    A hold that the code causes on every tick is in every window; a pause of the machine
-    is not: CI once ran the host tests at half this VM's speed and one 4 s window lost 938
-    ticks (max lateness 0.30 s) with nothing holding the loop.  A hold that comes once (a
-    put that blocks) is for the caller to judge over the whole run."""
+    Held up: fewer than 90 % of the ticks (the watchdog's criterion, rt/service.py) or a
+    p99 lateness above the GIL's 5 ms switch interval, which any Python callback holding
+    the loop would show.  These are the machine's figures too: CI once ran the host tests at
+    half this VM's speed and a 4 s window lost 938 ticks with nothing holding the loop, and
+    with a VM of the HIL tests running beside it, the loop lost 30-40 % of its ticks with
+    the diagnostics on and off alike.  So a window that misses the bound is compared with
+    one right after it without the diagnostics, on the same machine at the same moment: it
+    passes when it lost at most 10 % of the ticks more and its p99 lateness is within twice
+    that window's.  A hold that the code causes on every tick shows in every round (a
+    20 ms sleep in every 50th tick: 29 % fewer ticks).  A hold that comes once (a put that
+    blocks) is for the caller to judge over the whole run."""
+    diag = ctrl.diag
+    n = seconds * ctrl.config.loop.rate_hz
     tried = []
-    for _ in range(windows):
-        ctrl.stats = LoopStats()
-        ctrl.run(seconds)
-        why = _held_up(ctrl, seconds)
-        if not why:
+    for _ in range(rounds):
+        ticks, late = _window(ctrl, seconds, diag)
+        if ticks >= 0.9 * n and late < 5000.0:
             return ctrl.stats
-        tried.append(why)
-    pytest.fail(f"held up in each of {windows} windows of {seconds} s: {tried}")
+        st = ctrl.stats
+        base_ticks, base_late = _window(ctrl, seconds, None)
+        ctrl.diag = diag
+        if ticks >= base_ticks - 0.1 * n and late < max(5000.0, 2.0 * base_late):
+            return st
+        tried.append(f"ticks {ticks} against {base_ticks} without, p99 lateness {late:.0f} against {base_late:.0f} us")
+    pytest.fail(f"held up in each of {rounds} rounds of {seconds} s windows: {tried}")
 
 
 def _small_buffers(monkeypatch):
