@@ -12,6 +12,7 @@ The VM half (canplayer and rt replay side by side on vcan0) is tests/hil/test_hi
 """
 from __future__ import annotations
 
+import json
 import shutil
 import subprocess
 from pathlib import Path
@@ -131,19 +132,23 @@ def test_play_record_convert_read_back_equals_python_cans_reading(path, tmp_path
     orig = _ref(path)
     span = orig[-1].timestamp - orig[0].timestamp
     speed = max(1.0, span / 0.5)                    # each sample plays in about half a second
-    rec = tmp_path / "rec.log"
+    rec, rep = tmp_path / "rec.log", tmp_path / "report.json"
     rc = main(["replay", str(path), "--fd", "--error-frames", "--record", str(rec), "--speed", f"{speed:g}",
-               "--no-progress"])
+               "--no-progress", "--report-json", str(rep)])
     err = capsys.readouterr().err
     assert rc == 0 and "not_sent" not in err, err
     got, _ = read_messages(rec)
     assert len(got) == len(orig), (len(got), len(orig), err)
-    # the live leg: same frames on the same interfaces, in order, on the replay's timing
+    # the live leg: same frames on the same interfaces, in order, on the replay's timing.  The
+    # record has no schedule origin, so times are taken from the first frame's arrival: a frame
+    # sent on time looks early against it by as much as the first one was late (a CI machine
+    # descheduled the first send 1.5 ms), at most the worst lateness the replay reports
+    first_late = json.loads(rep.read_text())["lateness_max_us"] * 1e-6
     for a, b in zip(orig, got):
         ka, kb = _vs_ref(a, b, path)
         assert ka[1:] == kb[1:], (a, b)
         lag = (b.timestamp - got[0].timestamp) - (a.timestamp - orig[0].timestamp) / speed
-        assert -0.001 < lag < 0.25, (lag, a, b)
+        assert -0.001 - first_late < lag < 0.25, (lag, first_late, a, b)
     # the file legs: every format that holds these kinds, read back to 1 us equal to the record
     for fmt in (".log", ".log.gz", ".asc", ".blf", ".mf4", ".trc", ".csv"):
         if not _carried(fmt.removesuffix(".gz"), got):
