@@ -260,8 +260,9 @@ def _window(ctrl, seconds, diag):
     return ctrl.stats.ticks, ctrl.stats.percentiles()["lateness_p99_us"]
 
 
-def _run_realtime(ctrl, seconds, rounds=3):
+def _run_realtime(ctrl, seconds, rounds=3, diag_s=None):
     """Run the loop with its diagnostics until a window shows it was not held up; fail if none.
+    ``diag_s`` (a list) gets the wall time of each window with the diagnostics on.
 
     Held up: fewer than 90 % of the ticks (the watchdog's criterion, rt/service.py) or a
     p99 lateness above the GIL's 5 ms switch interval, which any Python callback holding
@@ -278,7 +279,10 @@ def _run_realtime(ctrl, seconds, rounds=3):
     n = seconds * ctrl.config.loop.rate_hz
     tried = []
     for _ in range(rounds):
+        t0 = time.monotonic()
         ticks, late = _window(ctrl, seconds, diag)
+        if diag_s is not None:
+            diag_s.append(time.monotonic() - t0)
         if ticks >= 0.9 * n and late < 5000.0:
             return ctrl.stats
         st = ctrl.stats
@@ -323,11 +327,11 @@ def test_slow_subscriber_in_another_process_does_not_hold_the_loop(subscriber, m
     time.sleep(0.5)
     if subscriber == "frozen":
         os.kill(sub.pid, signal.SIGSTOP)
-    t0 = time.monotonic()
+    diag_s = []
     try:
-        _run_realtime(ctrl, 4.0)
+        _run_realtime(ctrl, 4.0, diag_s=diag_s)
     finally:
-        ran_ms = (time.monotonic() - t0) * 1e3
+        ran_ms = sum(diag_s) * 1e3                        # the windows that published
         if subscriber == "frozen":
             os.kill(sub.pid, signal.SIGCONT)
         sub.stdin.close()
@@ -342,7 +346,8 @@ def test_slow_subscriber_in_another_process_does_not_hold_the_loop(subscriber, m
     # now and then (timing figures are in tools/bench/bench_diag.py, not here)
     assert put_ms.max() < 250.0 and put_ms.sum() < 0.05 * ran_ms, (put_ms.max(), put_ms.sum(), ran_ms)
     assert diag.puts > 400                                # it was publishing
-    assert got > 50 if subscriber == "slow" else got >= 0  # the slow one was receiving; the frozen one answers
+    # the slow one was receiving; the frozen one, stopped before the loop published, answers
+    assert got > 50 if subscriber == "slow" else got >= 0
 
 
 def test_missing_router_in_client_mode_is_bounded_and_the_loop_runs():
