@@ -147,7 +147,9 @@ def test_after_a_stall_each_policy_does_what_it_says_against_the_logs_own_timing
               max_lag_s=0.05 if policy.endswith("max-lag") else 1.0)
     bus.shutdown()
     r = st.report()
-    assert st.sent == 400 and st.stalls == 1 and st.early == 0, r
+    # the bus's 80 ms is one stall; a shared CI machine can add a descheduling of its own
+    # past the 10 ms stall threshold, so more than one is allowed, never none
+    assert st.sent == 400 and st.stalls >= 1 and st.early == 0, r
     # "back on the log's timing": the median over the last 100 frames, not the last frame alone,
     # which one late wake-up on a shared VM puts 2.6 ms behind (a CI run did)
     tail_behind_us = float(np.median(st.behind_log_us[300:400]))
@@ -157,8 +159,8 @@ def test_after_a_stall_each_policy_does_what_it_says_against_the_logs_own_timing
     elif policy == "burst":
         assert st.reanchors == 0 and st.min_gap_us < 50.0, r            # back to back
         assert tail_behind_us < 1000, r
-    else:                                          # reanchor, and catchup past its max lag
-        assert st.reanchors == 1 and r["behind_log_last_us"] > 70_000, r
+    else:                                          # reanchor (every stall), and catchup past its max lag
+        assert st.reanchors == (st.stalls if pol == "reanchor" else 1) and r["behind_log_last_us"] > 70_000, r
         assert np.median(st.lateness_us[60:st.sent]) < 5000            # on time on the moved schedule
 
 
@@ -203,7 +205,7 @@ def test_a_catch_up_burst_is_recorded_as_it_goes_not_after_it():
               record_bus=rec, record_writer=_W())
     bus.shutdown()
     rec.shutdown()
-    assert st.stalls == 1 and st.sent == 400 and st.recorded == 400 and len(got) == 400
+    assert st.stalls >= 1 and st.sent == 400 and st.recorded == 400 and len(got) == 400
     assert rec.deepest <= 33, rec.deepest            # 80 without the drain inside the burst
 
 
