@@ -164,6 +164,29 @@ def test_after_a_stall_each_policy_does_what_it_says_against_the_logs_own_timing
         assert np.median(st.lateness_us[60:st.sent]) < 5000            # on time on the moved schedule
 
 
+def test_the_report_gives_the_first_frames_own_delay_which_a_recording_measured_from_it_carries():
+    """A recording has no schedule origin, only the first frame's arrival: the replay
+    reports how late that frame went out against the log (the conformance test's bound),
+    also when the schedule re-anchored on it and its lateness against that reads 0."""
+    t = np.arange(20) * 0.001
+    first = [True]
+
+    def deschedule_first():                         # called before the first frame is due: 30 ms lost
+        if first[0]:
+            first[0] = False
+            time.sleep(0.03)
+        return False
+
+    bus = _StallingBus(stall_at=0, stall_s=0.0)
+    late = play(t, [0x100] * 20, [bytes(8)] * 20, bus, stall_policy="reanchor", stall_s=0.01,
+                stop=deschedule_first).report()
+    on_time = play(t, [0x100] * 20, [bytes(8)] * 20, bus, stall_policy="reanchor", stall_s=0.01).report()
+    bus.shutdown()
+    assert late["behind_log_first_us"] > 29_000 and late["reanchors"] >= 1, late
+    assert late["behind_log_first_us"] <= late["behind_log_last_us"] + 1000, late    # re-anchored on the first
+    assert on_time["behind_log_first_us"] < 10_000, on_time
+
+
 class _Mirror(can.BusABC):
     """A recording socket: every frame the player sends lands in its queue; the deepest the
     queue got between drains is what a kernel receive buffer would have had to hold."""

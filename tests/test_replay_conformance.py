@@ -142,8 +142,8 @@ def test_play_record_convert_read_back_equals_python_cans_reading(path, tmp_path
     # the live leg: same frames on the same interfaces, in order, on the replay's timing.  The
     # record has no schedule origin, so times are taken from the first frame's arrival: a frame
     # sent on time looks early against it by as much as the first one was late (a CI machine
-    # descheduled the first send 1.5 ms), at most the worst lateness the replay reports
-    first_late = json.loads(rep.read_text())["lateness_max_us"] * 1e-6
+    # descheduled the first send 1.5 ms), which the replay reports
+    first_late = json.loads(rep.read_text())["behind_log_first_us"] * 1e-6
     for a, b in zip(orig, got):
         ka, kb = _vs_ref(a, b, path)
         assert ka[1:] == kb[1:], (a, b)

@@ -61,7 +61,8 @@ class PlayStats:
             beh = self.behind_log_us[: self.sent]
             out.update(lateness_p50_us=float(np.percentile(lat, 50)), lateness_p99_us=float(np.percentile(lat, 99)),
                        lateness_max_us=float(lat.max()), behind_log_p50_us=float(np.percentile(beh, 50)),
-                       behind_log_p99_us=float(np.percentile(beh, 99)), behind_log_last_us=float(beh[-1]),
+                       behind_log_p99_us=float(np.percentile(beh, 99)), behind_log_first_us=float(beh[0]),
+                       behind_log_last_us=float(beh[-1]),
                        frames_over_1ms_behind_log=int((beh > 1000.0).sum()))
         if self.errors:
             out["errors"] = dict(self.errors)
