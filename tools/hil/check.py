@@ -28,6 +28,7 @@ class Recording:
     e2e_bad: dict                 # message -> frames whose counter or CRC did not check
     first_warning_s: float | None
     first_lift_s: float
+    judging_from_s: float | None  # after the last INVALID before the first lift (the latch, a drop's end)
     stale: list                   # (t, STALE_INPUTS)
     final_mass_kg: float
     truth_mass_kg: float
@@ -60,9 +61,11 @@ def analyse_recording(bus_log, drive_log) -> Recording:
             bad[r[1]] = bad.get(r[1], 0) + 1
     warn = [t(r) for r in rows if r[1] == "STABILITY" and Level.WARNING <= r[2]["ROLLOVER_LEVEL"] < Level.INVALID]
     mass = [r[2]["SPRUNG_MASS"] for r in rows if r[1] == "ESTIMATES_MASS"]
+    lift = (min(lifts) - float(log.t_s[0])) if lifts else float("inf")
+    invalid = [t(r) for r in rows if r[1] == "STABILITY" and r[2]["ROLLOVER_LEVEL"] == Level.INVALID and t(r) < lift]
     return Recording(
-        n_outputs=len(outs), e2e_bad=bad, first_warning_s=warn[0] if warn else None,
-        first_lift_s=(min(lifts) - float(log.t_s[0])) if lifts else float("inf"),
+        n_outputs=len(outs), e2e_bad=bad, first_warning_s=warn[0] if warn else None, first_lift_s=lift,
+        judging_from_s=invalid[-1] if invalid else None,
         stale=[(t(r), int(r[2]["STALE_INPUTS"])) for r in rows if r[1] == "CONTROLLER_STATUS"],
         final_mass_kg=mass[-1] if mass else float("nan"), truth_mass_kg=float(log.truth()["sprung_mass_kg"]),
         n_sensor_frames=sum(1 for r in rows if r[1] not in OUTPUTS))
@@ -79,7 +82,8 @@ def fishhook_drop_problems(rec: Recording, drop_s: tuple[float, float] = (4.0, 5
     if rec.e2e_bad:
         out.append(f"output frames with a bad counter or CRC: {rec.e2e_bad}")
     if rec.first_warning_s is None or rec.first_warning_s >= rec.first_lift_s - 0.3:
-        out.append(f"first warning {rec.first_warning_s} s, not 0.3 s before the first lift at {rec.first_lift_s} s")
+        out.append(f"first warning {rec.first_warning_s} s, not 0.3 s before the first lift at {rec.first_lift_s} s "
+                   f"(judging from {rec.judging_from_s} s)")
     # margins: the flag needs 30 ms to rise (stale factor) and 3 good frames to clear,
     # and the 10 Hz status frames sample it
     during = [m for t, m in rec.stale if drop_s[0] + 0.2 < t < drop_s[1] - 0.2]
