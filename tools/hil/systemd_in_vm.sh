@@ -78,16 +78,27 @@ grep -q 'diagnostics: zenoh peer on tcp/127.0.0.1:7447' "$OUT/journal.json" || f
 # the stall: the process stops, the pings stop, systemd must restart it
 kill -STOP "$pid1"
 t_stop=$(date +%s)
-for _ in $(seq 1 240); do
+# restarted: the watchdog's 8 s, then the stop (at most TimeoutStopSec's 5 s) and RestartSec's 2 s
+for _ in $(seq 1 60); do
     n=$(systemctl show -p NRestarts --value rt)
-    pid2=$(systemctl show -p MainPID --value rt)
-    [ "$n" -ge 1 ] && [ "$pid2" != "$pid1" ] && [ "$pid2" != 0 ] && [ "$(systemctl is-active rt)" = active ] && break
+    [ "${n:-0}" -ge 1 ] && break
     sleep 1
 done
 t_restart=$(( $(date +%s) - t_stop ))
-[ "${n:-0}" -ge 1 ] || fail "not restarted within 240 s of kill -STOP"
-[ "$(systemctl is-active rt)" = active ] || fail "restarted but not active again"
+[ "${n:-0}" -ge 1 ] || fail "not restarted within 60 s of kill -STOP (WatchdogSec 8 s + TimeoutStopSec 5 s + RestartSec 2 s)"
+# and up again: the new process starts as slowly as the first did under emulation (a
+# fresh-clone run here took 215 s to restart and start again, against the 240 s that were
+# allowed for both), so its bound is the first start's
+lim=$(( 2 * t_ready + 60 ))
+for _ in $(seq 1 "$lim"); do
+    pid2=$(systemctl show -p MainPID --value rt)
+    [ "$pid2" != "$pid1" ] && [ "$pid2" != 0 ] && [ "$(systemctl is-active rt)" = active ] && break
+    sleep 1
+done
+t_up=$(( $(date +%s) - t_stop ))
+[ "$(systemctl is-active rt)" = active ] && [ "$pid2" != "$pid1" ] || \
+    fail "restarted but not active again within $lim s (twice the first start's $t_ready s, plus 60)"
 journalctl -u rt --no-pager | grep -iE "watchdog|timeout" | tail -5
 result=$(systemctl show -p Result --value rt)
 systemctl stop rt
-echo "PASS: READY after ${t_ready} s of boot script; watchdog restart ${t_restart} s after kill -STOP (WatchdogSec 8 s); NRestarts $n; pid $pid1 -> $pid2" | tee "$OUT/result"
+echo "PASS: READY after ${t_ready} s of boot script; watchdog restart ${t_restart} s after kill -STOP (WatchdogSec 8 s), active again after ${t_up} s; NRestarts $n; pid $pid1 -> $pid2" | tee "$OUT/result"
