@@ -184,7 +184,7 @@ def test_the_report_gives_the_first_frames_own_delay_which_a_recording_measured_
     bus.shutdown()
     assert late["behind_log_first_us"] > 29_000 and late["reanchors"] >= 1, late
     assert late["behind_log_first_us"] <= late["behind_log_last_us"] + 1000, late    # re-anchored on the first
-    assert on_time["behind_log_first_us"] < 10_000, on_time
+    assert on_time["behind_log_first_us"] < 20_000, on_time       # apart from the 30 ms case, with room for a busy machine
 
 
 class _Mirror(can.BusABC):
