@@ -37,7 +37,7 @@ from typing import Any
 
 from .estimation import GpcEkfConfig, hfltm_config
 from .stability.mapping import CHASSIS_KEYS, FEATURES, Chassis, MappingConfig
-from .stability.warnings import StabilityConfig
+from .stability.warnings import DEFAULT_CG_HEIGHT_M, StabilityConfig
 
 CORNERS = ("fl", "fr", "rl", "rr")
 #: ``[estimator]`` model keys when unset, per mode: the shipped ``sqrt`` filter estimates the
@@ -69,6 +69,12 @@ class VehicleConfig:
     #: the struts' friction asymmetry, the estimator's friction sign (README "Strut friction"):
     #: compression friction = (1 + strut_friction_asym) x rebound friction; 0: symmetric
     strut_friction_asym: float = 0.0
+    #: the total CG height above the ground, laden as driven (m): the static stability factor,
+    #: the rollover threshold and MARGIN, and the trend's starting LTR/ay gain.  Measure it by
+    #: weighing one axle with the other raised (the axle-lift method, SAE J874) or take it from a
+    #: tilt-table test; not given: rt.stability.warnings.DEFAULT_CG_HEIGHT_M (a Defender 110's),
+    #: and STABILITY.CG_HEIGHT_DEFAULTED says so
+    cg_height_m: float | None = None
     #: the suspension's description for the normal-force mapping: [vehicle] keys of
     #: rt.stability.mapping.CHASSIS_KEYS (each key's unit, default and how to measure it there)
     chassis: Chassis = field(default_factory=Chassis)
@@ -76,6 +82,15 @@ class VehicleConfig:
     def mapping(self) -> MappingConfig:
         """The uncalibrated mapping that follows from this description."""
         return MappingConfig.physical(self.chassis, self.wheelbase_m, self.track_m, self.unsprung_mass_kg)
+
+    @property
+    def cg_height(self) -> float:
+        """The total CG height the stability monitor uses (m): the given one, or the default."""
+        return DEFAULT_CG_HEIGHT_M if self.cg_height_m is None else self.cg_height_m
+
+    @property
+    def cg_height_defaulted(self) -> bool:
+        return self.cg_height_m is None
 
     def aero_pitch_k(self) -> float:
         """The estimator's ``k_aero`` (N s^2/m^2): the load one axle gains (rear) or loses (front)
@@ -88,6 +103,8 @@ class VehicleConfig:
         _range(f"{where}.aero_cda_m2", self.aero_cda_m2, 0.0, 20.0)
         _range(f"{where}.aero_pitch_arm_m", self.aero_pitch_arm_m, -3.0, 5.0)
         _range(f"{where}.strut_friction_asym", self.strut_friction_asym, 0.0, 3.0)
+        if self.cg_height_m is not None:
+            _range(f"{where}.cg_height_m", self.cg_height_m, 0.2, 3.0)
         for c, m in zip(CORNERS, self.unsprung_mass_kg):
             _range(f"{where}.unsprung_mass_kg.{c}", m, 1.0, 2000.0)
         return self
@@ -384,6 +401,9 @@ def load_config(path: str | Path | None = None) -> ControllerConfig:
                               + (f"did you mean [{near}]? " if near else "") + f"known: {', '.join(_SECTIONS)})")
     veh = _vehicle_from(data.get("vehicle", {}), f"{p}: vehicle")
     est = _estimator_from(data.get("estimator", {}), f"{p}: estimator")
+    if isinstance(data.get("stability"), dict) and "cg_height_m" in data["stability"]:
+        raise ConfigError(f"{p}: stability.cg_height_m has moved to [vehicle] cg_height_m (the vehicle's total "
+                          "CG height, which SSF, the threshold and MARGIN use)")
     stab = _dataclass_from(StabilityConfig, data.get("stability", {}), f"{p}: stability")
     mapping = _mapping_from(data.get("calibration"), veh, f"{p}: calibration")
     bus = _typed_from(BusConfig, data.get("bus", {}), f"{p}: bus")

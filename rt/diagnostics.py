@@ -278,6 +278,8 @@ class Diagnostics:
                 "config_digest": self.digest, "config_source": c.config.source, "uptime_s": round(c.uptime_s, 3),
                 "mapping": {"source": c.config.mapping.source, "calibrated": c.config.mapping.calibrated,
                             "defaulted": list(c.config.mapping.defaulted)},
+                "stability": {"cg_height_m": c.config.vehicle.cg_height,
+                              "cg_height_defaulted": c.config.vehicle.cg_height_defaulted},
                 "rate_hz": c.config.loop.rate_hz, "time_scale": c.config.loop.time_scale,
                 "counters": {"ticks": st.ticks, "overruns": st.overruns, "estimator_steps": st.estimator_steps,
                              "frozen_ticks": st.frozen_ticks, "unknown_ids": st.unknown_ids,

@@ -127,9 +127,10 @@ def make_kernel(pipe: "Pipeline"):
     }
     for key in ("caution_ltr", "warning_ltr", "critical_ltr", "caution_ttl_s", "warning_ttl_s",
                 "critical_load_frac", "critical_ttl_s", "ltr_context", "traction_load_frac", "ttl_load_frac",
-                "ltr_hysteresis", "hold_s", "enter_s", "force_filter_hz", "rate_filter_hz", "cg_height_m",
+                "ltr_hysteresis", "hold_s", "enter_s", "force_filter_hz", "rate_filter_hz",
                 "ttl_tau_s", "tyre_mu"):
         spec[key] = float(getattr(scfg, key))
+    spec["cg_height_m"] = float(mon.h)               # the vehicle's (or the default), as the numpy monitor's
     spec["ttl_model"] = TTL_MODELS.index(scfg.ttl_model)
     for key in ("coef", "u", "z", "J", "ema"):
         arr = spec[key]

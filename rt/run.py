@@ -169,6 +169,9 @@ def _run(args, cfg, codec, backend, why, notifier, log, Supervisor) -> int:
              + (f" ({why})" if backend == "numpy" and why != "requested" else "") + "; "
              + "; ".join(f"{k}: {v}" for k, v in rt_report.items())
              + (f"; systemd watchdog {notifier.watchdog_s:g} s" if notifier.watchdog_s else ""))
+    if cfg.vehicle.cg_height_defaulted:
+        log.warning(f"no [vehicle] cg_height_m: SSF, the rollover threshold and MARGIN use {cfg.vehicle.cg_height:g} m, "
+                    "a Defender 110's, not this vehicle's (STABILITY.CG_HEIGHT_DEFAULTED = 1)")
     notifier.ready()
     try:
         ctrl.run(args.duration)

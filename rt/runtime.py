@@ -205,6 +205,8 @@ class Controller:
                                                 or coef[c][fi["arb"]]) else (c,) for c in range(4))
         #: CONTROLLER_STATUS.MAP_UNCALIBRATED
         self._uncalibrated = 0 if self.pipe.mapping.config.calibrated else 1
+        #: STABILITY.CG_HEIGHT_DEFAULTED: MARGIN and the threshold use the default CG height
+        self._cg_defaulted = 1 if config.vehicle.cg_height_defaulted else 0
         self.outputs = {n: _Output(self.codec[n], self.codec[n].cycle_s, ph) for n, ph in OUTPUT_PHASE_S.items()}
         self._fill = {"STABILITY": self._fill_stability, "NORMAL_FORCES": self._fill_forces,
                       "ESTIMATES_MASS": self._fill_mass, "ESTIMATES_GEOMETRY": self._fill_geometry,
@@ -359,7 +361,8 @@ class Controller:
             self._fail_sent = True
         r = self.pipe.result.stability if self._started and not self._tick_failed else None
         if r is None:
-            v[:] = [math.nan, math.nan, math.nan, math.nan, math.nan, int(Level.INVALID), 0, 0, 0, 0]
+            v[:] = [math.nan, math.nan, math.nan, math.nan, math.nan, int(Level.INVALID), 0, 0, 0, 0,
+                    self._cg_defaulted]
             return
         ttl = min(r.ttl_s.tolist())
         v[0], v[1], v[2] = r.ltr, r.ltr_front, r.ltr_rear
@@ -368,6 +371,7 @@ class Controller:
         v[5] = int(r.level)
         t0, t1, t2, t3 = r.traction.tolist()
         v[6], v[7], v[8], v[9] = int(t0), int(t1), int(t2), int(t3)
+        v[10] = self._cg_defaulted
 
     def _fill_forces(self, v: list) -> None:
         if not self._started:

@@ -41,6 +41,9 @@ def test_summary_json_schema(lap_summary):
     w = s["warnings"]
     for k in ("first_caution_s", "first_warning_s", "first_critical_s", "counts", "false_warnings"):
         assert k in w
+    # the checked-in lap's sidecar gives no cg_height_m: the summary says the default was used
+    from rt.stability.warnings import DEFAULT_CG_HEIGHT_M
+    assert s["stability"] == {"cg_height_m": DEFAULT_CG_HEIGHT_M, "cg_height_defaulted": True}
 
 
 def test_scores_on_the_checked_in_lap(lap_summary):

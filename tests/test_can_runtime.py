@@ -142,6 +142,24 @@ def test_output_rates_follow_the_dbc(lap):
         assert abs(n - dur * hz) <= 2, (name, n)
 
 
+def test_stability_says_when_its_cg_height_is_the_default_and_uses_the_vehicles_when_given(lap):
+    """STABILITY.CG_HEIGHT_DEFAULTED is 1 in every frame (invalid ones too) without [vehicle]
+    cg_height_m, 0 with it; at half the default height the rollover threshold r / h - phi
+    nearly doubles, so MARGIN (|Ay| over it) is about half on the same frames."""
+    _, _, out = lap
+    _, flag = _series(out, "STABILITY", "CG_HEIGHT_DEFAULTED")
+    assert flag.size and (flag == 1).all()
+    _, _, low = _drive("lap_30s", t_end_s=15.0, vehicle={"cg_height_m": 0.42})
+    _, flag_low = _series(low, "STABILITY", "CG_HEIGHT_DEFAULTED")
+    assert flag_low.size and (flag_low == 0).all()
+    _, m = _series(out, "STABILITY", "MARGIN")
+    _, m_low = _series(low, "STABILITY", "MARGIN")
+    n = min(m.size, m_low.size)
+    use = np.isfinite(m[:n]) & np.isfinite(m_low[:n]) & (m[:n] > 0.2)
+    assert use.sum() > 50
+    assert 0.4 < np.median(m_low[:n][use] / m[:n][use]) < 0.6
+
+
 def test_rollover_warning_on_the_bus_before_the_first_wheel_lift(fishhook):
     log, ctrl, out = fishhook
     t_lift = min(v for v in log.truth()["wheel_lift_s"].values() if v is not None) - log.t_s[0]
@@ -259,10 +277,11 @@ def test_non_finite_strut_force_is_rejected_not_used():
     assert np.any(stale[(t > 10.05) & (t < 10.95)].astype(int) & 1)
 
 
-def test_rt_run_on_a_virtual_bus_writes_a_summary(tmp_path):
+def test_rt_run_on_a_virtual_bus_writes_a_summary(tmp_path, capsys):
     js = tmp_path / "s.json"
     assert main(["run", "--interface", "virtual", "--channel", "test-run-cli", "--duration", "0.5",
-                 "--status-every", "0", "--summary-json", str(js)]) == 0
+                 "--status-every", "0", "--log", "stderr", "--summary-json", str(js)]) == 0
+    assert "no [vehicle] cg_height_m: SSF, the rollover threshold and MARGIN use 0.84 m" in capsys.readouterr().err
     s = json.loads(js.read_text())
     assert s["ticks"] > 100 and s["stale_mask"] == 0x7F          # nothing on the bus: all inputs missing
     assert s["stability"]["level"] == "INVALID"

@@ -197,3 +197,25 @@ def test_the_struts_friction_asymmetry_is_a_vehicle_key_with_a_range(tmp_path):
     p.write_text("[vehicle]\nstrut_friction_asymm = 0.3\n")
     with pytest.raises(ConfigError, match="did you mean 'strut_friction_asym'"):
         load_config(p)
+
+
+def test_the_cg_height_is_a_vehicle_key_stated_when_defaulted_and_refused_in_stability(tmp_path):
+    """[vehicle] cg_height_m: read and handed to the monitor; not given, the default and a flag
+    saying so; out of [0.2, 3] m an error; the old [stability] key names where it went."""
+    from rt.pipeline import Pipeline
+    from rt.stability.warnings import DEFAULT_CG_HEIGHT_M
+
+    p = tmp_path / "c.toml"
+    p.write_text("[vehicle]\ncg_height_m = 0.55\n")
+    veh = load_config(p).vehicle
+    assert (veh.cg_height, veh.cg_height_defaulted) == (0.55, False)
+    assert Pipeline(load_config(p), backend="numpy").monitor.h == 0.55
+    d = load_config(None).vehicle
+    assert (d.cg_height, d.cg_height_defaulted) == (DEFAULT_CG_HEIGHT_M, True)
+    for bad in ("0.1", "4.0", "'high'"):
+        p.write_text(f"[vehicle]\ncg_height_m = {bad}\n")
+        with pytest.raises(ConfigError, match="vehicle.cg_height_m = .*: must be a number in"):
+            load_config(p)
+    p.write_text("[stability]\ncg_height_m = 0.84\n")
+    with pytest.raises(ConfigError, match=r"stability.cg_height_m has moved to \[vehicle\] cg_height_m"):
+        load_config(p)

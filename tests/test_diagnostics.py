@@ -229,6 +229,8 @@ def test_watch_json_and_status_query(published):
     assert st["schema"] == "rt.diag.status/1" and st["vehicle_id"] == "test-veh"
     assert st["config_digest"] == config_digest(ctrl.config)
     assert 0 < st["counters"]["ticks"] <= published["ticks"] and "rt/test-veh/estimates" in st["keys"]
+    assert st["stability"] == {"cg_height_m": ctrl.config.vehicle.cg_height,
+                               "cg_height_defaulted": ctrl.config.vehicle.cg_height_defaulted}
 
 
 # --- the loop is never held up ---------------------------------------------------------------

@@ -641,3 +641,17 @@ def test_a_calibrations_lateral_range_hands_over_to_the_description_in_both_back
         np.testing.assert_allclose(runs["range"][far], runs["desc"][far], rtol=1e-9)
         np.testing.assert_allclose(runs["range"][near], runs["cal"][near], rtol=1e-9)
         assert np.abs(runs["cal"][far] - runs["desc"][far]).max() > 50.0
+
+
+def test_the_vehicles_cg_height_reaches_both_backends():
+    """[vehicle] cg_height_m = 0.6 with the trend's time to lift (which starts from 2h / (B g)): the
+    backends agree step by step, and SSF is the track over twice that height, not the default's."""
+    log = read_log(DATA / "lap_30s.csv.gz")
+    cfg, dt = _config(log)
+    cfg_h = dataclasses.replace(cfg, vehicle=dataclasses.replace(cfg.vehicle, cg_height_m=0.6),
+                                stability=dataclasses.replace(cfg.stability, ttl_model="trend"))
+    U, Z, A, D, Y, S = _rows(log)
+    pn, pc = Pipeline(cfg_h, backend="numpy"), Pipeline(cfg_h, backend="compiled")
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(0, 6000), every_check=7, S=S)
+    for p in (pn, pc):
+        assert p.result.stability.ssf == pytest.approx(cfg.vehicle.track_m / 1.2)

@@ -8,7 +8,7 @@ from rt.estimation.models import G_MPS2
 from rt.stability.mapping import (CAL_BLEND_SPAN, FEATURES, Chassis, ImuLever, MappingConfig, NormalForceMapping,
                                   acc_at_cg, body_roll_rad, calibration_weight, features, static_loads,
                                   tyre_roll_rad)
-from rt.stability.warnings import Level, StabilityConfig, StabilityMonitor
+from rt.stability.warnings import DEFAULT_CG_HEIGHT_M, Level, StabilityConfig, StabilityMonitor
 
 L, B, MU = 2.794, 1.486, (125.0, 125.0, 125.0, 125.0)
 
@@ -193,8 +193,8 @@ def test_static_loads_sum_to_the_weight_and_follow_the_cg():
     assert (s[2] + s[3] - 2 * 125 * G_MPS2) / (1900 * G_MPS2) * L == pytest.approx(1.35)
 
 
-def _monitor(**kw):
-    return StabilityMonitor(StabilityConfig(**kw), B)
+def _monitor(cg_height_m=DEFAULT_CG_HEIGHT_M, **kw):
+    return StabilityMonitor(StabilityConfig(**kw), B, cg_height_m)
 
 
 def _run(mon, forces, ay=0.0, dt=0.001, valid=True, static=None):
@@ -274,7 +274,7 @@ def test_time_to_lift_predicts_a_falling_wheel():
 
 
 @pytest.mark.parametrize("bad", [dict(caution_ltr=0.8), dict(critical_ttl_s=1.0), dict(hold_s=-1.0),
-                                 dict(cg_height_m=10.0), dict(traction_load_frac=1.5)])
+                                 dict(traction_load_frac=1.5)])
 def test_config_errors(bad):
     with pytest.raises(ValueError, match="stability"):
         StabilityConfig(**bad).validate()
@@ -355,9 +355,9 @@ def test_leaving_invalid_goes_through_the_debounce():
 def test_trend_time_to_lift_follows_where_the_load_is_going():
     """The trend model predicts a lift while ay still rises toward the rollover threshold, and
     none once ay holds (the driver stopped winding on) below it, at the same LTR."""
-    mon = _monitor(ttl_model="trend", cg_height_m=0.84)
+    mon = _monitor(ttl_model="trend")
     static = np.full(4, 6000.0)
-    ay_lift = B * G_MPS2 / (2 * 0.84)                          # where the static gain puts LTR = 1
+    ay_lift = B * G_MPS2 / (2 * DEFAULT_CG_HEIGHT_M)                          # where the static gain puts LTR = 1
     ttl_rising = []
     for k in range(600):                                        # ay ramps up at 20 m/s^3 to 0.75 of ay_lift
         ay = min(20.0 * k * 0.001, 0.75 * ay_lift)
@@ -373,6 +373,26 @@ def test_trend_time_to_lift_follows_where_the_load_is_going():
     with pytest.raises(ValueError, match="ttl_model"):
         _monitor(ttl_model="crystal-ball")
     assert lin.config.ttl_model == "linear"
+
+
+def test_ssf_the_threshold_and_the_trends_starting_gain_are_the_vehicles_cg_heights():
+    """The monitor's CG height is the vehicle's: SSF B / 2h, the left-turn threshold r / h, and the
+    trend's lift from its starting gain 2h / (B g), which a lower CG puts at a higher ay."""
+    f = np.array([4000.0, 8000.0, 4000.0, 8000.0])
+    static = np.full(4, 6000.0)
+    out = {}
+    for h in (0.55, 0.84):
+        mon = _monitor(cg_height_m=h, ttl_model="trend")
+        ttl = []
+        for k in range(300):                                    # ay rises at 20 m/s^3 from 3 m/s^2
+            r = mon.step(0.001, f, static, 3.0 + 0.02 * k, 0.0, 0.74, 0.746, 0.0, True)
+            ttl.append(float(r.ttl_s.min()))
+        out[h] = (r.ssf, r.threshold_g, min(ttl))
+        assert r.ssf == pytest.approx(B / (2 * h)) and r.threshold_g == pytest.approx(0.746 / h)
+    assert out[0.55][2] > out[0.84][2]                            # the lower CG lifts later (or not at all)
+    for bad in (0.1, 5.0):
+        with pytest.raises(ValueError, match="vehicle.cg_height_m"):
+            _monitor(cg_height_m=bad)
 
 
 def test_the_physical_mapping_comes_from_the_description():

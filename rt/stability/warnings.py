@@ -4,8 +4,9 @@ Indices, from the mapped normal forces ``F`` (low-passed at ``force_filter_hz``)
 
 * load transfer ratio (rollover coefficient) ``LTR = (W_l - W_r) / W`` overall and
   per axle [158] (positive when the right side carries more, i.e. ``ay > 0``);
-* static stability factor ``SSF = B / (2 h)`` [152] with the configured total CG
-  height;
+* static stability factor ``SSF = B / (2 h)`` [152] with the vehicle's total CG height
+  ``[vehicle] cg_height_m`` (:data:`DEFAULT_CG_HEIGHT_M` when not given, and the
+  output says so: ``STABILITY.CG_HEIGHT_DEFAULTED``);
 * lateral-acceleration threshold [162]-[163]: a left turn (``ay > 0``) lifts the left
   wheels when ``Ay = r / h - phi``, a right turn when ``Ay = l / h + phi`` (``phi``
   body roll, ISO: left side up positive); the margin is ``|Ay| / threshold``; the
@@ -69,6 +70,11 @@ import numpy as np
 from ..estimation.models import G_MPS2
 
 
+#: the total CG height (m) SSF, the threshold and the trend's starting gain use when
+#: ``[vehicle] cg_height_m`` is not given: the simulator's Defender 110, laden as driven
+DEFAULT_CG_HEIGHT_M = 0.84
+
+
 class Level(enum.IntEnum):
     NONE = 0
     CAUTION = 1
@@ -94,7 +100,6 @@ class StabilityConfig:
     enter_s: float = 0.05                  # a condition must hold this long to raise the level
     force_filter_hz: float = 15.0
     rate_filter_hz: float = 3.0
-    cg_height_m: float = 0.84              # total CG height for SSF and the ay threshold
     ttl_model: str = "linear"              # "linear" (wheel-load slope) or "trend" (ay settling, tyre limit)
     ttl_tau_s: float = 0.25                # trend: time constant of ay settling with the steering held
     tyre_mu: float = 1.0                   # trend: the lateral acceleration cannot pass tyre_mu g
@@ -118,8 +123,6 @@ class StabilityConfig:
             v = getattr(self, key)
             if not 0.1 <= v <= 200:
                 raise ValueError(f"stability.{key} = {v}: must be in [0.1, 200] Hz")
-        if not 0.2 <= self.cg_height_m <= 3.0:
-            raise ValueError(f"stability.cg_height_m = {self.cg_height_m}: must be in [0.2, 3] m")
         if self.ttl_model not in TTL_MODELS:
             raise ValueError(f"stability.ttl_model = {self.ttl_model!r}: must be one of {', '.join(TTL_MODELS)}")
         if not 0.02 <= self.ttl_tau_s <= 2.0:
@@ -151,11 +154,17 @@ class StabilityResult:
 
 
 class StabilityMonitor:
-    """``step(dt_s, force_N, static_N, ay_mps2, roll_rad, l_m, r_m, sigma_l_m, valid)``."""
+    """``step(dt_s, force_N, static_N, ay_mps2, roll_rad, l_m, r_m, sigma_l_m, valid)``.
 
-    def __init__(self, config: StabilityConfig, track_m: float) -> None:
+    ``track_m`` and ``cg_height_m`` (the total CG height above the ground) are the vehicle's.
+    """
+
+    def __init__(self, config: StabilityConfig, track_m: float, cg_height_m: float = DEFAULT_CG_HEIGHT_M) -> None:
         self.config = config.validate()
+        if not 0.2 <= cg_height_m <= 3.0:
+            raise ValueError(f"vehicle.cg_height_m = {cg_height_m}: must be in [0.2, 3] m")
         self.B = track_m
+        self.h = float(cg_height_m)
         self.result = StabilityResult()
         self.reset()
 
@@ -189,7 +198,7 @@ class StabilityMonitor:
             self._dfl = [0.0, 0.0, 0.0, 0.0]
             self._ayf = self._prev_ay = ay_mps2
             self._day = 0.0
-            self._gain = 2.0 * cfg.cg_height_m / (self.B * G_MPS2)
+            self._gain = 2.0 * self.h / (self.B * G_MPS2)
             self._init = True
         if dt_s != self._dt_cached:                      # filter gains depend only on dt
             self._dt_cached = dt_s
@@ -218,7 +227,7 @@ class StabilityMonitor:
         wf, wr = fl + fr, rl + rr
         r.ltr_front = (fr - fl) / wf if wf > 0 else 0.0
         r.ltr_rear = (rr - rl) / wr if wr > 0 else 0.0
-        h = cfg.cg_height_m
+        h = self.h
         r.ssf = self.B / (2.0 * h)
         Ay = ay_mps2 / G_MPS2
         if Ay >= 0:

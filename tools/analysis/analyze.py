@@ -613,6 +613,8 @@ def summary_json(a: Analysis) -> dict[str, Any]:
         "backend": getattr(a.runs[main], "backend", "numpy"),
         "mapping": {"source": a.config.mapping.source, "calibrated": a.config.mapping.calibrated,
                     "defaulted": list(a.config.mapping.defaulted)},
+        "stability": {"cg_height_m": a.config.vehicle.cg_height,
+                      "cg_height_defaulted": a.config.vehicle.cg_height_defaulted},
     }
     out.update(s)
     if len(a.runs) > 1:
@@ -628,6 +630,9 @@ def print_report(a: Analysis, file=None) -> None:
           f"{a.config.vehicle.wheelbase_m} m, B = {a.config.vehicle.track_m} m", file=file)
     mp = a.config.mapping
     print(f"normal-force mapping: {'calibrated' if mp.calibrated else 'UNCALIBRATED'} ({mp.source})", file=file)
+    veh = a.config.vehicle
+    print(f"CG height for SSF and the rollover threshold: {veh.cg_height:.3f} m"
+          + (" (DEFAULT: no [vehicle] cg_height_m given)" if veh.cg_height_defaulted else ""), file=file)
     w = max(14, *(len(n) for n in names))
     print(f"{'':28s}" + "".join(f"{n:>{w}s}" for n in names), file=file)
 

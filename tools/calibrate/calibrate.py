@@ -308,6 +308,8 @@ def write_toml(path: Path, cfg: ControllerConfig, coef: np.ndarray, pipe: Pipeli
         lines += [f"aero_cda_m2 = {veh.aero_cda_m2!r}", f"aero_pitch_arm_m = {veh.aero_pitch_arm_m!r}"]
     if veh.strut_friction_asym:                      # and the struts' friction asymmetry, its friction sign's
         lines += [f"strut_friction_asym = {veh.strut_friction_asym!r}"]
+    if veh.cg_height_m is not None:                  # and the CG height the stability monitor uses
+        lines += [f"cg_height_m = {veh.cg_height_m!r}"]
     lines += [
         "",
         "[estimator]",

@@ -80,6 +80,7 @@ def record(job: tuple) -> str:
         pipe.step(r[4:10], r[0:4], r[10:14], r[14:18], dt, yaw_rate=float(r[18]))
     lifts = [t for t in (res.lift_times_s or {}).values() if t is not None]
     data = {"t": log.t_s[first:], "x": np.array(rows), "track_m": cfg.vehicle.track_m,
+            "cg_height_m": cfg.vehicle.cg_height,
             "stability": cfg.stability, "lift_s": min(lifts) if lifts else None,
             "peak_ltr": _true_peak_ltr(log), "name": path.stem}
     path.write_bytes(pickle.dumps(data))
@@ -89,7 +90,9 @@ def record(job: tuple) -> str:
 def replay(data: dict, cfg) -> dict:
     from rt.stability.warnings import Level, StabilityMonitor
 
-    mon = StabilityMonitor(cfg, data["track_m"])
+    from rt.stability.warnings import DEFAULT_CG_HEIGHT_M
+    # the vehicle's own CG height (a recording made before it was a [vehicle] key: the default)
+    mon = StabilityMonitor(cfg, data["track_m"], data.get("cg_height_m", DEFAULT_CG_HEIGHT_M))
     x = data["x"]
     t = data["t"]
     first = {}

@@ -226,6 +226,9 @@ def _description(v: Vehicle) -> dict[str, Any]:
     sf = v.drive_front_share
     # the struts' compression/rebound friction asymmetry (the estimator's friction sign)
     d["strut_friction_asym"] = sp.friction_asym
+    # the whole vehicle's CG height (the stability monitor's SSF and threshold): the sprung body's
+    # and the wheels' at their centres
+    d["cg_height_m"] = (ms * v.cg_height_m + sum(v.unsprung_mass_kg) * v.wheel_radius_m) / M
     d["aero_cda_m2"] = v.aero_cda_m2
     d["aero_pitch_arm_m"] = (v.aero_height_m - sf * v.pitch_centre_front_m - (1 - sf) * v.pitch_centre_rear_m
                              - v.a_m * sf * math.tan(v.anti_dive_rad)
