@@ -4,7 +4,8 @@ Each check gives a status and, when it is not ``ok``, the fix:
 
 - ``ok``: ready;
 - ``warn``: the controller runs, but worse than it could (a small receive buffer, no
-  SCHED_FIFO, an unpinned loop, the numpy pipeline);
+  SCHED_FIFO, an unpinned loop, the numpy pipeline, a vehicle description that leaves
+  the CG height or the mapping at another vehicle's defaults);
 - ``fail``: ``rt run`` with this config would not start or would be blind (no SocketCAN,
   the interface missing or down, bus-off, a bad config or DBC, a listen endpoint in use);
 - ``skip``: does not apply to this config (bitrate on a virtual bus, Zenoh when off).
@@ -72,6 +73,7 @@ def run_checks(cfg, sys_root: str | Path = "/", ip_details=_ip_details) -> list[
     out: list[Check] = []
     out += _pipeline()
     out += _dbc(cfg)
+    out += _vehicle(cfg)
     out += _can(cfg, root, ip_details)
     out += _realtime(cfg, root)
     out += _zenoh(cfg)
@@ -98,6 +100,22 @@ def _dbc(cfg) -> list[Check]:
     except ValueError as e:
         return [Check("dbc", "fail", str(e), "set [bus] dbc to a valid DBC, or leave it empty for the shipped one")]
     return [Check("dbc", "ok", f"{path}: {len(c.by_id)} messages")]
+
+
+def _vehicle(cfg) -> list[Check]:
+    """The warnings run on another vehicle's numbers where the description leaves them out."""
+    veh, mp = cfg.vehicle, cfg.mapping
+    gaps = []
+    if veh.cg_height_defaulted:
+        gaps.append(f"no cg_height_m: SSF, the rollover threshold and MARGIN use {veh.cg_height:g} m, a Defender 110's")
+    if not mp.calibrated:
+        gaps.append("the normal-force mapping is uncalibrated"
+                    + (f" and leaves {', '.join(mp.defaulted)} at their defaults" if mp.defaulted else ""))
+    if gaps:
+        return [Check("vehicle", "warn", "; ".join(gaps),
+                      "give [vehicle] cg_height_m (axle-lift or tilt-table measurement) and the keys named (unit and "
+                      "how to measure each: README, Stability), then fit and validate the map with rt calibrate")]
+    return [Check("vehicle", "ok", f"CG height {veh.cg_height:g} m given; mapping calibrated ({mp.source})")]
 
 
 def _can(cfg, root: Path, ip_details) -> list[Check]:

@@ -387,8 +387,18 @@ def test_doctor_passes_a_ready_gateway(tmp_path):
     root = _fake_machine(tmp_path, up=True, txq=128, rmem=1 << 20)
     (root / "sys/devices/system/clocksource/clocksource0/current_clocksource").write_text("tsc\n")
     c = _by_name(run_checks(cfg, root, ip_details=_can_details(rate=1000000, restart=100)))
-    for name in ("interface", "bitrate", "can_state", "restart_ms", "txqueuelen", "rmem_max", "clocksource", "dbc"):
+    for name in ("interface", "bitrate", "can_state", "restart_ms", "txqueuelen", "rmem_max", "clocksource", "dbc",
+                 "vehicle"):
         assert c[name].status == "ok", (name, c[name])
+
+
+def test_doctor_says_when_the_warnings_run_on_another_vehicles_numbers(tmp_path):
+    """The built-in defaults: no CG height and an uncalibrated map with defaulted keys, a warning
+    naming them; the example config gives both."""
+    from rt.config import ControllerConfig
+    v = _by_name(run_checks(ControllerConfig(), _fake_machine(tmp_path), ip_details=lambda ch: None))["vehicle"]
+    assert v.status == "warn" and "no cg_height_m" in v.detail and "uncalibrated" in v.detail, v
+    assert "roll_centre_front_m" in v.detail and "cg_height_m" in v.fix, v
 
 
 def test_doctor_names_a_non_can_interface(tmp_path):
