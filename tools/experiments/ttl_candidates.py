@@ -88,9 +88,8 @@ def record(job: tuple) -> str:
 
 
 def replay(data: dict, cfg) -> dict:
-    from rt.stability.warnings import Level, StabilityMonitor
+    from rt.stability.warnings import DEFAULT_CG_HEIGHT_M, Level, StabilityMonitor
 
-    from rt.stability.warnings import DEFAULT_CG_HEIGHT_M
     # the vehicle's own CG height (a recording made before it was a [vehicle] key: the default)
     mon = StabilityMonitor(cfg, data["track_m"], data.get("cg_height_m", DEFAULT_CG_HEIGHT_M))
     x = data["x"]
