@@ -18,11 +18,16 @@ OUT=out/hil-systemd
 rm -rf "$OUT" && mkdir -p "$OUT"
 echo "$PY" > "$OUT/python"
 chmod +x tools/hil/systemd_in_vm.sh
-echo "HIL systemd: booting $KERNEL with systemd as init (about 2 min), then the unit on vcan0" >&2
+# systemd-tmpfiles at boot walks the host's /tmp (the guest's root is the host's, read-only
+# over 9p) trying to clean it: 2 to 12 minutes under emulation, growing with whatever the
+# machine keeps there, and its daily timer would do it again beside the controller.  This
+# check needs neither (the unit's own directories come from systemd, not tmpfiles.d).
+MASKS="systemd.mask=systemd-tmpfiles-setup.service systemd.mask=systemd-tmpfiles-clean.timer"
+echo "HIL systemd: booting $KERNEL with systemd as init (about 1 min), then the unit on vcan0" >&2
 t0=$(date +%s)
 set +e
-timeout 1500 vng --run "$KERNEL" --disable-kvm --systemd --user root -m 2G --cpus 2 --rwdir "$PWD/out" \
-    --append "SYSTEMD_PROC_CMDLINE=systemd.run=$PWD/tools/hil/systemd_in_vm.sh" > "$OUT/console.log" 2>&1 </dev/null
+timeout 1800 vng --run "$KERNEL" --disable-kvm --systemd --user root -m 2G --cpus 2 --rwdir "$PWD/out" \
+    --append "SYSTEMD_PROC_CMDLINE='systemd.run=$PWD/tools/hil/systemd_in_vm.sh $MASKS'" > "$OUT/console.log" 2>&1 </dev/null
 vrc=$?
 set -e
 echo "HIL systemd: VM ran $(( $(date +%s) - t0 )) s (vng exit $vrc)" >&2
