@@ -19,7 +19,6 @@ trap 'sync; systemctl poweroff --no-block' EXIT
 PY="$(cat "$OUT/python")"
 RT="$(dirname "$PY")/rt"
 fail() { echo "FAIL: $*" | tee "$OUT/result"; systemctl status rt --no-pager -l; journalctl -u rt --no-pager | tail -50; exit 1; }
-t0=$(date +%s)
 echo "systemd $(systemctl --version | head -1); state $(systemctl is-system-running); tmpfiles at boot: $(systemctl show -p LoadState --value systemd-tmpfiles-setup.service)"
 modprobe vcan && ip link add dev vcan0 type vcan && ip link set vcan0 up || fail "no vcan0"
 stage=/run/rt-stage

@@ -20,8 +20,8 @@ echo "$PY" > "$OUT/python"
 chmod +x tools/hil/systemd_in_vm.sh
 # systemd-tmpfiles at boot walks the host's /tmp (the guest's root is the host's, read-only
 # over 9p) trying to clean it: 2 to 12 minutes under emulation, growing with whatever the
-# machine keeps there, and its daily timer would do it again beside the controller.  This
-# check needs neither (the unit's own directories come from systemd, not tmpfiles.d).
+# machine keeps there, and its timer (15 min after boot) would do it again beside the
+# controller.  This check needs neither (the unit's own directories come from systemd, not tmpfiles.d).
 MASKS="systemd.mask=systemd-tmpfiles-setup.service systemd.mask=systemd-tmpfiles-clean.timer"
 echo "HIL systemd: booting $KERNEL with systemd as init (about 1 min), then the unit on vcan0" >&2
 t0=$(date +%s)
