@@ -104,6 +104,8 @@ def _dbc(cfg) -> list[Check]:
 
 def _vehicle(cfg) -> list[Check]:
     """The warnings run on another vehicle's numbers where the description leaves them out."""
+    from .stability.warnings import resolve_ttl_model
+
     veh, mp = cfg.vehicle, cfg.mapping
     gaps = []
     if veh.cg_height_defaulted:
@@ -111,6 +113,10 @@ def _vehicle(cfg) -> list[Check]:
     if not mp.calibrated:
         gaps.append("the normal-force mapping is uncalibrated"
                     + (f" and leaves {', '.join(mp.defaulted)} at their defaults" if mp.defaulted else ""))
+    model, why = resolve_ttl_model(cfg.stability.ttl_model, mp.scaled)
+    if model == "linear" and cfg.stability.ttl_model == "auto":
+        gaps.append("so the time to lift is 'linear', which warns in fast load swings such as lane changes "
+                    f"({why})")
     if gaps:
         return [Check("vehicle", "warn", "; ".join(gaps),
                       "give [vehicle] cg_height_m (axle-lift or tilt-table measurement) and the keys named (unit and "

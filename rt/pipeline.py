@@ -91,7 +91,7 @@ class Pipeline:
         self._unseen = self.estimator.z_unseen
         self.mapping = NormalForceMapping(config.mapping, veh.wheelbase_m, veh.track_m, veh.unsprung_mass_kg, lever,
                                           float(veh.chassis.get("tyre_rate_Npm")))
-        self.monitor = StabilityMonitor(config.stability, veh.track_m, veh.cg_height)
+        self.monitor = StabilityMonitor(config.stability, veh.track_m, veh.cg_height, config.mapping.scaled)
         self._u = self.estimator.u[:6]          # write straight into the filter's buffers
         # with strut friction, the model's four more inputs: the smooth sign of each strut's
         # compression velocity, written here before each estimator step

@@ -169,6 +169,8 @@ def _run(args, cfg, codec, backend, why, notifier, log, Supervisor) -> int:
              + (f" ({why})" if backend == "numpy" and why != "requested" else "") + "; "
              + "; ".join(f"{k}: {v}" for k, v in rt_report.items())
              + (f"; systemd watchdog {notifier.watchdog_s:g} s" if notifier.watchdog_s else ""))
+    mon = ctrl.pipe.monitor
+    log.info(f"time to lift: {mon.config.ttl_model} ({mon.ttl_reason})")
     if cfg.vehicle.cg_height_defaulted:
         log.warning(f"no [vehicle] cg_height_m: SSF, the rollover threshold and MARGIN use {cfg.vehicle.cg_height:g} m, "
                     "a Defender 110's, not this vehicle's (STABILITY.CG_HEIGHT_DEFAULTED = 1)")

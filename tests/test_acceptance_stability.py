@@ -4,6 +4,7 @@ Each drive is simulated fresh from a fixed seed; the calibration is written by t
 same code as ``rt calibrate`` and loaded back like ``rt analyze --config``.  Several
 minutes of simulated driving: about two minutes of wall time.
 """
+import dataclasses
 import pathlib
 
 import numpy as np
@@ -82,15 +83,37 @@ def test_vehicles_unlike_the_defender_hold_out(vehicle, tmp_path, record_propert
     assert max(r["nf_rms_pct"]) <= 5.0, r["nf_rms_pct"]
 
 
-@pytest.mark.parametrize("maneuver", ["fishhook", "constant-radius-ccw", "constant-radius-cw"])
-def test_warning_leads_the_first_wheel_lift(calibrated, maneuver, record_property):
-    s = _scores(_log(maneuver), calibrated)
+MISSED_FISHHOOK = ("issue 12 open: on this calibrated map ttl_model 'auto' runs trend, which warns 0.27 s before the "
+                   "fishhook's lift (critical 0.19 s), not 0.75 s; linear meets it with a warning on the first swing, "
+                   "the one it also gives in lane changes (README, 'Time to lift')")
+
+
+@pytest.mark.parametrize("maneuver,ttl_model", [
+    ("fishhook", "linear"),
+    pytest.param("fishhook", "auto", marks=pytest.mark.xfail(strict=True, reason=MISSED_FISHHOOK)),
+    ("constant-radius-ccw", "auto"), ("constant-radius-cw", "auto")])
+def test_warning_leads_the_first_wheel_lift(calibrated, maneuver, ttl_model, record_property):
+    cfg = dataclasses.replace(calibrated, stability=dataclasses.replace(calibrated.stability, ttl_model=ttl_model))
+    s = _scores(_log(maneuver), cfg)
     record_property("warning_lead_s", s["warning_lead_s"])
     record_property("critical_lead_s", s["critical_lead_s"])
     print(maneuver, "lift", s["first_wheel_lift_s"], "warning lead", s["warning_lead_s"],
           "critical lead", s["critical_lead_s"])
     assert s["warning_lead_s"] is not None and s["warning_lead_s"] >= 0.75
     assert s["critical_lead_s"] is not None and s["critical_lead_s"] > 0.0
+
+
+@pytest.mark.parametrize("maneuver,seed", [("dynamic-lap", 2), ("double-lane-change-70", 1)])
+def test_no_rollover_warning_on_a_lap_or_a_lane_change_that_lifts_nothing(calibrated, maneuver, seed):
+    """Issue 12: no warning and no critical where no wheel lifts (caution allowed).  The default
+    time to lift on this calibrated map is trend; linear enters warning and critical on both
+    (the lap's peak |LTR| 0.73, the lane change's 0.70)."""
+    assert calibrated.stability.ttl_model == "auto"
+    s = _scores(_log(maneuver, seed), calibrated)
+    w = s["warnings"]
+    print(maneuver, w)
+    assert s.get("first_wheel_lift_s") is None                    # no lift in the truth
+    assert w["first_warning_s"] is None and w["first_critical_s"] is None
 
 
 @pytest.mark.parametrize("maneuver", ["rural", "urban"])

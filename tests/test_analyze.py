@@ -43,7 +43,10 @@ def test_summary_json_schema(lap_summary):
         assert k in w
     # the checked-in lap's sidecar gives no cg_height_m: the summary says the default was used
     from rt.stability.warnings import DEFAULT_CG_HEIGHT_M
-    assert s["stability"] == {"cg_height_m": DEFAULT_CG_HEIGHT_M, "cg_height_defaulted": True}
+    st = dict(s["stability"])
+    # and leaves description keys at their defaults: ttl_model "auto" runs linear, and says why
+    assert st.pop("ttl_model") == "linear" and st.pop("ttl_reason").startswith("auto: the map leaves")
+    assert st == {"cg_height_m": DEFAULT_CG_HEIGHT_M, "cg_height_defaulted": True}
 
 
 def test_scores_on_the_checked_in_lap(lap_summary):

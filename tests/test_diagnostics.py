@@ -230,7 +230,9 @@ def test_watch_json_and_status_query(published):
     assert st["config_digest"] == config_digest(ctrl.config)
     assert 0 < st["counters"]["ticks"] <= published["ticks"] and "rt/test-veh/estimates" in st["keys"]
     assert st["stability"] == {"cg_height_m": ctrl.config.vehicle.cg_height,
-                               "cg_height_defaulted": ctrl.config.vehicle.cg_height_defaulted}
+                               "cg_height_defaulted": ctrl.config.vehicle.cg_height_defaulted,
+                               "ttl_model": ctrl.pipe.monitor.config.ttl_model, "ttl_reason": ctrl.pipe.monitor.ttl_reason}
+    assert st["stability"]["ttl_model"] in ("trend", "linear")      # what the loop runs, never "auto"
 
 
 # --- the loop is never held up ---------------------------------------------------------------

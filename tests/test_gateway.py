@@ -1,6 +1,7 @@
 """On the gateway: lazy CLI, packaged files, the systemd unit, notify/watchdog, journal, rt doctor."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -399,6 +400,11 @@ def test_doctor_says_when_the_warnings_run_on_another_vehicles_numbers(tmp_path)
     v = _by_name(run_checks(ControllerConfig(), _fake_machine(tmp_path), ip_details=lambda ch: None))["vehicle"]
     assert v.status == "warn" and "no cg_height_m" in v.detail and "uncalibrated" in v.detail, v
     assert "roll_centre_front_m" in v.detail and "cg_height_m" in v.fix, v
+    assert "time to lift is 'linear'" in v.detail, v               # auto on a map without its scale
+    pinned = dataclasses.replace(ControllerConfig(), stability=dataclasses.replace(
+        ControllerConfig().stability, ttl_model="trend"))
+    p = _by_name(run_checks(pinned, _fake_machine(tmp_path / "pinned"), ip_details=lambda ch: None))["vehicle"]
+    assert p.status == "warn" and "time to lift" not in p.detail, p  # asked for: not the doctor's to say
 
 
 def test_doctor_names_a_non_can_interface(tmp_path):

@@ -1,5 +1,7 @@
 """Stability: mapping signs and equivalence, static loads, indices, the warning state machine."""
+import dataclasses
 import math
+import pathlib
 
 import numpy as np
 import pytest
@@ -9,6 +11,8 @@ from rt.stability.mapping import (CAL_BLEND_SPAN, FEATURES, Chassis, ImuLever, M
                                   acc_at_cg, body_roll_rad, calibration_weight, features, static_loads,
                                   tyre_roll_rad)
 from rt.stability.warnings import DEFAULT_CG_HEIGHT_M, Level, StabilityConfig, StabilityMonitor
+
+DATA = pathlib.Path(__file__).parent / "data"
 
 L, B, MU = 2.794, 1.486, (125.0, 125.0, 125.0, 125.0)
 
@@ -485,3 +489,55 @@ def test_a_beam_axles_strut_velocity_takes_the_axle_where_the_strut_meets_it():
     # an independent corner: its own wheel's accelerometer, nothing of the other's
     ind = NormalForceMapping(MappingConfig(coef=((0.0,) * len(FEATURES),) * 4), 2.79, 1.49, unsprung)
     assert ind.unsprung_at_strut == ((1.0, 0.0),) * 4
+
+
+def test_auto_runs_trend_on_a_map_with_its_scale_and_linear_without():
+    """ttl_model = "auto" (the default) is trend when the map's load transfer has its scale
+    (calibrated, or fully described) and linear otherwise; the monitor's config names the
+    model it runs, and step for step it is that model.  The drive (a settled turn, then a
+    reversal) is one on which the two models differ."""
+    static = np.full(4, 6000.0)
+    gain = 2 * 0.84 / (B * G_MPS2)
+
+    def drive(mon):
+        out = []
+        for k in range(900):
+            ay = -6.0 if k < 300 else -6.0 + 25.0 * (k - 300) * 0.001
+            ltr = ay * gain
+            r = mon.step(0.001, np.array([6000 * (1 - ltr), 6000 * (1 + ltr)] * 2), static, ay, 0.0, 0.74, 0.746,
+                         0.01, True)
+            out.append((r.level, float(r.ttl_s.min())))
+        return out
+
+    assert StabilityConfig().ttl_model == "auto"
+    runs = {}
+    for name, model, scaled in (("trend", "trend", True), ("linear", "linear", True), ("auto scaled", "auto", True),
+                                ("auto unscaled", "auto", False), ("trend unscaled", "trend", False)):
+        mon = StabilityMonitor(StabilityConfig(ttl_model=model, enter_s=0.02, hold_s=0.0), B, 0.84, map_scaled=scaled)
+        runs[name] = (mon.config.ttl_model, mon.ttl_reason, drive(mon))
+    assert runs["trend"][2] != runs["linear"][2]
+    assert runs["auto scaled"][0] == "trend" and runs["auto scaled"][2] == runs["trend"][2]
+    assert runs["auto unscaled"][0] == "linear" and runs["auto unscaled"][2] == runs["linear"][2]
+    assert "defaults" in runs["auto unscaled"][1]
+    assert runs["trend unscaled"][0] == "trend"                 # asked for by name: kept
+    with pytest.raises(ValueError, match="auto, trend, linear"):
+        _monitor(ttl_model="crystal-ball")
+
+
+def test_the_pipeline_resolves_auto_from_the_map_it_builds():
+    """A description that leaves keys at their defaults (the checked-in fishhook's sidecar gives
+    the wheelbase, track and unsprung masses only) runs linear; the simulator's full description
+    and a calibrated map run trend."""
+    from rt.config import ControllerConfig, vehicle_from_sidecar
+    from rt.logio import read_log
+    from rt.pipeline import Pipeline
+    from rt.tools.sim.vehicle import load_vehicle
+
+    bare = ControllerConfig(vehicle=vehicle_from_sidecar(read_log(DATA / "fishhook.csv.gz").sidecar))
+    assert bare.mapping.defaulted and not bare.mapping.calibrated
+    assert Pipeline(bare, backend="numpy").monitor.config.ttl_model == "linear"
+    full = ControllerConfig(vehicle=vehicle_from_sidecar(load_vehicle().sidecar()))
+    assert not full.mapping.defaulted
+    assert Pipeline(full, backend="numpy").monitor.config.ttl_model == "trend"
+    cal = dataclasses.replace(bare, mapping=dataclasses.replace(bare.mapping, calibrated=True))
+    assert Pipeline(cal, backend="numpy").monitor.config.ttl_model == "trend"

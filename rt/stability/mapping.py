@@ -327,6 +327,12 @@ class MappingConfig:
     ay_range_mps2: float = 0.0
     prior_coef: tuple[tuple[float, ...], ...] = ()
 
+    @property
+    def scaled(self) -> bool:
+        """The mapped load transfer has its scale: a validated calibration, or a description
+        that leaves no key at its default (the time to lift's ``auto``)."""
+        return self.calibrated or not self.defaulted
+
     @staticmethod
     def physical(chassis: Chassis, wheelbase_m: float, track_m: float,
                  unsprung_mass_kg: tuple[float, float, float, float]) -> "MappingConfig":

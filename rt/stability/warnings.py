@@ -12,7 +12,9 @@ Indices, from the mapped normal forces ``F`` (low-passed at ``force_filter_hz``)
   body roll, ISO: left side up positive); the margin is ``|Ay| / threshold``; the
   conservative threshold uses ``r - 2 sigma_r`` (``l - 2 sigma_l``) from the
   estimator's CG uncertainty;
-* time to wheel lift, by ``ttl_model``:
+* time to wheel lift, by ``ttl_model``: ``auto`` (the default) takes ``trend`` when the
+  mapped load transfer has its scale (a calibrated map, or a description that leaves no
+  key at its default) and ``linear`` otherwise (:func:`resolve_ttl_model`):
 
   ``trend``: where the load is going.  With the steering held, the
   lateral acceleration settles within ``ttl_tau_s``: ``ay(t) = ay + ay' tau (1 -
@@ -26,20 +28,29 @@ Indices, from the mapped normal forces ``F`` (low-passed at ``force_filter_hz``)
   conditions): in a fishhook's reversal |LTR| passes through 0 while the lift ahead
   is 0.3 s away.
 
-  ``linear`` (the default): the smoothed wheel force over its smoothed rate of fall,
-  counted once the wheel is below ``ttl_load_frac`` of its static share and |LTR| >=
+  ``linear``: the smoothed wheel force over its smoothed rate of fall, counted once
+  the wheel is below ``ttl_load_frac`` of its static share and |LTR| >=
   ``ltr_context``.  It cries wolf when a fast load swing stops by itself (lane
   changes, laps).
 
   Measured against each other on the same 60 drives, three vehicles unloaded and
   +250 kg, uncalibrated (``tools/experiments/ttl_candidates.py``, README), scored by
-  issue 12's rule: ``linear`` fails it on 24 (14 of them false warnings on drives that
-  lift nothing), ``trend`` on 10 (none false: j-turns too fast to warn from motion,
-  lifts before the estimator has converged, and the van's front-axle lift on a slow
-  ramp); on a seed that set nothing, 25 and 10.  The default stays ``linear`` for one
-  drive: on the calibrated Defender's fishhook ``trend`` warns 0.27 s before the lift
-  (``linear`` 0.96 s, on the first swing), and a late warning on a real lift is the
-  worse failure.
+  issue 12's rule: ``linear`` fails it on 24 (13 of them false warnings on drives that
+  lift nothing), ``trend`` on 12 (none false: j-turns too fast to warn from motion,
+  lifts before the estimator has converged, the van's front-axle lift on a slow ramp,
+  the Defender's fishhook and 80 km/h lane change); on a seed that set nothing, 25 and
+  12.  So ``auto`` takes ``trend`` where it can: the issue's first complaint was false
+  criticals in an ordinary lane change.  Its price is one drive ``linear`` meets: on the
+  Defender's fishhook ``trend`` warns 0.27 s before the lift, where ``linear`` warns
+  0.95 s ahead on the first swing, the same cry it gives in every lane change.
+
+  ``trend`` needs the LTR's scale: it predicts when the LTR reaches 1.  A map whose
+  description leaves keys at their defaults reads it with an unknown scale: the
+  Defender's fishhook described by its wheelbase, track and unsprung masses alone
+  (``tests/data/fishhook.csv.gz``: independent suspension and 0.1 m roll centres
+  assumed for its beam axles) maps |LTR| 0.64 at the lift, and ``trend`` neither warns
+  nor goes critical before it; ``linear`` extrapolates each wheel's own load to zero
+  and warns 0.84 s ahead (critical 0.08 s).  So there ``auto`` keeps ``linear``.
 
 Defaults are the issue's (caution at |LTR| >= 0.6 or lift predicted within 1.5 s,
 warning at 0.75 or 0.75 s, critical at 0.9 or any wheel below 5 % of its static
@@ -61,6 +72,7 @@ the same debounce.
 """
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 from dataclasses import dataclass, field
@@ -100,7 +112,8 @@ class StabilityConfig:
     enter_s: float = 0.05                  # a condition must hold this long to raise the level
     force_filter_hz: float = 15.0
     rate_filter_hz: float = 3.0
-    ttl_model: str = "linear"              # "linear" (wheel-load slope) or "trend" (ay settling, tyre limit)
+    ttl_model: str = "auto"                # "trend" (ay settling, tyre limit), "linear" (wheel-load slope) or
+    #                                        "auto": trend on a map with its scale, linear otherwise (resolve_ttl_model)
     ttl_tau_s: float = 0.25                # trend: time constant of ay settling with the steering held
     tyre_mu: float = 1.0                   # trend: the lateral acceleration cannot pass tyre_mu g
 
@@ -123,8 +136,8 @@ class StabilityConfig:
             v = getattr(self, key)
             if not 0.1 <= v <= 200:
                 raise ValueError(f"stability.{key} = {v}: must be in [0.1, 200] Hz")
-        if self.ttl_model not in TTL_MODELS:
-            raise ValueError(f"stability.ttl_model = {self.ttl_model!r}: must be one of {', '.join(TTL_MODELS)}")
+        if self.ttl_model not in TTL_CHOICES:
+            raise ValueError(f"stability.ttl_model = {self.ttl_model!r}: must be one of {', '.join(TTL_CHOICES)}")
         if not 0.02 <= self.ttl_tau_s <= 2.0:
             raise ValueError(f"stability.ttl_tau_s = {self.ttl_tau_s}: must be in [0.02, 2] s")
         if not 0.1 <= self.tyre_mu <= 2.0:
@@ -133,6 +146,22 @@ class StabilityConfig:
 
 
 TTL_MODELS = ("trend", "linear")            # index = the kernel's ttl_model code
+TTL_CHOICES = ("auto",) + TTL_MODELS          # what [stability] ttl_model accepts
+
+
+def resolve_ttl_model(choice: str, map_scaled: bool) -> tuple[str, str]:
+    """The time-to-lift model ``[stability] ttl_model`` asks for, and why, as ``(model, reason)``.
+
+    ``map_scaled``: the mapped load transfer has its scale (the map is calibrated, or its
+    description leaves no key at its default).  ``auto`` takes ``trend`` then and
+    ``linear`` otherwise: ``trend`` predicts when the LTR reaches 1, so a map that reads
+    the LTR low (0.64 at a lift) keeps it silent through the lift.
+    """
+    if choice != "auto":
+        return choice, "[stability] ttl_model"
+    if map_scaled:
+        return "trend", "auto: the map is calibrated or fully described"
+    return "linear", "auto: the map leaves description keys at their defaults, so its LTR's scale is unknown"
 
 
 @dataclass
@@ -156,11 +185,17 @@ class StabilityResult:
 class StabilityMonitor:
     """``step(dt_s, force_N, static_N, ay_mps2, roll_rad, l_m, r_m, sigma_l_m, valid)``.
 
-    ``track_m`` and ``cg_height_m`` (the total CG height above the ground) are the vehicle's.
+    ``track_m`` and ``cg_height_m`` (the total CG height above the ground) are the vehicle's;
+    ``map_scaled`` resolves ``ttl_model = "auto"`` (:func:`resolve_ttl_model`).  ``config``
+    is then the one the monitor runs: its ``ttl_model`` is ``trend`` or ``linear``, and
+    ``ttl_reason`` says why.
     """
 
-    def __init__(self, config: StabilityConfig, track_m: float, cg_height_m: float = DEFAULT_CG_HEIGHT_M) -> None:
-        self.config = config.validate()
+    def __init__(self, config: StabilityConfig, track_m: float, cg_height_m: float = DEFAULT_CG_HEIGHT_M,
+                 map_scaled: bool = True) -> None:
+        config = config.validate()
+        model, self.ttl_reason = resolve_ttl_model(config.ttl_model, map_scaled)
+        self.config = dataclasses.replace(config, ttl_model=model)
         if not 0.2 <= cg_height_m <= 3.0:
             raise ValueError(f"vehicle.cg_height_m = {cg_height_m}: must be in [0.2, 3] m")
         self.B = track_m

@@ -34,6 +34,7 @@ from rt.logio import CORNERS, DriveLog, LogError, read_log, sidecar_path, write_
 from rt.kernel import BACKENDS
 from rt.layout import REC
 from rt.pipeline import Pipeline
+from rt.stability.warnings import resolve_ttl_model
 
 # the most an estimator has (16: body inertia and strut friction); a smaller one leaves the rest NaN
 PARAMS, UNITS = HfltmAero.params, HfltmAero.param_units
@@ -604,6 +605,7 @@ def _plot_stability(a: Analysis, run: EstimatorRun, out_dir: Path, plt) -> list[
 def summary_json(a: Analysis) -> dict[str, Any]:
     main = next(iter(a.runs))
     s = dict(a.scores[main])
+    ttl = resolve_ttl_model(a.config.stability.ttl_model, a.config.mapping.scaled)
     out: dict[str, Any] = {
         "schema": "rt.analyze.summary/1",
         "log": str(a.log.path),
@@ -614,7 +616,8 @@ def summary_json(a: Analysis) -> dict[str, Any]:
         "mapping": {"source": a.config.mapping.source, "calibrated": a.config.mapping.calibrated,
                     "defaulted": list(a.config.mapping.defaulted)},
         "stability": {"cg_height_m": a.config.vehicle.cg_height,
-                      "cg_height_defaulted": a.config.vehicle.cg_height_defaulted},
+                      "cg_height_defaulted": a.config.vehicle.cg_height_defaulted,
+                      "ttl_model": ttl[0], "ttl_reason": ttl[1]},
     }
     out.update(s)
     if len(a.runs) > 1:
@@ -633,6 +636,7 @@ def print_report(a: Analysis, file=None) -> None:
     veh = a.config.vehicle
     print(f"CG height for SSF and the rollover threshold: {veh.cg_height:.3f} m"
           + (" (DEFAULT: no [vehicle] cg_height_m given)" if veh.cg_height_defaulted else ""), file=file)
+    print("time to lift: %s (%s)" % resolve_ttl_model(a.config.stability.ttl_model, mp.scaled), file=file)
     w = max(14, *(len(n) for n in names))
     print(f"{'':28s}" + "".join(f"{n:>{w}s}" for n in names), file=file)
 

@@ -46,7 +46,7 @@ def main() -> int:
 
     def run(with_monitor: bool):
         mp = NormalForceMapping(cfg.mapping, veh.wheelbase_m, veh.track_m, veh.unsprung_mass_kg)
-        mon = StabilityMonitor(cfg.stability, veh.track_m)
+        mon = StabilityMonitor(cfg.stability, veh.track_m, veh.cg_height, cfg.mapping.scaled)   # as the Pipeline
         dt = np.empty(n)
         clock = time.perf_counter_ns
         gc.collect()
@@ -74,7 +74,8 @@ def main() -> int:
         mon.step(0.001, f, static, AY[k], 0.0, l_, veh.track_m - l_, 0.01, True)
     s1, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
-    print(f"Python {platform.python_version()}, NumPy {np.__version__}")
+    print(f"Python {platform.python_version()}, NumPy {np.__version__}; time to lift {mon.config.ttl_model} "
+          f"({mon.ttl_reason})")
     for name, d in (("mapping only (baseline)", base), ("mapping + indices + warnings", full)):
         print(f"{name:30s} p50 {np.percentile(d, 50):6.1f} us  p99 {np.percentile(d, 99):6.1f} us  "
               f"max {d.max():8.1f} us  x baseline {np.percentile(d, 50) / np.percentile(base, 50):.2f}")

@@ -148,9 +148,8 @@ def _score(view: View, log, run_summary: dict | None, analysis, ttl_model: str) 
     print(f"  wheel lifts in the drive: {len(lifts)}; warning/critical entries on the bus: {len(episodes)}"
           + (f" (first at {episodes[0][0]:.1f} s)" if episodes else ""))
     if episodes and not lifts:
-        print(f"  no wheel lifted, so these are false warnings (time to lift: ttl_model = \"{ttl_model}\"); "
-              "README, 'Time to lift', compares the two models on 60 drives and says why the one that "
-              "cries wolf in fast load swings (\"linear\") is still the default")
+        print(f"  no wheel lifted, so these are false warnings (time to lift: {ttl_model}); README, "
+              "'Time to lift', compares the two models on 60 drives")
     if run_summary:
         s = run_summary
         print(f"  controller loop: {s['ticks']} ticks, compute p50 {s.get('compute_p50_us', 0):.0f} us "
@@ -232,7 +231,7 @@ def main(argv=None) -> int:
     cfg = load_config(a.config)
     an = summary_json(analyze(log, cfg))
     (out / "summary.json").write_text(json.dumps(an, indent=1, default=float))
-    _score(view, log, run_summary, an, cfg.stability.ttl_model)
+    _score(view, log, run_summary, an, f"{an['stability']['ttl_model']}, {an['stability']['ttl_reason']}")
     print(f"\nfiles: {out}/ (lap log, controller and replay reports, rt analyze summary)")
     return 0
 
