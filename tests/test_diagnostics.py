@@ -232,7 +232,8 @@ def test_watch_json_and_status_query(published):
     assert st["stability"] == {"cg_height_m": ctrl.config.vehicle.cg_height,
                                "cg_height_defaulted": ctrl.config.vehicle.cg_height_defaulted,
                                "ttl_model": ctrl.pipe.monitor.config.ttl_model, "ttl_reason": ctrl.pipe.monitor.ttl_reason}
-    assert st["stability"]["ttl_model"] in ("trend", "linear")      # what the loop runs, never "auto"
+    # what the loop runs, never "auto": the lap's bare description leaves keys at their defaults
+    assert st["stability"]["ttl_model"] == "linear" and st["stability"]["ttl_reason"].startswith("auto:")
 
 
 # --- the loop is never held up ---------------------------------------------------------------

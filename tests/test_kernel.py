@@ -201,6 +201,8 @@ def test_state_is_public_in_both_backends_and_the_estimator_resets_in_both():
                                                            ("lap_30s", "sqrt", False, "trend", True),
                                                            ("fishhook", "sqrt", True, "trend", False),
                                                            ("fishhook", "sqrt", True, "linear", True),
+                                                           ("fishhook", "sqrt", True, "auto", True),
+                                                           ("fishhook", "sqrt", False, "auto", False),
                                                            ("fishhook", "seed", False, "trend", False),
                                                            ("urban_20s_200hz", "sqrt", False, "trend", True)])
 def test_kernel_equals_the_python_path_step_by_step(name, mode, shipped, ttl, imu):
@@ -210,6 +212,8 @@ def test_kernel_equals_the_python_path_step_by_step(name, mode, shipped, ttl, im
     pn, pc = Pipeline(cfg, backend="numpy"), Pipeline(cfg, backend="compiled")
     assert (pn.backend, pc.backend) == ("numpy", "compiled")
     assert pn.mapping.lever.on == imu
+    if ttl == "auto":       # resolved once, the same in both: trend on the shipped calibration, linear bare
+        assert pn.monitor.config.ttl_model == pc.monitor.config.ttl_model == ("trend" if shipped else "linear")
     U, Z, A, D, Y, S = _rows(log)
     decisions = _compare(pn, pc, U, Z, A, D, Y, dt, range(log.n_rows), every_check=7, S=S)
     # the drive exercised the decisions compared (gating, outliers, warning levels)
