@@ -93,6 +93,8 @@ MISSED_FISHHOOK = ("issue 12 open: on this calibrated map ttl_model 'auto' runs 
     pytest.param("fishhook", "auto", marks=pytest.mark.xfail(strict=True, reason=MISSED_FISHHOOK)),
     ("constant-radius-ccw", "auto"), ("constant-radius-cw", "auto")])
 def test_warning_leads_the_first_wheel_lift(calibrated, maneuver, ttl_model, record_property):
+    """Issue 12's leads on a drive that lifts a wheel: first warning >= 0.75 s and critical >= 0.2 s
+    before the lift."""
     cfg = dataclasses.replace(calibrated, stability=dataclasses.replace(calibrated.stability, ttl_model=ttl_model))
     s = _scores(_log(maneuver), cfg)
     record_property("warning_lead_s", s["warning_lead_s"])
@@ -100,7 +102,7 @@ def test_warning_leads_the_first_wheel_lift(calibrated, maneuver, ttl_model, rec
     print(maneuver, "lift", s["first_wheel_lift_s"], "warning lead", s["warning_lead_s"],
           "critical lead", s["critical_lead_s"])
     assert s["warning_lead_s"] is not None and s["warning_lead_s"] >= 0.75
-    assert s["critical_lead_s"] is not None and s["critical_lead_s"] > 0.0
+    assert s["critical_lead_s"] is not None and s["critical_lead_s"] >= 0.2
 
 
 @pytest.mark.parametrize("maneuver,seed", [("dynamic-lap", 2), ("double-lane-change-70", 1)])

@@ -10,7 +10,7 @@ the vehicle leaves the model), the first caution/warning/critical, and their lea
 the first lift.  The calibration and description always come from the *unloaded*
 vehicle: the loaded drives test what the calibration never saw.
 
-    python -m rt.tools.holdout.holdout -o out/holdout [--vehicles defender saloon van] [--ttl-model trend]
+    python -m rt.tools.holdout.holdout -o out/holdout [--vehicles defender saloon van] [--ttl-model auto]
 
 Writes ``holdout.md`` (the README's tables) and ``holdout.json``.  A few minutes per vehicle.
 """
@@ -24,6 +24,8 @@ import sys
 from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
+
+from rt.stability.warnings import TTL_CHOICES, resolve_ttl_model
 
 TRAIN = ("dynamic-lap", 1)
 VALIDATE = ("sine-sweep", 2)
@@ -79,6 +81,7 @@ def score_drive(log, cfg) -> dict:
            "lift_s": round(float(min(lifts)), 3) if lifts else None, "first_caution_s": w["first_caution_s"],
            "first_warning_s": w["first_warning_s"], "first_critical_s": w["first_critical_s"],
            "valid_from_s": w.get("valid_from_s"),
+           "ttl_model": resolve_ttl_model(cfg.stability.ttl_model, cfg.mapping.scaled)[0],
            "mass_err_pct": round(100 * (float(run.geometry["sprung_mass_kg"][-1]) / tr["sprung_mass_kg"] - 1), 2),
            "a_err_cm": round(100 * (float(run.geometry["a_m"][-1]) - tr["a_m"]), 2),
            "l_err_cm": round(100 * (float(run.geometry["l_m"][-1]) - tr["l_m"]), 2)}
@@ -137,12 +140,18 @@ def verdict(r: dict) -> str:
     return "ok"
 
 
+def _models(v: dict) -> list[tuple[str, str]]:
+    """Which time-to-lift model ran, calibrated and uncalibrated (``auto`` resolves per map)."""
+    return [(k, "/".join(sorted({row[k]["ttl_model"] for row in v["rows"]}))) for k in ("calibrated", "uncalibrated")]
+
+
 def markdown(results: list[dict]) -> str:
     lines = []
     for v in results:
         lines += [f"#### {v['vehicle']}: calibrated on `{v['train']}` (validation {v['validation_pct']} % of static)",
                   "", ("rt calibrate would write it." if v["validated"] else
-                       "rt calibrate would refuse it (scored here all the same): " + "; ".join(v["refused"])), "", "| drive | true peak \\|LTR\\| | lift (s) | NF RMS % static, calibrated (fl fr rl rr) | uncalibrated "
+                       "rt calibrate would refuse it (scored here all the same): " + "; ".join(v["refused"])), "",
+                  "Time to lift: " + ", ".join(f"{k} {m}" for k, m in _models(v)) + ".", "", "| drive | true peak \\|LTR\\| | lift (s) | NF RMS % static, calibrated (fl fr rl rr) | uncalibrated "
                   "| warning / critical lead (s) | warnings | mass % / a cm / l cm |",
                   "|---|---|---|---|---|---|---|---|"]
         for row in v["rows"]:
@@ -160,7 +169,9 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m rt.tools.holdout.holdout", description=__doc__.split("\n\n")[0])
     p.add_argument("-o", "--output", default="out/holdout", help="output folder (default out/holdout)")
     p.add_argument("--vehicles", nargs="+", default=["defender", "saloon", "van"])
-    p.add_argument("--ttl-model", default="trend", choices=("trend", "linear"))
+    p.add_argument("--ttl-model", default="auto", choices=TTL_CHOICES,
+                   help="[stability] ttl_model for every score (default auto, the product's: trend on the "
+                        "calibrated and the fully described maps these vehicles give)")
     p.add_argument("-j", "--jobs", type=int, default=3, help="vehicles in parallel (default 3)")
     args = p.parse_args(argv)
     out = pathlib.Path(args.output)
