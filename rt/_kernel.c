@@ -37,14 +37,15 @@ typedef struct {
     /* dimensions and switches */
     int n, m, S, N, sqrt_mode, add_on, vif_on, decim, every;
     /* estimator constants */
-    double nis_gate, lam_x, lam_c;
+    double nis_gate, lam_x;
+    int conv_rows;                      /* rows of the convergence window (GpcEkf._hist) */
     const double *prior, *A, *Ap, *add, *add_coef, *scale, *R, *sqrtR, *mode, *rwq, *lower, *upper;
     int mode_on;                        /* R = diag(R) + mode mode^T (GpcEkfConfig.meas_mode) */
     double accel_sigma;                 /* GpcEkfConfig.accel_noise_mps2: R += s^2 G G^T (0: none) */
     double sG[4][4];                    /* s az_gain at the mean before this step's update */
     const double *rms_min2, *ivif_min, *in_vif, *conv_drift, *conv_std;
     /* estimator state shared with Python */
-    double *coef, *u, *z, *std, *pred, *nu, *J, *ema;
+    double *coef, *u, *z, *std, *pred, *nu, *J, *hist;
     unsigned char *converged, *excited;
     /* estimator state of the kernel */
     long long k_est;
@@ -272,7 +273,6 @@ static void est_reset(Kernel *k)
         k->J[i] = 0.0;
     k->jw = 0.0;
     for (int d = 0; d < n; d++) {
-        k->ema[d] = k->coef[d];
         k->gate[d] = 0.0;
         k->excited[d] = 0;
         k->converged[d] = 0;
@@ -281,6 +281,8 @@ static void est_reset(Kernel *k)
             v += k->coef[r * n + d] * k->coef[r * n + d];
         k->std[d] = sqrt(v);
     }
+    for (int i = 0; i < k->conv_rows * n; i++)
+        k->hist[i] = NAN;               /* the convergence window starts again */
     k->gates_open = 0;
 }
 
@@ -344,9 +346,18 @@ static void est_refresh_excitation(Kernel *k)
 static void est_refresh_convergence(Kernel *k)
 {
     int n = k->n, hit = 0;
+    /* GpcEkf._refresh_convergence: the mean within conv_drift of its value now over the whole
+       window (a NaN row, not yet seen, fails the comparison) and the spread small */
+    double *row = k->hist + ((k->k_est / k->every) % k->conv_rows) * n;
+    for (int d = 0; d < n; d++)
+        row[d] = k->coef[d];
     for (int d = 0; d < n; d++) {
         double mean = k->coef[d];
-        k->converged[d] = (fabs(mean - k->ema[d]) <= k->conv_drift[d]) && (k->std[d] <= k->conv_std[d]);
+        int settled = 1;
+        for (int j = 0; j < k->conv_rows; j++)
+            if (!(fabs(k->hist[j * n + d] - mean) <= k->conv_drift[d]))
+                settled = 0;
+        k->converged[d] = settled && (k->std[d] <= k->conv_std[d]);
         if (mean <= k->lower[d] || mean >= k->upper[d])
             hit = 1;
     }
@@ -583,7 +594,7 @@ static void est_step(Kernel *k, int frozen)
     k->nis = nis;
     int flags = k->bound_flag;
     if (sample) {
-        /* J = lam J + Jac^T Jac; EMA of the mean */
+        /* J = lam J + Jac^T Jac */
         for (int d = 0; d < n; d++) {
             double inv = 1.0 / k->scale[d];
             for (int j = 0; j < m; j++)
@@ -597,8 +608,6 @@ static void est_step(Kernel *k, int frozen)
                 k->J[a * n + b] = k->J[a * n + b] * k->lam_x + s;
             }
         k->jw = k->jw * k->lam_x + 1.0;
-        for (int d = 0; d < n; d++)
-            k->ema[d] = k->ema[d] * k->lam_c + mean[d] * (1.0 - k->lam_c);
     }
     double *K = k->K;                   /* n x m */
     if (nis > k->nis_gate) {
@@ -1237,10 +1246,11 @@ static int Kernel_init(Kernel *k, PyObject *args, PyObject *kw)
         spec_i(spec, "N", &k->N) || spec_i(spec, "sqrt_mode", &k->sqrt_mode) ||
         spec_i(spec, "add_on", &k->add_on) || spec_i(spec, "vif_on", &k->vif_on) ||
         spec_i(spec, "decim", &k->decim) || spec_i(spec, "every", &k->every) ||
+        spec_i(spec, "conv_rows", &k->conv_rows) ||
         spec_i(spec, "ttl_model", &k->ttl_model))
         return -1;
     int n = k->n, m = k->m, S = k->S, N = k->N;
-    if ((n != N_PARAMS_BASE && n != N_PARAMS_INERTIA && n != N_PARAMS_FRICTION && n != N_PARAMS_AERO) || m != 4 || S < 1 || N < S || k->decim < 1 || k->every < 1 || (k->sqrt_mode && S - 1 != n)) {
+    if ((n != N_PARAMS_BASE && n != N_PARAMS_INERTIA && n != N_PARAMS_FRICTION && n != N_PARAMS_AERO) || m != 4 || S < 1 || N < S || k->decim < 1 || k->every < 1 || k->conv_rows < 2 || (k->sqrt_mode && S - 1 != n)) {
         PyErr_Format(PyExc_ValueError, "kernel: unsupported dimensions n=%d m=%d S=%d N=%d", n, m, S, N);
         return -1;
     }
@@ -1274,7 +1284,7 @@ static int Kernel_init(Kernel *k, PyObject *args, PyObject *kw)
     BUF("converged", n, 1, 1, converged)
     BUF("excited", n, 1, 1, excited)
     BUF("J", n * n, 8, 1, J)
-    BUF("ema", n, 8, 1, ema)
+    BUF("conv_hist", k->conv_rows * n, 8, 1, hist)
     BUF("static", 4, 8, 1, static_N)
     BUF("force", 4, 8, 1, force)
     BUF("band_std", 4, 8, 1, band_std)
@@ -1319,7 +1329,7 @@ static int Kernel_init(Kernel *k, PyObject *args, PyObject *kw)
     if (spec_f(spec, "nis_gate", &k->nis_gate) || spec_f(spec, "accel_noise", &k->accel_sigma) ||
         spec_f(spec, "tyre_roll_gain", &k->tyre_roll_gain) || spec_f(spec, "map_ay_range", &k->ay_range) ||
         spec_f(spec, "lam_x", &k->lam_x) ||
-        spec_f(spec, "lam_c", &k->lam_c) || spec_f(spec, "L", &k->L) || spec_f(spec, "B", &k->B) ||
+        spec_f(spec, "L", &k->L) || spec_f(spec, "B", &k->B) ||
         spec_f(spec, "std_limit", &k->std_limit) || spec_f(spec, "dt_nom", &k->dt_nom) ||
         spec_f(spec, "h_s", &k->h_s) ||
         spec_f(spec, "caution_ltr", &k->caution_ltr) || spec_f(spec, "warning_ltr", &k->warning_ltr) ||

@@ -101,7 +101,7 @@ def make_kernel(pipe: "Pipeline"):
         "n": n, "m": est.m, "S": est.S, "N": est.N, "sqrt_mode": int(est._sqrt), "add_on": int(est._add_on),
         "vif_on": int(est._vif_on), "decim": est._decim, "every": est._every,
         "nis_gate": float(cfg.nis_gate), "accel_noise": float(cfg.accel_noise_mps2), "lam_x": est._lam_x,
-        "lam_c": est._lam_c,
+        "conv_rows": est._hist.shape[0],
         "prior": f64(est._prior), "A": f64(est._A), "A_pinv": f64(est._A_pinv), "add": f64(est._add),
         "add_coef": f64(est._add_coef), "scale": f64(scale), "R": f64(cfg.meas_var),
         "sqrtR": f64(np.sqrt(cfg.meas_var)), "meas_mode": f64(cfg.meas_mode or np.zeros(est.m)),
@@ -112,7 +112,7 @@ def make_kernel(pipe: "Pipeline"):
         # state the Python objects own and show
         "coef": est.coef, "u": est.u, "z": est.z, "std": est.result.std, "predicted": est.result.predicted,
         "innovation": est.result.innovation, "converged": est.result.converged.view(np.uint8),
-        "excited": est.result.excited.view(np.uint8), "J": est._J, "ema": est._ema,
+        "excited": est.result.excited.view(np.uint8), "J": est._J, "conv_hist": est._hist,
         "static": pipe._static, "force": mp.result.force_N, "band_std": mp.result.std_N,
         "ttl": mon.result.ttl_s, "sforce": mon.result.force_N, "traction": mon.result.traction.view(np.uint8),
         "entries": pipe._entries, "sc": pipe._sc,
@@ -132,7 +132,7 @@ def make_kernel(pipe: "Pipeline"):
         spec[key] = float(getattr(scfg, key))
     spec["cg_height_m"] = float(mon.h)               # the vehicle's (or the default), as the numpy monitor's
     spec["ttl_model"] = TTL_MODELS.index(scfg.ttl_model)
-    for key in ("coef", "u", "z", "J", "ema"):
+    for key in ("coef", "u", "z", "J", "conv_hist"):
         arr = spec[key]
         if not (arr.flags.c_contiguous and arr.dtype == np.float64):
             raise ValueError(f"kernel: estimator buffer {key} is not a contiguous float64 array")

@@ -256,6 +256,41 @@ def test_converged_flags_rise_after_convergence(drive20):
     assert f.result.converged.all()
 
 
+def test_a_parameter_is_converged_one_window_after_its_mean_has_settled(drive20):
+    """The rule (GpcEkfConfig.conv_window_s, conv_drift, conv_std): at each convergence test
+    (every excite_every steps) a parameter is converged when its spread is within conv_std and
+    its mean has stayed within conv_drift of its value now at every test of the last
+    conv_window_s.  On this drive the masses settle 1.7-2.9 s in and are converged 2.4-2.7 s
+    in; the EMA of the mean used before remembered the first jump from the prior,
+    e^(-t / 1 s), and called three of them converged only at 4.8-5.3 s."""
+    from rt.estimation.gpc_ekf import CONVERGENCE_PHASE
+
+    cfg = hfltm_config("sqrt")
+    f = RegressionGpcEkf(Hfltm(), cfg)
+    T, n = drive20.u.shape[0], f.n
+    M, S, C = np.empty((T, n)), np.empty((T, n)), np.zeros((T, n), dtype=bool)
+    for k in range(T):
+        r = f.step(drive20.u[k], drive20.z[k])
+        M[k], S[k], C[k] = r.mean, r.std, r.converged
+    assert r.resets == 0
+    every = cfg.excite_every
+    rows = round(cfg.conv_window_s / (cfg.dt_s * every))          # tests in the window before this one
+    drift, spread = np.asarray(cfg.conv_drift), np.asarray(cfg.conv_std)
+    tests = [k for k in range(T) if (k + 1) % every == CONVERGENCE_PHASE]
+    for k in tests:
+        past = [k - j * every for j in range(rows + 1)]
+        if past[-1] < CONVERGENCE_PHASE - 1:                       # the window reaches back before the start
+            expected = np.zeros(n, dtype=bool)
+        else:
+            expected = (np.abs(M[past] - M[k]) <= drift).all(axis=0) & (S[k] <= spread)
+        np.testing.assert_array_equal(C[k], expected, err_msg=f"step {k + 1}")
+    for i in range(4):                                              # the masses
+        moved = np.nonzero(np.abs(M[:, i] - M[-1, i]) > drift[i])[0]
+        settled_s = (moved[-1] + 1) * cfg.dt_s if moved.size else 0.0
+        first_s = (np.argmax(C[:, i]) + 1) * cfg.dt_s
+        assert C[-1, i] and first_s <= settled_s + cfg.conv_window_s + every * cfg.dt_s, (i, settled_s, first_s)
+
+
 def test_freeze_holds_parameters():
     d = hfltm_drive(seed=11, duration_s=1.0)
     f = RegressionGpcEkf(Hfltm(), hfltm_config("sqrt"))

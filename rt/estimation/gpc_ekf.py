@@ -118,8 +118,8 @@ class GpcEkfConfig:
     excite_window_s: float = 1.0
     excite_decim: int = 10                 # steps between sensitivity samples (100 Hz at 1 kHz)
     excite_every: int = 50                 # steps between excitation/convergence/bound checks
-    conv_window_s: float = 1.0             # EMA time constant of the convergence test
-    conv_drift: tuple[float, ...] = ()     # max |mean - EMA(mean)| to call a parameter converged
+    conv_window_s: float = 1.0             # window of the convergence test
+    conv_drift: tuple[float, ...] = ()     # max |mean - mean t| over the window's t to call a parameter converged
     conv_std: tuple[float, ...] = ()       # max std to call a parameter converged
     cond_max: float = 1e3
     nis_gate: float = math.inf             # NIS above this scales K by nis_gate / NIS (Huber-like)
@@ -492,10 +492,12 @@ class RegressionGpcEkf:
         self._decim = cfg.excite_decim
         self._nis_gate = cfg.nis_gate
         self._every = cfg.excite_every
-        # --- convergence (EMA of the mean, sampled with the sensitivities) -----------------
-        self._lam_c = math.exp(-cfg.dt_s * cfg.excite_decim / cfg.conv_window_s)
-        self._ema = np.zeros(n)
-        self._drift = np.zeros(n)
+        # --- convergence: the mean over the last conv_window_s, one row per convergence test --
+        # (every excite_every steps, in a ring: row (k // every) % rows; NaN = not yet seen)
+        rows = max(1, round(cfg.conv_window_s / (cfg.dt_s * cfg.excite_every))) + 1
+        self._hist = np.full((rows, n), np.nan)
+        self._hdiff = np.zeros((rows, n))
+        self._hok = np.zeros((rows, n), dtype=bool)
         self._conv_drift = np.asarray(cfg.conv_drift, dtype=float)
         self._conv_std = np.asarray(cfg.conv_std, dtype=float)
         self._tmp_n = np.zeros(n)
@@ -526,7 +528,7 @@ class RegressionGpcEkf:
         np.add(self._P_fd, self._fd_diag, out=self._P_fd)
         self._J.fill(0.0)
         self._jw = 0.0
-        np.copyto(self._ema, self._mean)
+        self._hist.fill(np.nan)                     # the window starts again
         self._gate.fill(0.0)
         self._gate_full.fill(0.0)
         self._gates_open = False
@@ -692,17 +694,13 @@ class RegressionGpcEkf:
         return r
 
     def _sample_sensitivities(self) -> None:
-        """J = lam J + Jac^T Jac from the finite-difference rows; EMA of the mean."""
+        """J = lam J + Jac^T Jac from the finite-difference rows."""
         # dY/dp_d = (Y(mean + delta_d e_d) - Y(mean)) / delta_d, one row per parameter
         np.dot(self._jac_op, self._Y_tail, out=self._jacT)
         np.dot(self._jacT, self._jacTT, out=self._Jstep)
         np.multiply(self._J, self._lam_x, out=self._J)
         np.add(self._J, self._Jstep, out=self._J)
         self._jw = self._jw * self._lam_x + 1.0
-        lam = self._lam_c
-        np.multiply(self._ema, lam, out=self._ema)
-        np.multiply(self._mean, 1.0 - lam, out=self._tmp_n)
-        np.add(self._ema, self._tmp_n, out=self._ema)
 
     def _refresh_excitation(self) -> None:
         """Excited flags and gates, every excite_every steps."""
@@ -741,10 +739,15 @@ class RegressionGpcEkf:
     def _refresh_convergence(self) -> None:
         """Converged and at-bound flags, every excite_every steps."""
         r = self.result
-        # converged: the mean has settled (EMA drift) and the spread is small
-        np.subtract(self._mean, self._ema, out=self._drift)
-        np.abs(self._drift, out=self._drift)
-        np.less_equal(self._drift, self._conv_drift, out=r.converged)
+        # converged: the mean has stayed within conv_drift of its value now over the whole
+        # window (a window, not an EMA: an EMA remembers the first update's jump from the
+        # prior, e^(-t / window), for seconds after the mean has settled), and the spread is small
+        H = self._hist
+        np.copyto(H[(self._k // self._every) % H.shape[0]], self._mean)
+        np.subtract(H, self._mean, out=self._hdiff)
+        np.abs(self._hdiff, out=self._hdiff)
+        np.less_equal(self._hdiff, self._conv_drift, out=self._hok)       # NaN (not yet seen): False
+        np.all(self._hok, axis=0, out=r.converged)
         np.less_equal(r.std, self._conv_std, out=self._btmp_n)
         np.logical_and(r.converged, self._btmp_n, out=r.converged)
         # a mean sitting on a bound

@@ -12,13 +12,15 @@ on a drive peaking below |LTR| 0.75, no ``warning`` or ``critical`` entry.
 
 ``--seed`` gives every drive that seed instead of the list's, for a held-out run.
 Candidates are :class:`rt.stability.warnings.StabilityConfig` variants (:func:`candidates`).
-Measured (README): ``linear`` fails the rule on 24 of the 60 drives (25 on seed 7, which
-set nothing), ``trend`` on 12 (12), none of them false warnings (10 and 10 before the mapping's
+Measured (README), since stop 33's convergence window: ``linear`` fails the rule on 21 of
+the 60 drives (22 on seed 7, which set nothing), ``trend`` on 13 (12), one of them a false
+warning (a lane change peaking at |LTR| 0.743, mapped 0.753).  Before it: 24 (25) and 12 (12),
+none false for ``trend`` (10 and 10 before the mapping's
 tyre roll and yaw path: the uncalibrated Defender's fishhook now warns 0.28 s ahead, and its
 loaded constant radius is never valid), since its predicted lift counts at any |LTR|; the j-turns, 80 km/h lane changes and the fishhook's last
 swing lift 0.32-0.64 s after |ay| was last below 1 m/s^2 (too fast to warn 0.75 s ahead
-from motion alone), three 80 km/h lane changes lift before the estimator has converged,
-and the van lifts a front wheel when its front axle's LTR reaches 1 with the overall
+from motion alone), three 80 km/h lane changes lifted before the estimator had converged
+(before the window), and the van lifts a front wheel when its front axle's LTR reaches 1 with the overall
 |LTR| at 0.75-0.84.
 """
 from __future__ import annotations
