@@ -118,7 +118,7 @@ class GpcEkfConfig:
     excite_window_s: float = 1.0
     excite_decim: int = 10                 # steps between sensitivity samples (100 Hz at 1 kHz)
     excite_every: int = 50                 # steps between excitation/convergence/bound checks
-    conv_window_s: float = 1.0             # window of the convergence test
+    conv_window_s: float = 1.0             # window of the convergence test (whole tests, at least one)
     conv_drift: tuple[float, ...] = ()     # max |mean - mean t| over the window's t to call a parameter converged
     conv_std: tuple[float, ...] = ()       # max std to call a parameter converged
     cond_max: float = 1e3

@@ -39,7 +39,8 @@ Indices, from the mapped normal forces ``F`` (low-passed at ``force_filter_hz``)
   lift nothing), ``trend`` on 13 (one false, a lane change peaking at |LTR| 0.743 that the
   map reads 0.753; the rest: j-turns too fast to warn from motion, the 80 km/h lane
   changes, the van's front-axle lift on a slow ramp, the Defender's fishhook, a run that
-  never converges); on a seed that set nothing, 22 (15) and 12 (0).  So ``auto`` takes ``trend`` where it can: the issue's first complaint was false
+  never converges); on a seed that set nothing, 22 (15) and 12 (0).  So ``auto`` takes
+  ``trend`` where it can: the issue's first complaint was false
   criticals in an ordinary lane change.  Its price is one drive ``linear`` meets: on the
   Defender's fishhook ``trend`` warns 0.27 s before the lift, where ``linear`` warns
   0.95 s ahead on the first swing, the same cry it gives in every lane change.
