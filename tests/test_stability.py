@@ -10,7 +10,7 @@ from rt.estimation.models import G_MPS2
 from rt.stability.mapping import (CAL_BLEND_SPAN, FEATURES, Chassis, ImuLever, MappingConfig, NormalForceMapping,
                                   acc_at_cg, body_roll_rad, calibration_weight, features, static_loads,
                                   tyre_roll_rad)
-from rt.stability.warnings import DEFAULT_CG_HEIGHT_M, Level, StabilityConfig, StabilityMonitor
+from rt.stability.warnings import DEFAULT_CG_HEIGHT_M, Level, StabilityConfig, StabilityMonitor, trend_time_to_lift
 
 DATA = pathlib.Path(__file__).parent / "data"
 
@@ -377,6 +377,25 @@ def test_trend_time_to_lift_follows_where_the_load_is_going():
     with pytest.raises(ValueError, match="ttl_model"):
         _monitor(ttl_model="crystal-ball")
     assert lin.config.ttl_model == "linear"
+
+
+def test_the_trends_lift_time_is_where_the_stated_ay_curve_crosses_the_lift():
+    """trend_time_to_lift against its own model, solved numerically: with the steering held
+    ay(t) = y + yd tau (1 - exp(-t / tau)), never past tyre_mu g, and the lift comes where
+    gain * ay(t) = 1; none when the asymptote (or the tyres) stays below it; now when the
+    LTR is already 1."""
+    from scipy.optimize import brentq
+
+    gain, tau, cap = 0.1, 0.25, 9.81                           # lift at ay = 10 m/s^2
+    for y, yd in ((6.0, 20.0), (8.0, 9.0), (9.5, 40.0), (3.0, 60.0)):
+        t = trend_time_to_lift(y, yd, gain * y, gain, tau, 20.0)
+        exact = brentq(lambda s: gain * (y + yd * tau * (1 - math.exp(-s / tau))) - 1.0, 0.0, 10.0)
+        assert t == pytest.approx(exact, rel=1e-9), (y, yd)
+    assert math.isinf(trend_time_to_lift(6.0, 15.0, 0.6, gain, tau, 20.0))   # asymptote 9.75 < 10
+    assert math.isinf(trend_time_to_lift(6.0, 40.0, 0.6, gain, tau, cap))    # 16 m/s^2, but the tyres slide at 9.81
+    assert math.isinf(trend_time_to_lift(6.0, -5.0, 0.6, gain, tau, 20.0))   # ay falling
+    assert trend_time_to_lift(6.0, 0.0, 1.0, gain, tau, 20.0) == 0.0         # the LTR is there already
+    assert trend_time_to_lift(10.5, 0.0, 0.9, gain, tau, 20.0) == 0.0        # ay past the lift
 
 
 def test_ssf_the_threshold_and_the_trends_starting_gain_are_the_vehicles_cg_heights():

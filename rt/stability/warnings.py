@@ -23,6 +23,9 @@ Indices, from the mapped normal forces ``F`` (low-passed at ``force_filter_hz``)
   until cornering has shown it).  The lift comes when that predicted LTR reaches 1;
   if its asymptote stays below 1 (the driver has stopped winding on, or the tyres
   would slide first) no lift is predicted.  The wheels of the unloading side get it.
+  (Each axle's own gain and lift instead, ``tools/experiments/ttl_per_axle.py``: it meets
+  the leads of the 80 km/h lane changes but goes critical in the van's 70 km/h one, which
+  lifts nothing.)
   The prediction comes from the lateral acceleration, not from one wheel's load, so it
   counts toward rollover at any LTR (``ltr_context`` gates only the wheel-load
   conditions): in a fishhook's reversal |LTR| passes through 0 while the lift ahead
@@ -165,6 +168,21 @@ def resolve_ttl_model(choice: str, map_scaled: bool) -> tuple[str, str]:
     return "linear", "auto: the map leaves description keys at their defaults, so its LTR's scale is unknown"
 
 
+def trend_time_to_lift(y: float, yd: float, ltr: float, gain: float, tau: float, cap: float) -> float:
+    """``trend``'s time (s) until ``|LTR| = 1``; ``inf`` when its asymptote stays below 1.
+
+    ``y`` = |ay| (m/s^2) and ``yd`` its rate away from zero, ``ltr`` = |LTR| now, ``gain``
+    = LTR / ay, ``tau`` the settling time constant and ``cap`` = ``tyre_mu g``: with the
+    steering held, ``ay(t) = y + yd tau (1 - exp(-t / tau))``, never past ``cap``.
+    """
+    lift_ay = 1.0 / gain if gain > 1e-3 else math.inf
+    if ltr >= 1.0 or y >= lift_ay:
+        return 0.0
+    if yd > 0.0 and min(y + yd * tau, cap) > lift_ay:
+        return -tau * math.log(1.0 - (lift_ay - y) / (yd * tau))
+    return math.inf
+
+
 @dataclass
 class StabilityResult:
     level: int = int(Level.INVALID)
@@ -274,22 +292,9 @@ class StabilityMonitor:
             r.threshold_low_g = (l_m - 2.0 * sigma_l_m) / h + roll_rad
         r.margin = abs(Ay) / r.threshold_low_g if r.threshold_low_g > 0 else math.inf
         trend = cfg.ttl_model == "trend"
-        ttr = math.inf
+        ttr_f = ttr_r = math.inf
         if trend:
-            # the LTR / ay gain, measured while cornering (0.5 Hz), bounded to a physical range
-            if abs(ayf) > 2.0 and r.ltr * ayf > 0:
-                g = r.ltr / ayf
-                self._gain += (1.0 - math.exp(-math.pi * dt_s)) * (g - self._gain)
-            gain = self._gain
-            y, yd = abs(ayf), (self._day if ayf >= 0 else -self._day)
-            lift_ay = 1.0 / gain if gain > 1e-3 else math.inf
-            if abs(r.ltr) >= 1.0 or y >= lift_ay:
-                ttr = 0.0
-            elif yd > 0.0:
-                tau = cfg.ttl_tau_s
-                y_inf = min(y + yd * tau, cfg.tyre_mu * G_MPS2)
-                if y_inf > lift_ay:
-                    ttr = -tau * math.log(1.0 - (lift_ay - y) / (yd * tau))
+            ttr_f, ttr_r = self._trend_lift(dt_s, ayf, r)
         unloading = (0, 2) if ayf >= 0 else (1, 3)
         min_frac = 1.0
         ttl_min = math.inf
@@ -303,7 +308,7 @@ class StabilityMonitor:
             ttl = math.inf
             if trend:
                 if i in unloading:
-                    ttl = ttr
+                    ttl = ttr_f if i < 2 else ttr_r
             elif frac < cfg.ttl_load_frac and df[i] < 0.0:
                 ttl = (f[i] if f[i] > 0 else 0.0) / -df[i]
             r.ttl_s[i] = ttl
@@ -361,6 +366,20 @@ class StabilityMonitor:
             r.entries[Level(new).name.lower()] += 1
         r.level = self._level
         return r
+
+    def _trend_lift(self, dt_s: float, ayf: float, r: StabilityResult) -> tuple[float, float]:
+        """``trend``: the time (s) until the front and the rear axle's unloading wheel lifts.
+
+        One prediction for both: the overall LTR reaching 1 (the module's docstring).
+        ``tools/experiments/ttl_per_axle.py`` overrides this with each axle's own LTR.
+        """
+        # the LTR / ay gain, measured while cornering (|ay| > 2 m/s^2, toward the turn; 0.5 Hz)
+        if abs(ayf) > 2.0 and r.ltr * ayf > 0:
+            g = r.ltr / ayf
+            self._gain += (1.0 - math.exp(-math.pi * dt_s)) * (g - self._gain)
+        ttr = trend_time_to_lift(abs(ayf), self._day if ayf >= 0 else -self._day, abs(r.ltr), self._gain,
+                                 self.config.ttl_tau_s, self.config.tyre_mu * G_MPS2)
+        return ttr, ttr
 
     def _refuse(self) -> StabilityResult:
         """A step that cannot be judged: counted, and INVALID at once (a second line behind the input edge)."""

@@ -89,11 +89,12 @@ def record(job: tuple) -> str:
     return str(path)
 
 
-def replay(data: dict, cfg) -> dict:
+def replay(data: dict, cfg, monitor=None) -> dict:
+    """Run the monitor (``monitor``: a StabilityMonitor subclass; the product's by default) over a recording."""
     from rt.stability.warnings import DEFAULT_CG_HEIGHT_M, Level, StabilityMonitor
 
     # the vehicle's own CG height (a recording made before it was a [vehicle] key: the default)
-    mon = StabilityMonitor(cfg, data["track_m"], data.get("cg_height_m", DEFAULT_CG_HEIGHT_M))
+    mon = (monitor or StabilityMonitor)(cfg, data["track_m"], data.get("cg_height_m", DEFAULT_CG_HEIGHT_M))
     x = data["x"]
     t = data["t"]
     first = {}
