@@ -25,10 +25,11 @@ Measured at stop 34 (fails issue 12's rule, of 60; false warnings on drives that
 | seed 7, which set nothing | 12 (0) | 10 (2) | 11 (1) |
 
 ``axle`` meets the leads on all four 80 km/h lane changes that lift (the Defender's warned
-0.36-0.39 s ahead, now more than 0.75 s) but warns on 70 km/h lane changes that lift nothing,
-and on the van's (true peak |LTR| 0.735) it enters ``critical`` under both variants: the van's
-front axle reaches a mapped LTR of 0.94 there (1.00 loaded), against 1.01 on the 80 km/h
-ones that lift.  No prediction made 0.75 s ahead separates an axle that peaks at 0.94 from one
+0.36-0.39 s ahead, now 1.1-1.2 s), but by warning at their first swing, as in every fast lane
+change: it warns on 70 km/h lane changes that lift nothing, and on the van's (true peak
+|LTR| 0.735) it enters ``critical`` under both variants.  The van's front-axle LTR as the
+monitor sees it (15 Hz) reaches 0.93 there (0.99 with +250 kg), against 1.00 on the 80 km/h
+ones that lift.  No prediction made 0.75 s ahead separates an axle that peaks at 0.93 from one
 that reaches 1, and a false ``critical`` in an ordinary lane change was the issue's first
 complaint: the product keeps the overall prediction.
 """
