@@ -83,17 +83,11 @@ def record(job: tuple) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", required=True)
+    T.recording_args(ap)
     ap.add_argument("--rules", nargs="+", default=["ema", "window"], choices=("ema", "window"))
-    ap.add_argument("--vehicles", nargs="+", default=["defender", "saloon", "van"])
-    ap.add_argument("--jobs", type=int, default=2)
-    ap.add_argument("--seed", type=int, help="one seed for every drive instead of the list's (held-out runs)")
     a = ap.parse_args(argv)
     for rule in a.rules:
-        out = pathlib.Path(a.out) / rule
-        out.mkdir(parents=True, exist_ok=True)
-        jobs = [(rule, (v, m, s if a.seed is None else a.seed, ld, str(out)))
-                for v in a.vehicles for m, s in T.DRIVES for ld in (False, True)]
+        jobs = [(rule, job) for job in T.drive_jobs(a, pathlib.Path(a.out) / rule)]
         # a fresh pool per rule: the patch must not leak into the other rule's workers
         with ProcessPoolExecutor(a.jobs) as ex:
             paths = list(ex.map(record, jobs))

@@ -45,7 +45,7 @@ def record(job: tuple) -> str:
     """Simulate one drive, run the Pipeline over it, keep the monitor's inputs (a pickle)."""
     vehicle, maneuver, seed, loaded, out = job
     path = pathlib.Path(out) / f"{vehicle}-{maneuver}-{seed}{'-loaded' if loaded else ''}.pkl"
-    if path.exists():
+    if path.exists() and "steer_rad" in pickle.loads(path.read_bytes()):   # older ones lack the steering
         return str(path)
     from rt.config import ControllerConfig, vehicle_from_sidecar
     from rt.logio import DriveLog
@@ -84,9 +84,33 @@ def record(job: tuple) -> str:
     data = {"t": log.t_s[first:], "x": np.array(rows), "track_m": cfg.vehicle.track_m,
             "cg_height_m": cfg.vehicle.cg_height,
             "stability": cfg.stability, "lift_s": min(lifts) if lifts else None,
-            "peak_ltr": _true_peak_ltr(log), "name": path.stem}
+            "peak_ltr": _true_peak_ltr(log), "name": path.stem,
+            # the driver's input, for ttl_steering.py (the DBC carries no steering angle)
+            "steer_rad": log.columns["steer_rad"][first:], "speed_mps": log.columns["speed_mps"][first:],
+            "wheelbase_m": cfg.vehicle.wheelbase_m}
     path.write_bytes(pickle.dumps(data))
     return str(path)
+
+
+def recording_args(ap: argparse.ArgumentParser) -> None:
+    """``--out``, ``--vehicles``, ``--jobs``, ``--seed``: which of the 60 drives, recorded where."""
+    ap.add_argument("--out", required=True, help="the recordings' folder (made, or its recordings reused)")
+    ap.add_argument("--vehicles", nargs="+", default=["defender", "saloon", "van"])
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--seed", type=int, help="one seed for every drive instead of the list's (held-out runs)")
+
+
+def drive_jobs(a: argparse.Namespace, out: pathlib.Path) -> list[tuple]:
+    """:func:`record`'s jobs for the drives ``a`` (:func:`recording_args`) names, recorded in ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    return [(v, m, s if a.seed is None else a.seed, ld, str(out))
+            for v in a.vehicles for m, s in DRIVES for ld in (False, True)]
+
+
+def record_all(a: argparse.Namespace) -> list[str]:
+    """Record (or reuse) the drives ``a`` names in ``a.out``; their pickles' paths."""
+    with ProcessPoolExecutor(a.jobs) as ex:
+        return list(ex.map(record, drive_jobs(a, pathlib.Path(a.out))))
 
 
 def replay(data: dict, cfg, monitor=None) -> dict:
@@ -137,18 +161,11 @@ def score(job: tuple) -> tuple[str, list]:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", required=True)
-    ap.add_argument("--vehicles", nargs="+", default=["defender", "saloon", "van"])
-    ap.add_argument("--jobs", type=int, default=2)
+    recording_args(ap)
     ap.add_argument("--only", nargs="*", help="candidate names to score (default all)")
-    ap.add_argument("--seed", type=int, help="one seed for every drive instead of the list's (held-out runs)")
     a = ap.parse_args(argv)
     out = pathlib.Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
-    jobs = [(v, m, s if a.seed is None else a.seed, ld, str(out))
-            for v in a.vehicles for m, s in DRIVES for ld in (False, True)]
-    with ProcessPoolExecutor(a.jobs) as ex:
-        paths = list(ex.map(record, jobs))
+    paths = record_all(a)
     base = pickle.loads(pathlib.Path(paths[0]).read_bytes())["stability"]
     names = [n for n in candidates(base) if not a.only or n in a.only]
     table = {}

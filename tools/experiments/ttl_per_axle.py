@@ -41,7 +41,6 @@ import math
 import pathlib
 import pickle
 import sys
-from concurrent.futures import ProcessPoolExecutor
 
 from rt.estimation.models import G_MPS2
 from rt.stability.warnings import StabilityMonitor, trend_time_to_lift
@@ -84,17 +83,8 @@ VARIANTS = {"trend": StabilityMonitor, "axle": AxleTrend, "axle-critical": AxleC
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", required=True, help="recordings' folder (made or reused)")
-    ap.add_argument("--vehicles", nargs="+", default=["defender", "saloon", "van"])
-    ap.add_argument("--jobs", type=int, default=2)
-    ap.add_argument("--seed", type=int, help="one seed for every drive instead of the list's (held-out runs)")
-    a = ap.parse_args(argv)
-    out = pathlib.Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
-    jobs = [(v, m, s if a.seed is None else a.seed, ld, str(out))
-            for v in a.vehicles for m, s in T.DRIVES for ld in (False, True)]
-    with ProcessPoolExecutor(a.jobs) as ex:
-        paths = list(ex.map(T.record, jobs))
+    T.recording_args(ap)
+    paths = T.record_all(ap.parse_args(argv))
     tally = {name: [0, 0] for name in VARIANTS}
     for p in paths:
         d = pickle.loads(pathlib.Path(p).read_bytes())
