@@ -25,7 +25,9 @@ Indices, from the mapped normal forces ``F`` (low-passed at ``force_filter_hz``)
   would slide first) no lift is predicted.  The wheels of the unloading side get it.
   (Each axle's own gain and lift instead, ``tools/experiments/ttl_per_axle.py``: it meets
   the leads of the 80 km/h lane changes but goes critical in the van's 70 km/h one, which
-  lifts nothing.)
+  lifts nothing.  The steering held, Chen & Peng's way, ``tools/experiments/ttl_steering.py``:
+  it meets them too, by warning at every fast lane change's first swing, which held would
+  saturate the tyres at 70 km/h as well.)
   The prediction comes from the lateral acceleration, not from one wheel's load, so it
   counts toward rollover at any LTR (``ltr_context`` gates only the wheel-load
   conditions): in a fishhook's reversal |LTR| passes through 0 while the lift ahead

@@ -1,0 +1,164 @@
+#!/usr/bin/env python3
+"""Study (issue 12, not a product path): a time to lift with the driver's steering held.
+
+Issue 12 names Chen & Peng's time to rollover: propagate a lateral model with the current
+steering and speed held.  The DBC carries no steering angle, so the product's ``trend``
+holds the *lateral acceleration's* trend instead.  This asks what a steering signal would
+buy, on the recordings of ``ttl_candidates.py`` (60 drives, uncalibrated), which keep the
+simulator's road-wheel angle and speed beside the monitor's inputs.
+
+With the road-wheel angle ``delta`` and speed ``v`` held, a bicycle model's lateral
+acceleration goes to ``ay_ss = v^2 delta / (L + K v^2)`` (``L`` the wheelbase, ``K`` the
+understeer gradient, measured online in quasi-steady cornering and starting at 0), capped
+by ``tyre_mu g``, as a first-order lag of time constant ``tau``:
+``ay(t) = ay_ss + (ay - ay_ss) exp(-t / tau)``.  The lift is where that reaches the lift's
+``ay`` (``1 / gain``, the LTR / ay gain ``trend`` measures).  Variants, each scored by issue
+12's rule as ``ttl_candidates.py`` scores (on a lift, warning >= 0.75 s and critical >= 0.2 s
+ahead; on a drive peaking below |LTR| 0.75 that lifts nothing, no warning or critical entry):
+
+* ``steer tau T``: the steering-held lift alone;
+* ``steer+trend tau T``: the sooner of it and the product's ``trend``.
+
+    python tools/experiments/ttl_steering.py --out DIR [--seed N] [--vehicles ...]
+
+``DIR`` can be one ``ttl_candidates.py`` recorded since the recordings kept the steering
+(stop 35); older ones are recorded again.  The product's ``trend`` is scored beside them.
+Measured at stop 35 (fails issue 12's rule, of 60; false warnings on drives that lift nothing):
+
+| seeds | ``trend`` (product) | ``steer`` tau 0.15 / 0.25 / 0.35 s | ``steer+trend`` tau 0.25 s | ``trend``, gain at |ay'| < 1 / 2 / 4 m/s^3 |
+|---|---|---|---|---|
+| the study's (1, lap 2) | 13 (1) | 11 (3) / 11 (3) / 16 (3) | 11 (3) | 15 (2) each |
+| seed 7, which set nothing | 12 (0) | 11 (3) / 11 (3) / 16 (3) | 11 (3) | 14 (1) each |
+
+The steering held meets all four 80 km/h lane changes that lift, by warning at their first
+swing, and warns in the 70 km/h ones, which lift nothing (the Defender's, unloaded and loaded,
+and the van's): held, that swing's road-wheel angle would take the Defender to 10.3 m/s^2
+against its lift at 8.5.  The driver unwinds within 0.1 s.  The fishhook warns 0.56 s ahead,
+not at its first swing: ``trend``'s online LTR / ay gain falls while the roll lags a rising ay
+(the lift's ay reads 10.6 m/s^2 there, above the tyres' 9.8).  Measuring that gain only in
+quasi-steady cornering (``QuasiSteadyGain``) fails more drives, not fewer.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import pathlib
+import pickle
+import sys
+from concurrent.futures import ProcessPoolExecutor
+
+from rt.estimation.models import G_MPS2
+from rt.stability.warnings import StabilityMonitor, trend_time_to_lift
+from rt.tools.experiments import ttl_candidates as T
+
+TAUS = (0.15, 0.25, 0.35)
+QS = (1.0, 2.0, 4.0)                  # m/s^3
+
+
+def steer_time_to_lift(ay: float, ay_ss: float, lift_ay: float, tau: float) -> float:
+    """Time (s) until ``ay(t) = ay_ss + (ay - ay_ss) exp(-t / tau)`` reaches ``|ay| = lift_ay``; ``inf`` if never."""
+    sgn = 1.0 if ay_ss >= 0.0 else -1.0
+    target, y = abs(ay_ss), sgn * ay              # toward the held steering's side
+    if abs(ay) >= lift_ay:
+        return 0.0
+    if target <= lift_ay:
+        return math.inf
+    return -tau * math.log((target - lift_ay) / (target - y))
+
+
+class SteerHeld(StabilityMonitor):
+    """The monitor with ``trend``'s lift from the held steering (``with_trend``: the sooner of the two)."""
+
+    def __init__(self, config, track_m, cg_height_m, *, data: dict, tau: float, with_trend: bool):
+        self._delta, self._v, self._L = data["steer_rad"], data["speed_mps"], data["wheelbase_m"]
+        self._tau, self._with_trend = tau, with_trend
+        super().__init__(config, track_m, cg_height_m)
+
+    def reset(self) -> None:
+        super().reset()
+        self._k = -1
+        self._K = 0.0                                  # understeer gradient, rad per m/s^2
+
+    def step(self, *args):
+        self._k += 1                                   # the recording's row: its steering and speed
+        return super().step(*args)
+
+    def _trend_lift(self, dt_s, ayf, r):
+        trend_f, trend_r = StabilityMonitor._trend_lift(self, dt_s, ayf, r)   # updates the gain, as shipped
+        delta, v = float(self._delta[self._k]), float(self._v[self._k])
+        if not (math.isfinite(delta) and math.isfinite(v)) or v < 3.0:
+            return trend_f, trend_r
+        # the understeer gradient in quasi-steady cornering (|ay| > 2, |ay'| < 1 m/s^3; 0.5 Hz)
+        if abs(ayf) > 2.0 and abs(self._day) < 1.0 and delta * ayf > 0:
+            k_meas = delta / ayf - self._L / (v * v)
+            self._K += (1.0 - math.exp(-math.pi * dt_s)) * (min(max(k_meas, -0.002), 0.02) - self._K)
+        cap = self.config.tyre_mu * G_MPS2
+        ay_ss = v * v * delta / (self._L + self._K * v * v)
+        ay_ss = max(-cap, min(cap, ay_ss))
+        lift_ay = 1.0 / self._gain if self._gain > 1e-3 else math.inf
+        t = steer_time_to_lift(ayf, ay_ss, lift_ay, self._tau)
+        if self._with_trend:
+            return min(t, trend_f), min(t, trend_r)
+        return t, t
+
+
+class QuasiSteadyGain(StabilityMonitor):
+    """``trend`` with its LTR / ay gain measured only while |ay'| < ``qs`` (quasi-steady cornering)."""
+
+    def __init__(self, config, track_m, cg_height_m, *, qs: float):
+        self._qs = qs
+        super().__init__(config, track_m, cg_height_m)
+
+    def _trend_lift(self, dt_s, ayf, r):
+        if abs(ayf) > 2.0 and r.ltr * ayf > 0 and abs(self._day) < self._qs:
+            self._gain += (1.0 - math.exp(-math.pi * dt_s)) * (r.ltr / ayf - self._gain)
+        ttr = trend_time_to_lift(abs(ayf), self._day if ayf >= 0 else -self._day, abs(r.ltr), self._gain,
+                                 self.config.ttl_tau_s, self.config.tyre_mu * G_MPS2)
+        return ttr, ttr
+
+
+def variants() -> dict:
+    out = {"trend (product)": None}
+    for qs in QS:
+        out[f"trend, gain at |ay'| < {qs:g}"] = ("qs", qs)
+    for tau in TAUS:
+        out[f"steer tau {tau:g}"] = (tau, False)
+        out[f"steer+trend tau {tau:g}"] = (tau, True)
+    return out
+
+
+def score(job: tuple) -> tuple[str, list]:
+    name, paths = job
+    spec = variants()[name]
+    rows = []
+    for p in paths:
+        d = pickle.loads(pathlib.Path(p).read_bytes())
+        cfg = d["stability"]
+        if spec is None:
+            rows.append(T.replay(d, cfg))
+        elif spec[0] == "qs":
+            rows.append(T.replay(d, cfg, monitor=lambda c, B, h, q=spec[1]: QuasiSteadyGain(c, B, h, qs=q)))
+        else:
+            tau, both = spec
+            rows.append(T.replay(d, cfg, monitor=lambda c, B, h, d=d: SteerHeld(c, B, h, data=d, tau=tau,
+                                                                                 with_trend=both)))
+    return name, rows
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    T.recording_args(ap)
+    a = ap.parse_args(argv)
+    paths = T.record_all(a)
+    with ProcessPoolExecutor(a.jobs) as ex:
+        scored = list(ex.map(score, [(n, paths) for n in variants()]))
+    for name, rows in scored:
+        bad = [(r["drive"], T.verdict(r)) for r in rows if T.verdict(r) != "ok"]
+        false = sum(1 for _, v in bad if v == "false warning")
+        print(f"{name:22s} fails {len(bad):2d}/{len(rows)} ({false} false warnings); "
+              + "; ".join(f"{d}: {v}" for d, v in bad), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
