@@ -29,9 +29,9 @@ def test_the_steering_held_lift_is_where_the_lagged_ay_reaches_the_lift():
 def test_the_monitor_predicts_a_lift_only_from_a_steering_that_would_reach_it():
     """Steady cornering at 4 m/s^2 with LTR 0.6 (so the lift at 6.7 m/s^2, once the gain is
     measured): a road-wheel angle whose steady state v^2 delta / L is 9 m/s^2 predicts a lift
-    within a second; one of 5 m/s^2 none.  The angle is read from the row being judged.  (Held on, with ay staying at
-    4 m/s^2, it would teach the understeer estimate that this angle's steady state is 4 m/s^2:
-    the prediction is read just after the step.)"""
+    within a second; one of 5 m/s^2 none.  The angle is read from the row being judged.
+    (Held on, with ay staying at 4 m/s^2, it would teach the understeer estimate that this
+    angle's steady state is 4 m/s^2: the prediction is read just after the step.)"""
     n, L, v = 3000, 2.8, 20.0
     f = np.array([2000.0, 8000.0, 2000.0, 8000.0])                    # LTR 0.6
     static = np.full(4, 5000.0)
