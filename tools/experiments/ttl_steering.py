@@ -17,7 +17,9 @@ by ``tyre_mu g``, as a first-order lag of time constant ``tau``:
 ahead; on a drive peaking below |LTR| 0.75 that lifts nothing, no warning or critical entry):
 
 * ``steer tau T``: the steering-held lift alone;
-* ``steer+trend tau T``: the sooner of it and the product's ``trend``.
+* ``steer+trend tau T``: the sooner of it and the product's ``trend``;
+* ``trend, gain at |ay'| < Q``: the product's ``trend`` with its LTR / ay gain measured only
+  in quasi-steady cornering (no steering; ``QuasiSteadyGain``).
 
     python tools/experiments/ttl_steering.py --out DIR [--seed N] [--vehicles ...]
 
