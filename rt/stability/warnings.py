@@ -26,8 +26,8 @@ Indices, from the mapped normal forces ``F`` (low-passed at ``force_filter_hz``)
   (Each axle's own gain and lift instead, ``tools/experiments/ttl_per_axle.py``: it meets
   the leads of the 80 km/h lane changes but goes critical in the van's 70 km/h one, which
   lifts nothing.  The steering held, Chen & Peng's way, ``tools/experiments/ttl_steering.py``:
-  it meets them too, by warning at every fast lane change's first swing, which held would
-  saturate the tyres at 70 km/h as well.)
+  it meets them too, by warning from every fast lane change's first swing on: held, a 70 km/h
+  one's largest swing would saturate the tyres as well.)
   The prediction comes from the lateral acceleration, not from one wheel's load, so it
   counts toward rollover at any LTR (``ltr_context`` gates only the wheel-load
   conditions): in a fishhook's reversal |LTR| passes through 0 while the lift ahead

@@ -22,6 +22,7 @@ ahead; on a drive peaking below |LTR| 0.75 that lifts nothing, no warning or cri
   in quasi-steady cornering (no steering; ``QuasiSteadyGain``).
 
     python tools/experiments/ttl_steering.py --out DIR [--seed N] [--vehicles ...]
+    python tools/experiments/ttl_steering.py --out DIR --vehicles defender --figure docs/fig_ttl_steering.png
 
 ``DIR`` can be one ``ttl_candidates.py`` recorded since the recordings kept the steering
 (stop 35); older ones are recorded again.  The product's ``trend`` is scored beside them.
@@ -32,10 +33,10 @@ Measured at stop 35 (fails issue 12's rule, of 60; false warnings on drives that
 | the study's (1, lap 2) | 13 (1) | 11 (3) / 11 (3) / 16 (3) | 11 (3) | 15 (2) each |
 | seed 7, which set nothing | 12 (0) | 11 (3) / 11 (3) / 16 (3) | 11 (3) | 14 (1) each |
 
-The steering held meets all four 80 km/h lane changes that lift, by warning at their first
-swing, and warns in the 70 km/h ones, which lift nothing (the Defender's, unloaded and loaded,
-and the van's): held, that swing's road-wheel angle would take the Defender to 10.3 m/s^2
-against its lift at 8.5.  The driver unwinds within 0.1 s.  The fishhook warns 0.56 s ahead,
+The steering held meets all four 80 km/h lane changes that lift, by warning from their first
+swing on, and warns in the 70 km/h ones, which lift nothing (the Defender's, unloaded and
+loaded, and the van's): held, their largest swing's road-wheel angle would take the Defender
+to 10.3 m/s^2 against its lift at 8.5.  The driver unwinds within 0.1 s.  The fishhook warns 0.56 s ahead,
 not at its first swing: ``trend``'s online LTR / ay gain falls while the roll lags a rising ay
 (the lift's ay reads 10.6 m/s^2 there, above the tyres' 9.8).  Measuring that gain only in
 quasi-steady cornering (``QuasiSteadyGain``) fails more drives, not fewer.
@@ -49,8 +50,10 @@ import pickle
 import sys
 from concurrent.futures import ProcessPoolExecutor
 
+import numpy as np
+
 from rt.estimation.models import G_MPS2
-from rt.stability.warnings import StabilityMonitor, trend_time_to_lift
+from rt.stability.warnings import Level, StabilityMonitor, trend_time_to_lift
 from rt.tools.experiments import ttl_candidates as T
 
 TAUS = (0.15, 0.25, 0.35)
@@ -147,11 +150,85 @@ def score(job: tuple) -> tuple[str, list]:
     return name, rows
 
 
+def traces(d: dict, monitor) -> dict:
+    """Per step of a recording: the mapped |LTR|, the shortest predicted lift and the level."""
+    mon = monitor(d["stability"], d["track_m"], d["cg_height_m"])
+    x = d["x"]
+    out = {"ltr": np.empty(len(x)), "ttl": np.empty(len(x)), "level": np.empty(len(x))}
+    for k in range(len(x)):
+        row = x[k]
+        r = mon.step(row[0], row[1:5], row[5:9], row[9], row[10], row[11], row[12], row[13], bool(row[14]))
+        out["ltr"][k], out["ttl"][k], out["level"][k] = abs(r.ltr), float(r.ttl_s.min()), r.level
+    return out
+
+
+def figure(paths: list[str], output: str) -> None:
+    """The Defender's 70 and 80 km/h lane changes: steering angle, mapped |LTR| and both predictions."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    by_name = {pathlib.Path(p).stem: p for p in paths}
+    names = [n for n in by_name if n.startswith("defender-double-lane-change-7") and not n.endswith("loaded")]
+    names += [n for n in by_name if n.startswith("defender-double-lane-change-8") and not n.endswith("loaded")]
+    if len(names) != 2:
+        raise SystemExit("--figure needs the Defender's unloaded 70 and 80 km/h lane changes among the recordings")
+    fig, axes = plt.subplots(3, 2, figsize=(11, 7), sharex="col", gridspec_kw={"height_ratios": [1, 1.4, 1.4]})
+    for col, name in enumerate(names):
+        d = pickle.loads(pathlib.Path(by_name[name]).read_bytes())
+        cfg = d["stability"]
+        t, delta = d["t"], d["steer_rad"]
+        shipped = traces(d, StabilityMonitor)
+        held = traces(d, lambda c, B, h: SteerHeld(c, B, h, data=d, tau=0.25, with_trend=False))
+        a0, a1, a2 = axes[:, col]
+        a0.plot(t, np.degrees(delta), color="k", lw=0.9)
+        a1.plot(t, shipped["ltr"], color="k", lw=0.9, label="|LTR| (mapped)")
+        for y in (cfg.caution_ltr, cfg.warning_ltr, cfg.critical_ltr):
+            a1.axhline(y, color="0.5", ls=":", lw=0.8)
+        for tr, label, c in ((shipped, "trend (shipped)", "C0"), (held, "steering held, tau 0.25 s", "C1")):
+            ttl = np.where(shipped["level"] == int(Level.INVALID), np.nan, np.minimum(tr["ttl"], 3.0))
+            a2.plot(t, ttl, color=c, lw=1.0, label=label)
+        on = t[np.argmax(np.abs(delta) > 0.005)]
+        for y, lab in ((cfg.warning_ttl_s, "warning"), (cfg.critical_ttl_s, "critical")):
+            a2.axhline(y, color="0.5", ls=":", lw=0.8)
+            a2.text(on - 0.25, y, lab, fontsize=7, color="0.4", va="bottom")
+        if d["lift_s"] is not None:
+            for ax in (a0, a1, a2):
+                ax.axvline(d["lift_s"], color="C3", lw=1.0)
+                ax.axvspan(d["lift_s"] - 0.75, d["lift_s"], color="C3", alpha=0.08, lw=0)
+            a1.text(d["lift_s"], 1.02, "first lift", color="C3", fontsize=8, rotation=90, va="bottom", ha="right")
+        kmh = name.split("-")[4]
+        a0.set_title(f"Defender, {kmh} km/h lane change: " + ("no lift" if d["lift_s"] is None else "lifts")
+                     + f" (true peak |LTR| {d['peak_ltr']:.2f})", fontsize=10)
+        a0.set_xlim(on - 0.3, on + 3.2)
+        a1.set_ylim(0, 1.15)
+        a2.set_ylim(0, 3.05)
+        a2.set_xlabel("time (s)")
+        for ax in (a0, a1, a2):
+            ax.grid(alpha=0.3)
+    axes[0, 0].set_ylabel("road-wheel angle (deg)")
+    axes[1, 0].set_ylabel("|LTR|")
+    axes[2, 0].set_ylabel("predicted lift (s, 3 = none)")
+    axes[2, 0].legend(fontsize=8, loc="center left")
+    fig.suptitle("The steering held foresees the 80 km/h lift from the first swing, and one in the 70 km/h lane\n"
+                 "change that never comes; trend foresees neither in time (shaded: the 0.75 s before the lift)",
+                 fontsize=11)
+    fig.tight_layout()
+    out = pathlib.Path(output)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    print(f"wrote {out}")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     T.recording_args(ap)
+    ap.add_argument("--figure", metavar="PNG", help="draw the Defender's 70 and 80 km/h lane changes there and stop")
     a = ap.parse_args(argv)
     paths = T.record_all(a)
+    if a.figure:
+        figure(paths, a.figure)
+        return 0
     with ProcessPoolExecutor(a.jobs) as ex:
         scored = list(ex.map(score, [(n, paths) for n in variants()]))
     for name, rows in scored:
