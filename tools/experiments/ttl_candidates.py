@@ -113,18 +113,26 @@ def record_all(a: argparse.Namespace) -> list[str]:
         return list(ex.map(record, drive_jobs(a, pathlib.Path(a.out))))
 
 
-def replay(data: dict, cfg, monitor=None) -> dict:
-    """Run the monitor (``monitor``: a StabilityMonitor subclass; the product's by default) over a recording."""
-    from rt.stability.warnings import DEFAULT_CG_HEIGHT_M, Level, StabilityMonitor
+def steps(data: dict, cfg, monitor=None):
+    """Run the monitor (``monitor``: a StabilityMonitor subclass; the product's by default) over a
+    recording's rows (the order :func:`record`'s spy keeps); yields ``(k, result)`` per row."""
+    from rt.stability.warnings import DEFAULT_CG_HEIGHT_M, StabilityMonitor
 
     # the vehicle's own CG height (a recording made before it was a [vehicle] key: the default)
     mon = (monitor or StabilityMonitor)(cfg, data["track_m"], data.get("cg_height_m", DEFAULT_CG_HEIGHT_M))
     x = data["x"]
-    t = data["t"]
-    first = {}
     for k in range(x.shape[0]):
         row = x[k]
-        r = mon.step(row[0], row[1:5], row[5:9], row[9], row[10], row[11], row[12], row[13], bool(row[14]))
+        yield k, mon.step(row[0], row[1:5], row[5:9], row[9], row[10], row[11], row[12], row[13], bool(row[14]))
+
+
+def replay(data: dict, cfg, monitor=None) -> dict:
+    """:func:`steps` scored: the first warning and critical, and their leads on the lift."""
+    from rt.stability.warnings import Level
+
+    t = data["t"]
+    first = {}
+    for k, r in steps(data, cfg, monitor):
         lv = r.level
         if lv != int(Level.INVALID):
             for name, L in (("warning", Level.WARNING), ("critical", Level.CRITICAL)):

@@ -152,12 +152,9 @@ def score(job: tuple) -> tuple[str, list]:
 
 def traces(d: dict, monitor) -> dict:
     """Per step of a recording: the mapped |LTR|, the shortest predicted lift and the level."""
-    mon = monitor(d["stability"], d["track_m"], d["cg_height_m"])
-    x = d["x"]
-    out = {"ltr": np.empty(len(x)), "ttl": np.empty(len(x)), "level": np.empty(len(x))}
-    for k in range(len(x)):
-        row = x[k]
-        r = mon.step(row[0], row[1:5], row[5:9], row[9], row[10], row[11], row[12], row[13], bool(row[14]))
+    n = len(d["x"])
+    out = {"ltr": np.empty(n), "ttl": np.empty(n), "level": np.empty(n)}
+    for k, r in T.steps(d, d["stability"], monitor):
         out["ltr"][k], out["ttl"][k], out["level"][k] = abs(r.ltr), float(r.ttl_s.min()), r.level
     return out
 
@@ -169,8 +166,9 @@ def figure(paths: list[str], output: str) -> None:
     import matplotlib.pyplot as plt
 
     by_name = {pathlib.Path(p).stem: p for p in paths}
-    names = [n for n in by_name if n.startswith("defender-double-lane-change-7") and not n.endswith("loaded")]
-    names += [n for n in by_name if n.startswith("defender-double-lane-change-8") and not n.endswith("loaded")]
+    # "-70-" and "-80-": with --seed 7 the 60 km/h lane change is "...-change-7"
+    names = [n for kmh in (70, 80) for n in by_name
+             if n.startswith(f"defender-double-lane-change-{kmh}-") and not n.endswith("loaded")]
     if len(names) != 2:
         raise SystemExit("--figure needs the Defender's unloaded 70 and 80 km/h lane changes among the recordings")
     fig, axes = plt.subplots(3, 2, figsize=(11, 7), sharex="col", gridspec_kw={"height_ratios": [1, 1.4, 1.4]})
