@@ -5,8 +5,9 @@ Simulates each vehicle's drives that lift a wheel and those that must not warn (
 and +250 kg), runs the product's Pipeline once per drive and records what the stability
 monitor is given every step (mapped forces, static loads, ay, roll, CG, validity), then
 replays only the monitor with each candidate and scores it by issue 12's rule: on a lift
-(true peak |LTR| >= 0.9), first ``warning`` >= 0.75 s and ``critical`` >= 0.2 s before it;
-on a drive peaking below |LTR| 0.75, no ``warning`` or ``critical`` entry.
+(true peak |LTR| >= 0.75; below it a lift is a wheel hop), first ``warning`` >= 0.75 s and
+``critical`` >= 0.2 s before it; on a drive peaking below |LTR| 0.75, no ``warning`` or
+``critical`` entry.
 
     python tools/experiments/ttl_candidates.py --out /tmp/ttl [--vehicles defender saloon van] [--seed N]
 
@@ -147,8 +148,15 @@ def replay(data: dict, cfg, monitor=None) -> dict:
 
 
 def verdict(r: dict) -> str:
+    """Issue 12's rule for a :func:`replay` result (the hold-out's, one definition)."""
     from rt.tools.holdout.holdout import verdict as v
     return v({**r, "peak_ltr_true": r["peak_ltr"]})
+
+
+def rollover_lift(r: dict) -> bool:
+    """A :func:`replay` result whose leads the rule scores (the hold-out's)."""
+    from rt.tools.holdout.holdout import rollover_lift as f
+    return f({**r, "peak_ltr_true": r["peak_ltr"]})
 
 
 def candidates(base):
@@ -181,7 +189,7 @@ def main(argv=None) -> int:
         scored = list(ex.map(score, [(n, paths) for n in names]))
     for name, rows in scored:
         bad = [(r["drive"], verdict(r)) for r in rows if verdict(r) != "ok"]
-        lifts = [r for r in rows if r["lift_s"] is not None and r["peak_ltr"] >= 0.9]
+        lifts = [r for r in rows if rollover_lift(r)]
         table[name] = rows
         wl = [r["warning_lead_s"] for r in lifts]
         print(f"{name:24s} failures {len(bad):2d}/{len(rows)}; lift drives {len(lifts)}: warning lead min "

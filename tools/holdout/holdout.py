@@ -34,8 +34,8 @@ DRIVES = [("dynamic-lap", 2), ("double-lane-change", 1), ("double-lane-change-70
           ("urban", 1), ("rural", 1)]
 DURATION = {"urban": 120.0, "rural": 120.0}
 PAYLOAD_KG, PAYLOAD_POS = 250.0, (-1.0, 0.0, 0.15)
-NO_WARNING_BELOW_LTR = 0.75      # a drive that lifts no wheel and peaks below this must give no warning
-ROLLOVER_LTR = 0.9               # a lift at a lower |LTR| is a wheel hop (a pothole), not a rollover
+NO_WARNING_BELOW_LTR = 0.75      # a drive that lifts no wheel and peaks below this must give no warning;
+#                                  a lift on a drive peaking below it is a wheel hop (a pothole), not a rollover
 
 
 def _log(vehicle: str, maneuver: str, seed: int, loaded: bool):
@@ -125,9 +125,24 @@ def _vehicle(vehicle: str, out_dir: pathlib.Path, ttl_model: str) -> dict:
             "not_excited": cal.not_excited(f), "rows": rows}
 
 
+def rollover_lift(r: dict) -> bool:
+    """A scored drive lifts a wheel through load transfer, so issue 12's leads apply.
+
+    Every drive is one of three: it lifts a wheel with its true |LTR| at or above
+    :data:`NO_WARNING_BELOW_LTR` (a rollover lift: warned of ahead); it peaks below that
+    (no warning or critical allowed; a lift there is a wheel hop over a pothole, rural
+    peaks 0.50-0.65); or it peaks above it and lifts nothing (not scored).  The van lifts a
+    front wheel when its front axle's LTR reaches 1, with the overall |LTR| at 0.78-0.81
+    (its constant-radius runs, its loaded fishhook): those are rollover lifts too.  Until
+    stop 35 this took a lift as one only at a true peak of 0.9, and those three van drives
+    went unscored.
+    """
+    return r["lift_s"] is not None and r["peak_ltr_true"] >= NO_WARNING_BELOW_LTR
+
+
 def verdict(r: dict) -> str:
     """The issue's warning rule for one scored drive: 'ok' or what failed."""
-    if r["lift_s"] is not None and r["peak_ltr_true"] >= ROLLOVER_LTR:
+    if rollover_lift(r):
         wl, cl = r["warning_lead_s"], r["critical_lead_s"]
         bad = []
         if wl is None or wl < 0.75:
