@@ -560,3 +560,41 @@ def test_the_pipeline_resolves_auto_from_the_map_it_builds():
     assert Pipeline(full, backend="numpy").monitor.config.ttl_model == "trend"
     cal = dataclasses.replace(bare, mapping=dataclasses.replace(bare.mapping, calibrated=True))
     assert Pipeline(cal, backend="numpy").monitor.config.ttl_model == "trend"
+
+
+def test_the_critical_time_to_lift_is_the_models_own_unless_the_config_gives_one():
+    """``critical_ttl_s`` left out: 0.6 s for trend, 0.3 s for linear (CRITICAL_TTL_S), ``auto``
+    by the model it resolves to; given, it holds for either.  On a fast swing whose predicted
+    lift passes from 0.6 to 0.3 s with |LTR| still below warning_ltr, trend's default enters
+    critical where 0.3 s would still be at warning."""
+    from rt.stability.warnings import CRITICAL_TTL_S
+
+    assert CRITICAL_TTL_S == {"trend": 0.6, "linear": 0.3}
+    for model, crit in CRITICAL_TTL_S.items():
+        assert _monitor(ttl_model=model).config.critical_ttl_s == crit
+        assert _monitor(ttl_model=model, critical_ttl_s=0.45).config.critical_ttl_s == 0.45
+    for scaled, crit in ((True, 0.6), (False, 0.3)):
+        assert StabilityMonitor(StabilityConfig(), B, DEFAULT_CG_HEIGHT_M, scaled).config.critical_ttl_s == crit
+    with pytest.raises(ValueError, match="critical_ttl_s"):      # the default must stay below warning_ttl_s
+        StabilityConfig(warning_ttl_s=0.5, caution_ttl_s=1.0).validate()
+
+    g0 = 2 * DEFAULT_CG_HEIGHT_M / (B * G_MPS2)                  # trend's starting LTR / ay gain
+    static = np.full(4, 6000.0)
+
+    def swing(mon):
+        seen = []
+        for k in range(int(0.7 / g0 / 20.0 / 0.001)):             # ay rising at 20 m/s^3 to 0.7 of the lift's
+            ay = 20.0 * k * 0.001
+            ltr = g0 * ay
+            r = mon.step(0.001, np.array([6000 * (1 - ltr), 6000 * (1 + ltr)] * 2), static, ay, 0.0, 0.74,
+                         0.746, 0.01, True)
+            seen.append((abs(r.ltr), int(r.level), float(r.ttl_s.min())))
+        return seen
+
+    default = swing(_monitor(ttl_model="trend"))
+    at_03 = swing(_monitor(ttl_model="trend", critical_ttl_s=0.3))
+    k = next(i for i, (_, lv, _) in enumerate(default) if lv == Level.CRITICAL)
+    assert default[k][0] < 0.75                                 # from the predicted lift, not the LTR
+    assert 0.3 < default[k][2] <= 0.6
+    assert at_03[k][1] == Level.WARNING
+    assert all(lv < Level.CRITICAL for _, lv, _ in at_03[:k + 50])

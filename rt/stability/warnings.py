@@ -60,9 +60,17 @@ Indices, from the mapped normal forces ``F`` (low-passed at ``force_filter_hz``)
 
 Defaults are the issue's (caution at |LTR| >= 0.6 or lift predicted within 1.5 s,
 warning at 0.75 or 0.75 s, critical at 0.9 or any wheel below 5 % of its static
-load) plus one of ours: critical also when a lift is predicted within 0.3 s, because
-the force filter and the entry debounce would otherwise make ``critical`` arrive
-with the lift rather than before it.
+load) plus one of ours: critical also when a lift is predicted within ``critical_ttl_s``,
+because the force filter and the entry debounce would otherwise make ``critical``
+arrive with the lift rather than before it.  Left out, it is the model's
+(:data:`CRITICAL_TTL_S`): 0.6 s for ``trend``, 0.3 s for ``linear`` (0.3 s for both
+until stop 35).  Below ``warning_ttl_s`` it only chooses which level a predicted lift
+raises, so it cannot add an entry on a drive that had none; it decides how many
+warnings are criticals.  On the study's 60 drives (both seed sets) ``trend`` at 0.6 s
+gives the 80 km/h lane changes their 0.2 s critical lead (the van's came 0.01 s before
+or 0.02 s after the lift at 0.3 s) and the fishhooks a larger one (0.20 -> 0.26 s),
+and enters ``critical`` on no drive more that lifts nothing; ``linear`` at 0.6 s meets
+no lead more and turns its false warnings into criticals on 14 drives instead of 5-8.
 
 Warnings: a rollover level ``none < caution < warning < critical`` and per-wheel
 traction flags, with a debounce to enter a level (``enter_s``, so a pothole's
@@ -109,7 +117,8 @@ class StabilityConfig:
     caution_ttl_s: float = 1.5
     warning_ttl_s: float = 0.75
     critical_load_frac: float = 0.05       # any wheel below 5 % of its static load
-    critical_ttl_s: float = 0.3            # or a lift predicted within this (ours: the filters lag)
+    critical_ttl_s: float | None = None    # or a lift predicted within this (ours: the filters lag); None: by
+    #                                        the model, CRITICAL_TTL_S (trend 0.6 s, linear 0.3 s)
     ltr_context: float = 0.5               # load/lift conditions raise the rollover level only above this |LTR|
     traction_load_frac: float = 0.30       # traction warning below 30 % of the static share
     ttl_load_frac: float = 0.50            # time to lift counted below 50 % of the static share
@@ -127,9 +136,12 @@ class StabilityConfig:
         if not 0 < self.ltr_context <= self.caution_ltr < self.warning_ltr < self.critical_ltr <= 1.0:
             raise ValueError("stability: need 0 < caution_ltr < warning_ltr < critical_ltr <= 1, got "
                              f"{self.caution_ltr}, {self.warning_ltr}, {self.critical_ltr}")
-        if not 0 < self.critical_ttl_s < self.warning_ttl_s < self.caution_ttl_s <= 10:
-            raise ValueError("stability: need 0 < critical_ttl_s < warning_ttl_s < caution_ttl_s <= 10 s, got "
-                             f"{self.critical_ttl_s}, {self.warning_ttl_s}, {self.caution_ttl_s}")
+        crit = (self.critical_ttl_s,) if self.critical_ttl_s is not None else tuple(CRITICAL_TTL_S.values())
+        for c in crit:
+            if not 0 < c < self.warning_ttl_s < self.caution_ttl_s <= 10:
+                raise ValueError("stability: need 0 < critical_ttl_s < warning_ttl_s < caution_ttl_s <= 10 s, got "
+                                 f"{c}{'' if self.critical_ttl_s is not None else ' (the default)'}, "
+                                 f"{self.warning_ttl_s}, {self.caution_ttl_s}")
         for key in ("critical_load_frac", "traction_load_frac", "ttl_load_frac"):
             v = getattr(self, key)
             if not 0 < v < 1:
@@ -152,6 +164,11 @@ class StabilityConfig:
 
 
 TTL_MODELS = ("trend", "linear")            # index = the kernel's ttl_model code
+#: ``critical_ttl_s`` when the config leaves it out, by the model that runs: ``trend``'s
+#: predicted lift is where the lateral acceleration is going, and 0.6 s gives the 80 km/h
+#: lane changes their critical lead; ``linear`` extrapolates each wheel's load, cries wolf
+#: in fast swings, and at 0.6 s would turn more of those cries into criticals (module docstring)
+CRITICAL_TTL_S = {"trend": 0.6, "linear": 0.3}
 TTL_CHOICES = ("auto",) + TTL_MODELS          # what [stability] ttl_model accepts
 
 
@@ -209,14 +226,16 @@ class StabilityMonitor:
     ``track_m`` and ``cg_height_m`` (the total CG height above the ground) are the vehicle's;
     ``map_scaled`` resolves ``ttl_model = "auto"`` (:func:`resolve_ttl_model`).  ``config``
     is then the one the monitor runs: its ``ttl_model`` is ``trend`` or ``linear``, and
-    ``ttl_reason`` says why.
+    ``ttl_reason`` says why; its ``critical_ttl_s`` is the model's (:data:`CRITICAL_TTL_S`)
+    unless the config gave one.
     """
 
     def __init__(self, config: StabilityConfig, track_m: float, cg_height_m: float = DEFAULT_CG_HEIGHT_M,
                  map_scaled: bool = True) -> None:
         config = config.validate()
         model, self.ttl_reason = resolve_ttl_model(config.ttl_model, map_scaled)
-        self.config = dataclasses.replace(config, ttl_model=model)
+        crit = CRITICAL_TTL_S[model] if config.critical_ttl_s is None else config.critical_ttl_s
+        self.config = dataclasses.replace(config, ttl_model=model, critical_ttl_s=crit)
         if not 0.2 <= cg_height_m <= 3.0:
             raise ValueError(f"vehicle.cg_height_m = {cg_height_m}: must be in [0.2, 3] m")
         self.B = track_m

@@ -36,7 +36,6 @@ the EMA rule did not see because it was still ``invalid`` there (valid from 5.6 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
 import pathlib
 import pickle
@@ -94,7 +93,7 @@ def main(argv=None) -> int:
         fails, false, starts = 0, 0, []
         for p in paths:
             d = pickle.loads(pathlib.Path(p).read_bytes())
-            r = T.replay(d, dataclasses.replace(d["stability"], ttl_model="trend"))
+            r = T.replay(d, T.stability(ttl_model="trend"))
             v = T.verdict(r)
             valid = d["x"][:, 14] > 0.5
             t0 = float(d["t"][np.argmax(valid)]) if valid.any() else math.nan

@@ -114,6 +114,17 @@ def record_all(a: argparse.Namespace) -> list[str]:
         return list(ex.map(record, drive_jobs(a, pathlib.Path(a.out))))
 
 
+def stability(**changes):
+    """The product's ``[stability]`` defaults as they are now, with ``changes``.
+
+    A recording keeps the config it was made with (``data["stability"]``), which dates from
+    its recording: a default changed since (``critical_ttl_s`` 0.3 -> 0.6 at stop 35) must
+    reach the replay, so the studies score the product as it is.
+    """
+    from rt.stability.warnings import StabilityConfig
+    return dataclasses.replace(StabilityConfig(), **changes)
+
+
 def steps(data: dict, cfg, monitor=None):
     """Run the monitor (``monitor``: a StabilityMonitor subclass; the product's by default) over a
     recording's rows (the order :func:`record`'s spy keeps); yields ``(k, result)`` per row."""
@@ -160,10 +171,12 @@ def rollover_lift(r: dict) -> bool:
 
 
 def candidates(base):
+    """``linear`` and ``trend`` as the product runs them (``critical_ttl_s`` the model's), and
+    ``trend``'s settling time and critical time to lift around them."""
     rep = dataclasses.replace
-    out = {"linear": rep(base, ttl_model="linear")}
+    out = {"linear": rep(base, ttl_model="linear"), "trend": rep(base, ttl_model="trend")}
     for tau in (0.25, 0.3, 0.35, 0.4, 0.5, 0.6):
-        for crit in (0.3, 0.4, 0.5):
+        for crit in (0.3, 0.4, 0.5, 0.6):
             out[f"trend tau {tau:g} crit {crit:g}"] = rep(base, ttl_model="trend", ttl_tau_s=tau, critical_ttl_s=crit)
     return out
 
@@ -171,7 +184,7 @@ def candidates(base):
 def score(job: tuple) -> tuple[str, list]:
     name, paths = job
     datas = [pickle.loads(pathlib.Path(p).read_bytes()) for p in paths]
-    cfg = candidates(datas[0]["stability"])[name]
+    cfg = candidates(stability())[name]
     return name, [replay(d, cfg) for d in datas]
 
 
@@ -182,8 +195,7 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     out = pathlib.Path(a.out)
     paths = record_all(a)
-    base = pickle.loads(pathlib.Path(paths[0]).read_bytes())["stability"]
-    names = [n for n in candidates(base) if not a.only or n in a.only]
+    names = [n for n in candidates(stability()) if not a.only or n in a.only]
     table = {}
     with ProcessPoolExecutor(a.jobs) as ex:
         scored = list(ex.map(score, [(n, paths) for n in names]))

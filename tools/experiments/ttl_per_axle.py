@@ -36,7 +36,6 @@ complaint: the product keeps the overall prediction.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
 import pathlib
 import pickle
@@ -88,7 +87,7 @@ def main(argv=None) -> int:
     tally = {name: [0, 0] for name in VARIANTS}
     for p in paths:
         d = pickle.loads(pathlib.Path(p).read_bytes())
-        cfg = dataclasses.replace(d["stability"], ttl_model="trend")
+        cfg = T.stability(ttl_model="trend")
         cells = []
         for name, cls in VARIANTS.items():
             r = T.replay(d, cfg, cls)

@@ -53,7 +53,7 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 
 from rt.estimation.models import G_MPS2
-from rt.stability.warnings import Level, StabilityMonitor, trend_time_to_lift
+from rt.stability.warnings import CRITICAL_TTL_S, Level, StabilityMonitor, trend_time_to_lift
 from rt.tools.experiments import ttl_candidates as T
 
 TAUS = (0.15, 0.25, 0.35)
@@ -138,7 +138,7 @@ def score(job: tuple) -> tuple[str, list]:
     rows = []
     for p in paths:
         d = pickle.loads(pathlib.Path(p).read_bytes())
-        cfg = d["stability"]
+        cfg = T.stability(ttl_model="trend")
         if spec is None:
             rows.append(T.replay(d, cfg))
         elif spec[0] == "qs":
@@ -154,7 +154,7 @@ def traces(d: dict, monitor) -> dict:
     """Per step of a recording: the mapped |LTR|, the shortest predicted lift and the level."""
     n = len(d["x"])
     out = {"ltr": np.empty(n), "ttl": np.empty(n), "level": np.empty(n)}
-    for k, r in T.steps(d, d["stability"], monitor):
+    for k, r in T.steps(d, T.stability(ttl_model="trend"), monitor):
         out["ltr"][k], out["ttl"][k], out["level"][k] = abs(r.ltr), float(r.ttl_s.min()), r.level
     return out
 
@@ -174,7 +174,7 @@ def figure(paths: list[str], output: str) -> None:
     fig, axes = plt.subplots(3, 2, figsize=(11, 7), sharex="col", gridspec_kw={"height_ratios": [1, 1.4, 1.4]})
     for col, name in enumerate(names):
         d = pickle.loads(pathlib.Path(by_name[name]).read_bytes())
-        cfg = d["stability"]
+        cfg = T.stability(ttl_model="trend")
         t, delta = d["t"], d["steer_rad"]
         shipped = traces(d, StabilityMonitor)
         held = traces(d, lambda c, B, h: SteerHeld(c, B, h, data=d, tau=0.25, with_trend=False))
@@ -187,7 +187,8 @@ def figure(paths: list[str], output: str) -> None:
             ttl = np.where(shipped["level"] == int(Level.INVALID), np.nan, np.minimum(tr["ttl"], 3.0))
             a2.plot(t, ttl, color=c, lw=1.0, label=label)
         on = t[np.argmax(np.abs(delta) > 0.005)]
-        for y, lab in ((cfg.warning_ttl_s, "warning"), (cfg.critical_ttl_s, "critical")):
+        crit = cfg.critical_ttl_s if cfg.critical_ttl_s is not None else CRITICAL_TTL_S["trend"]
+        for y, lab in ((cfg.warning_ttl_s, "warning"), (crit, "critical")):
             a2.axhline(y, color="0.5", ls=":", lw=0.8)
             a2.text(on - 0.25, y, lab, fontsize=7, color="0.4", va="bottom")
         if d["lift_s"] is not None:
