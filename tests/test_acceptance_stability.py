@@ -84,7 +84,7 @@ def test_vehicles_unlike_the_defender_hold_out(vehicle, tmp_path, record_propert
 
 
 MISSED_FISHHOOK = ("issue 12 open: on this calibrated map ttl_model 'auto' runs trend, which warns 0.27 s before the "
-                   "fishhook's lift (critical 0.19 s), not 0.75 s; linear meets it with a warning on the first swing, "
+                   "fishhook's lift (critical 0.27 s), not 0.75 s; linear meets it with a warning on the first swing, "
                    "the one it also gives in lane changes (README, 'Time to lift')")
 
 

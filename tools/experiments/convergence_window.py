@@ -18,7 +18,8 @@ the product.  Both record the 60 drives of ``ttl_candidates.py`` and score the m
 
     python tools/experiments/convergence_window.py --out DIR [--rules ema window] [--seed N]
 
-Measured at stop 33 (product EMA rule at 100 Hz against the window; valid from, median):
+Measured at stop 33 (product EMA rule at 100 Hz against the window; valid from, median; the rule's
+lift then at a true |LTR| of 0.9 and ``critical_ttl_s`` 0.3 s, both changed at stop 35):
 
 | seeds | valid from, manoeuvres / constant radius / laps | fail issue 12's rule (false warnings) |
 |---|---|---|

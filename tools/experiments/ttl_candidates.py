@@ -13,9 +13,11 @@ replays only the monitor with each candidate and scores it by issue 12's rule: o
 
 ``--seed`` gives every drive that seed instead of the list's, for a held-out run.
 Candidates are :class:`rt.stability.warnings.StabilityConfig` variants (:func:`candidates`).
-Measured (README), since stop 33's convergence window: ``linear`` fails the rule on 21 of
-the 60 drives (22 on seed 7, which set nothing), ``trend`` on 13 (12), one of them a false
-warning (a lane change peaking at |LTR| 0.743, mapped 0.753).  Before it: 24 (25) and 12 (12),
+Measured (README), at stop 35 (the rule's lift at 0.75, ``trend``'s ``critical_ttl_s`` 0.6 s):
+``linear`` fails the rule on 22 of the 60 drives (23 on seed 7, which set nothing), ``trend``
+on 12 (11), one of them a false warning (a lane change peaking at |LTR| 0.743, mapped 0.753).
+With stop 33's convergence window and the rule's lift at 0.9: 21 (22) and 13 (12).  Before
+the window: 24 (25) and 12 (12),
 none false for ``trend`` (10 and 10 before the mapping's
 tyre roll and yaw path: the uncalibrated Defender's fishhook now warns 0.28 s ahead, and its
 loaded constant radius is never valid), since its predicted lift counts at any |LTR|; the j-turns, 80 km/h lane changes and the fishhook's last

@@ -17,12 +17,14 @@ shipped) and scored by issue 12's rule:
 
 ``DIR`` can be one ``ttl_candidates.py`` recorded (its pickles are reused).
 
-Measured at stop 34 (fails issue 12's rule, of 60; false warnings on drives that lift nothing):
+Measured (fails issue 12's rule, of 60; false warnings on drives that lift nothing), at stop 34
+and at stop 35 (the rule's lift at a true |LTR| of 0.75, ``trend``'s ``critical_ttl_s`` 0.6 s,
+which the variants inherit):
 
-| seeds | ``trend`` (product) | ``axle`` | ``axle-critical`` |
+| seeds: stop 34 -> 35 | ``trend`` (product) | ``axle`` | ``axle-critical`` |
 |---|---|---|---|
-| the study's (1, lap 2) | 13 (1) | 11 (3) | 12 (2) |
-| seed 7, which set nothing | 12 (0) | 10 (2) | 11 (1) |
+| the study's (1, lap 2) | 13 (1) -> 12 (1) | 11 (3) -> 12 (3) | 12 (2) -> 11 (2) |
+| seed 7, which set nothing | 12 (0) -> 11 (0) | 10 (2) -> 11 (2) | 11 (1) -> 11 (2) |
 
 ``axle`` meets the leads on all four 80 km/h lane changes that lift (the Defender's warned
 0.36-0.39 s ahead, now 1.1-1.2 s), but by warning at their first swing, as in every fast lane

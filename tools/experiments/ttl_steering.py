@@ -25,13 +25,15 @@ ahead; on a drive peaking below |LTR| 0.75 that lifts nothing, no warning or cri
     python tools/experiments/ttl_steering.py --out DIR --vehicles defender --figure docs/fig_ttl_steering.png
 
 ``DIR`` can be one ``ttl_candidates.py`` recorded since the recordings kept the steering
-(stop 35); older ones are recorded again.  The product's ``trend`` is scored beside them.
-Measured at stop 35 (fails issue 12's rule, of 60; false warnings on drives that lift nothing):
+(stop 34); older ones are recorded again.  The product's ``trend`` is scored beside them.
+Measured at stop 34 and at stop 35 (the rule's lift at a true |LTR| of 0.75; ``trend``'s
+``critical_ttl_s`` 0.6 s, which the variants inherit), failing issue 12's rule, of 60 (false
+warnings on drives that lift nothing):
 
-| seeds | ``trend`` (product) | ``steer`` tau 0.15 / 0.25 / 0.35 s | ``steer+trend`` tau 0.25 s | ``trend``, gain at |ay'| < 1 / 2 / 4 m/s^3 |
+| seeds: stop 34 -> 35 | ``trend`` (product) | ``steer`` tau 0.15 / 0.25 / 0.35 s | ``steer+trend`` tau 0.25 s | ``trend``, gain at |ay'| < 1 / 2 / 4 m/s^3 |
 |---|---|---|---|---|
-| the study's (1, lap 2) | 13 (1) | 11 (3) / 11 (3) / 16 (3) | 11 (3) | 15 (2) each |
-| seed 7, which set nothing | 12 (0) | 11 (3) / 11 (3) / 16 (3) | 11 (3) | 14 (1) each |
+| the study's (1, lap 2) | 13 (1) -> 12 (1) | 11 (3) / 11 (3) / 16 (3) -> 12 (3) each | 11 (3) -> 12 (3) | 15 (2) each -> 15 / 15 / 13 (2) |
+| seed 7, which set nothing | 12 (0) -> 11 (0) | 11 (3) / 11 (3) / 16 (3) -> 12 (3) each | 11 (3) -> 12 (3) | 14 (1) each -> 14 / 14 / 12 (1) |
 
 The steering held meets all four 80 km/h lane changes that lift, by warning from their first
 swing on, and warns in the 70 km/h ones, which lift nothing (the Defender's, unloaded and
