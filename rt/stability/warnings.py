@@ -40,11 +40,12 @@ Indices, from the mapped normal forces ``F`` (low-passed at ``force_filter_hz``)
 
   Measured against each other on the same 60 drives, three vehicles unloaded and
   +250 kg, uncalibrated (``tools/experiments/ttl_candidates.py``, README), scored by
-  issue 12's rule: ``linear`` fails it on 21 (14 of them false warnings on drives that
-  lift nothing), ``trend`` on 13 (one false, a lane change peaking at |LTR| 0.743 that the
-  map reads 0.753; the rest: j-turns too fast to warn from motion, the 80 km/h lane
+  issue 12's rule (a lift from a true |LTR| of 0.75): ``linear`` fails it on 22 (14 of
+  them false warnings on drives that lift nothing), ``trend`` on 12 (one false, a lane
+  change peaking at |LTR| 0.743 that the map reads 0.753; the rest: j-turns and a
+  first-swing fishhook lift too fast to warn from motion, the Defender's 80 km/h lane
   changes, the van's front-axle lift on a slow ramp, the Defender's fishhook, a run that
-  never converges); on a seed that set nothing, 22 (15) and 12 (0).  So ``auto`` takes
+  never converges); on a seed that set nothing, 23 (15) and 11 (0).  So ``auto`` takes
   ``trend`` where it can: the issue's first complaint was false
   criticals in an ordinary lane change.  Its price is one drive ``linear`` meets: on the
   Defender's fishhook ``trend`` warns 0.27 s before the lift, where ``linear`` warns
