@@ -480,7 +480,11 @@ def _dataclass_from(cls, table: dict[str, Any], where: str):
     try:
         return cls(**kw).validate()
     except ValueError as e:
-        raise ConfigError(f"{where}: {e}") from None
+        msg = str(e)
+        head, _, section = where.rpartition(": ")
+        if head and (msg.startswith(section + ":") or msg.startswith(section + ".")):
+            where = head                                 # the message names its section already
+        raise ConfigError(f"{where}: {msg}") from None
 
 
 def _mapping_from(table: dict[str, Any] | None, veh: VehicleConfig, where: str) -> MappingConfig:

@@ -219,3 +219,19 @@ def test_the_cg_height_is_a_vehicle_key_stated_when_defaulted_and_refused_in_sta
     p.write_text("[stability]\ncg_height_m = 0.84\n")
     with pytest.raises(ConfigError, match=r"stability.cg_height_m has moved to \[vehicle\] cg_height_m"):
         load_config(p)
+
+
+@pytest.mark.parametrize("text,expected", [
+    ("[stability]\nhold_s = 9\n", ": stability.hold_s = 9.0: must be in [0, 5]"),
+    ("[stability]\ncritical_ttl_s = 0.8\n", ": stability: need 0 < critical_ttl_s < warning_ttl_s"),
+    ("[estimator]\nconv_window_s = -1\n", ": estimator: conv_window_s = -1"),
+])
+def test_a_rejected_value_names_its_file_and_section_once(tmp_path, text, expected):
+    p = tmp_path / "c.toml"
+    p.write_text(text)
+    with pytest.raises(ConfigError) as e:
+        load_config(p)
+    msg = str(e.value)
+    assert msg.startswith(str(p) + expected), msg
+    section = expected.split(":")[1].strip().split(".")[0]
+    assert msg[len(str(p)):].count(section) == 1, msg            # not "stability: stability.hold_s"
