@@ -35,13 +35,16 @@ the latest run no quiet run covers, and its last state, or that each is covered.
 ``--tolerance`` lets a quiet run cover within the signals' accuracy (:data:`TOLERANCE`).
 
     python tools/experiments/ttl_separability.py --out DIR [--seed N] [--tolerance] [--without SIGNAL ...]
+        [--envelope-from OTHERDIR]
 
 Measured at stop 36, on the study's seeds, seed 7 and seed 11: of 20 lifts scored per seed set
 (and one never valid), 5 are covered throughout, with or without ``--tolerance``: the four
 j-turns and the van's loaded fishhook.  ``--without speed gain --tolerance``: 8-9, also the
 Defender's 80 km/h lane changes, the van's unloaded one and (seeds 1, 7) its loaded ramp.
-The rest are uncovered at 0.75 s ahead, some by one signal only: room in principle, which the
-envelope of one seed set's quiet runs does not carry to another's quiet drives (README).
+The rest are uncovered at 0.75 s ahead, some by one signal only: room in principle.  The best
+rule that room allows, fitted on the study's seeds (``--out SEED7DIR --seed 7 --tolerance
+--envelope-from STUDYDIR``: warn once the last 0.05 s leave every quiet run there), has room
+0.75 s ahead of 14 of seed 7's 20 lifts and warns on 25 of its 39 drives that must not warn.
 
 ``DIR`` is one ``ttl_candidates.py`` recorded (its pickles are reused, or recorded).
 """
@@ -142,6 +145,22 @@ def latest_free(lift: np.ndarray, quiet: np.ndarray, tol, batch: int = 4096) -> 
     return None
 
 
+CACHE = "ttl_separability_signals.pickle"       # the signals per recording, beside the recordings
+
+
+def cached_signals(folder: pathlib.Path, paths: list[str], jobs: int) -> list[dict]:
+    """:func:`load` for each recording in ``paths``, read once and kept in ``folder`` / :data:`CACHE`."""
+    cache = folder / CACHE
+    have = pickle.loads(cache.read_bytes()) if cache.exists() else {}
+    todo = [p for p in paths if pathlib.Path(p).stem not in have]
+    with ProcessPoolExecutor(jobs) as ex:
+        for d in ex.map(load, todo):
+            have[d["name"]] = d
+    if todo:
+        cache.write_bytes(pickle.dumps(have))
+    return [have[pathlib.Path(p).stem] for p in paths]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     T.recording_args(ap)
@@ -151,25 +170,26 @@ def main(argv=None) -> int:
                     help=f"dominated within the signals' accuracy ({', '.join(f'{n} {t:g}' for n, t in zip(SIGNALS, TOLERANCE))})")
     ap.add_argument("--debounce-s", type=float, default=0.05,
                     help="a rule must hold this long to warn (the product's enter_s, 0.05 s; 0: at one instant)")
+    ap.add_argument("--envelope-from", metavar="DIR",
+                    help="cover with the drives that must not warn of another recorded folder (one this study has "
+                         "read): the best such rule fitted there, scored here on the lifts and on the drives that "
+                         "must not warn (slow: each of those runs is tried)")
     a = ap.parse_args(argv)
     paths = T.record_all(a)
-    cache = pathlib.Path(a.out, "ttl_separability_signals.pickle")     # the signals, per recording
-    have = pickle.loads(cache.read_bytes()) if cache.exists() else {}
-    todo = [p for p in paths if pathlib.Path(p).stem not in have]
-    with ProcessPoolExecutor(a.jobs) as ex:
-        for d in ex.map(load, todo):
-            have[d["name"]] = d
-    if todo:
-        cache.write_bytes(pickle.dumps(have))
-    drives = [have[pathlib.Path(p).stem] for p in paths]
+    drives = cached_signals(pathlib.Path(a.out), paths, a.jobs)
+    fit = drives
+    if a.envelope_from:
+        cache = pathlib.Path(a.envelope_from, CACHE)
+        if not cache.exists():
+            ap.error(f"--envelope-from {a.envelope_from}: no {CACHE} there; run this study on that folder first")
+        fit = list(pickle.loads(cache.read_bytes()).values())
     cols = [i for i, n in enumerate(SIGNALS) if n not in a.without]
     tol = np.asarray(TOLERANCE)[cols] if a.tolerance else 0.0
     n = 1 + round(a.debounce_s * 1000.0 / EVERY)
-    quiet = [intervals(d["s"][:, cols], n) for d in drives if d["kind"] == "quiet"]
-    quiet = np.concatenate(quiet)
-    print(f"signals: {', '.join(SIGNALS[i] for i in cols)}; {sum(d['kind'] == 'quiet' for d in drives)} drives "
-          f"that must not warn; runs of {n} samples ({a.debounce_s:g} s): {quiet.shape[0]} quiet"
-          + ("; within the tolerance" if a.tolerance else ""), flush=True)
+    quiet = np.concatenate([intervals(d["s"][:, cols], n) for d in fit if d["kind"] == "quiet"])
+    print(f"signals: {', '.join(SIGNALS[i] for i in cols)}; {sum(d['kind'] == 'quiet' for d in fit)} drives "
+          f"that must not warn{' of ' + a.envelope_from if a.envelope_from else ''}; runs of {n} samples "
+          f"({a.debounce_s:g} s): {quiet.shape[0]} quiet" + ("; within the tolerance" if a.tolerance else ""), flush=True)
     out = []
     for d in drives:
         if d["kind"] != "lift":
@@ -184,6 +204,20 @@ def main(argv=None) -> int:
         print(f"{d['name']:40s} lift {d['lift_s']:8.3f}  {row['runs']:5d} runs"
               + (f"; latest free one ends {row['latest_free_s']} s ({row['lift_s'] - row['latest_free_s']:.2f} s ahead): "
                  f"{row['latest_free']}" if j is not None else ", each covered"), flush=True)
+    if a.envelope_from:
+        false = []
+        for d in drives:
+            runs = intervals(d["s"][:, cols], n)
+            j = latest_free(runs, quiet, tol) if d["kind"] == "quiet" and runs.shape[0] else None
+            if j is not None:
+                false.append(f"{d['name']} ({d['t'][j + n - 1]:.2f} s)")
+                print(f"{d['name']:40s} must not warn; a run from outside the envelope ends {d['t'][j + n - 1]:.2f} s",
+                      flush=True)
+        met = [r["drive"] for r in out if r.get("latest_free")]
+        print(f"the envelope of {a.envelope_from}'s drives that must not warn: room 0.75 s ahead of {len(met)} of "
+              f"{len(out)} lifts here; it warns on {len(false)} of the {sum(d['kind'] == 'quiet' for d in drives)} "
+              f"drives here that must not: {', '.join(false)}")
+        return 0
     pathlib.Path(a.out, "ttl_separability.json").write_text(json.dumps(out, indent=1))
     blind = [r["drive"] for r in out if r["runs"] and not r.get("latest_free")]
     print(f"{len(blind)} of {len(out)} lifts covered throughout: no monotone rule on these signals, debounced "
