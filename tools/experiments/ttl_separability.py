@@ -74,7 +74,7 @@ TOLERANCE = (0.02, 0.02, 0.2, 0.0, 0.0, 0.0, 0.0, 0.22)
 
 
 class Tap(StabilityMonitor):
-    """The product's monitor, keeping its filtered lateral acceleration and rate after each step."""
+    """The product's monitor, keeping its filtered lateral acceleration, its rate and trend's gain after each step."""
 
     def step(self, *a):
         r = super().step(*a)
@@ -92,7 +92,12 @@ def signals(data: dict) -> tuple[np.ndarray, np.ndarray]:
         rows.append((abs(r.ltr), max(abs(r.ltr_front), abs(r.ltr_rear)), abs(r.ayf),
                      r.day if r.ayf >= 0 else -r.day, abs(r.day), abs(data["x"][k, 10]), r.gain, speed[k]))
         times.append(t[k])
-    return np.array(rows).reshape(-1, len(SIGNALS)), np.array(times)
+    times = np.array(times)
+    # runs (intervals) are consecutive samples: a recording whose monitor leaves INVALID and
+    # comes back would join two stretches into one run (none of the study's do)
+    if times.size > 1 and np.diff(times).max() > 1.5 * EVERY * (t[1] - t[0]):
+        raise ValueError(f"{data['name']}: the monitor is valid in more than one stretch; runs would join them")
+    return np.array(rows).reshape(-1, len(SIGNALS)), times
 
 
 def load(path: str) -> dict:
