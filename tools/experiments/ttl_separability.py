@@ -154,16 +154,26 @@ CACHE = "ttl_separability_signals.pickle"       # the signals per recording, bes
 
 
 def cached_signals(folder: pathlib.Path, paths: list[str], jobs: int) -> list[dict]:
-    """:func:`load` for each recording in ``paths``, read once and kept in ``folder`` / :data:`CACHE`."""
+    """:func:`load` for each recording in ``paths``, read once and kept in ``folder`` / :data:`CACHE`.
+
+    An entry is reused only for the same recording (its size and time) replayed with the same
+    ``[stability]`` defaults: a recording made again, or a default changed since, is read again.
+    """
     cache = folder / CACHE
     have = pickle.loads(cache.read_bytes()) if cache.exists() else {}
-    todo = [p for p in paths if pathlib.Path(p).stem not in have]
+    cfg = repr(T.stability())
+
+    def key(p: str) -> tuple:
+        st = pathlib.Path(p).stat()
+        return pathlib.Path(p).stem, st.st_size, st.st_mtime_ns, cfg
+
+    todo = [p for p in paths if key(p) not in have]
     with ProcessPoolExecutor(jobs) as ex:
-        for d in ex.map(load, todo):
-            have[d["name"]] = d
+        for p, d in zip(todo, ex.map(load, todo)):
+            have[key(p)] = d
     if todo:
         cache.write_bytes(pickle.dumps(have))
-    return [have[pathlib.Path(p).stem] for p in paths]
+    return [have[key(p)] for p in paths]
 
 
 def main(argv=None) -> int:
@@ -172,9 +182,10 @@ def main(argv=None) -> int:
     ap.add_argument("--without", nargs="*", default=[], choices=SIGNALS, metavar="SIGNAL",
                     help=f"signals left out, of: {', '.join(repr(n) for n in SIGNALS)}")
     ap.add_argument("--tolerance", action="store_true",
-                    help=f"dominated within the signals' accuracy ({', '.join(f'{n} {t:g}' for n, t in zip(SIGNALS, TOLERANCE))})")
-    ap.add_argument("--debounce-s", type=float, default=0.05,
-                    help="a rule must hold this long to warn (the product's enter_s, 0.05 s; 0: at one instant)")
+                    help=f"covered within the signals' accuracy ({', '.join(f'{n} {t:g}' for n, t in zip(SIGNALS, TOLERANCE))})")
+    ap.add_argument("--debounce-s", type=float, default=T.stability().enter_s,
+                    help="a rule must hold this long to warn (default: the product's enter_s, %(default)g s; "
+                         "0: at one instant)")
     ap.add_argument("--envelope-from", metavar="DIR",
                     help="cover with the drives that must not warn of another recorded folder (one this study has "
                          "read): the best such rule fitted there, scored here on the lifts and on the drives that "
@@ -187,7 +198,11 @@ def main(argv=None) -> int:
         cache = pathlib.Path(a.envelope_from, CACHE)
         if not cache.exists():
             ap.error(f"--envelope-from {a.envelope_from}: no {CACHE} there; run this study on that folder first")
-        fit = list(pickle.loads(cache.read_bytes()).values())
+        cfg = repr(T.stability())                    # read with the defaults this run replays
+        fit = [d for k, d in pickle.loads(cache.read_bytes()).items() if k[-1] == cfg]
+        if not any(d["kind"] == "quiet" for d in fit):
+            ap.error(f"--envelope-from {a.envelope_from}: its {CACHE} holds no drive read with the current "
+                     "[stability] defaults; run this study on that folder again")
     cols = [i for i, n in enumerate(SIGNALS) if n not in a.without]
     tol = np.asarray(TOLERANCE)[cols] if a.tolerance else 0.0
     n = 1 + round(a.debounce_s * 1000.0 / EVERY)
