@@ -70,12 +70,13 @@ def _close(a, b, rel, what, k):
     assert ok.all(), f"step {k}: {what}: {fa} vs {fb}"
 
 
-def _compare(pn, pc, U, Z, A, D, Y, dt, rows, drop_aux=False, every_check=1, inputs_valid=True, S=None):
+def _compare(pn, pc, U, Z, A, D, Y, dt, rows, drop_aux=False, every_check=1, inputs_valid=True, S=None,
+             drop_azu=False):
     decisions = 0
     _compare.flags = 0
     _compare.no_excitation = 0
     for k in rows:
-        azu = None if drop_aux else A[k]
+        azu = None if drop_aux or drop_azu else A[k]
         disp = None if drop_aux else D[k]
         yaw = None if drop_aux else float(Y[k])
         speed = None if drop_aux or S is None else float(S[k])
@@ -229,6 +230,17 @@ def test_kernel_without_wheel_accelerometers_displacements_or_gyro(imu):
     pn, pc = Pipeline(cfg, backend="numpy"), Pipeline(cfg, backend="compiled")
     U, Z, A, D, Y, S = _rows(log)
     _compare(pn, pc, U, Z, A, D, Y, dt, range(12000), drop_aux=True, every_check=11, S=S)
+
+
+def test_kernel_with_displacements_but_no_wheel_accelerometers():
+    """Without the wheel accelerometers the strut velocity is the displacements' rate low-passed
+    (not the complementary filter): the same in both backends, and it moves."""
+    log = read_log(DATA / "lap_30s.csv.gz")
+    cfg, dt = _config(log, shipped=True)
+    pn, pc = Pipeline(cfg, backend="numpy"), Pipeline(cfg, backend="compiled")
+    U, Z, A, D, Y, S = _rows(log)
+    _compare(pn, pc, U, Z, A, D, Y, dt, range(6000), every_check=11, S=S, drop_azu=True)
+    assert np.any(np.abs(np.asarray(pn.state()["mapping"]["strut_vel_mps"])) > 1e-3)
 
 
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")   # the reference path warns on the bad rows

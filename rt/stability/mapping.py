@@ -445,7 +445,6 @@ class NormalForceMapping:
         #: (1 - s/B)/2 of the other's (it rolls): per corner (own, partner) weights (1, 0 independent)
         self.unsprung_at_strut = tuple(((1 + s / track_m) / 2, (1 - s / track_m) / 2)
                                        for s in (self.strut_track[0],) * 2 + (self.strut_track[1],) * 2)
-        self._azs = np.zeros(4)
         self.acc_cg = (0.0, 0.0)       # the last step's ax, ay at the CG (acc_at_cg)
         self.coef = np.asarray(config.coef, dtype=float)
         self.L, self.B = wheelbase_m, track_m
@@ -460,8 +459,7 @@ class NormalForceMapping:
         self._ay_range = float(config.ay_range_mps2)
         self._prior_rows = [list(map(float, row)) for row in config.prior_coef] if self._ay_range > 0 else None
         self.friction_gain = tuple(float(g) for g in (config.friction_gain or (0.0,) * 4))
-        self._prev_d = np.zeros(4)
-        self._dv = np.zeros(4)
+        self._prev_d = [0.0, 0.0, 0.0, 0.0]
         self._vel = np.zeros(4)
         self._have_prev = False
         self._prev_r: float | None = None
@@ -487,37 +485,38 @@ class NormalForceMapping:
         """
         if disp_m is None or dt_s <= 0:
             return None
+        # Python floats, in the order of the C step's operations (tested equal): for four
+        # struts at 1 kHz that is several times faster than a dozen numpy calls
+        d = disp_m.tolist() if isinstance(disp_m, np.ndarray) else [float(x) for x in disp_m]
         if not self._have_prev:
-            np.copyto(self._prev_d, disp_m)
+            self._prev_d = list(d)
             self._have_prev = True
-        np.subtract(disp_m, self._prev_d, out=self._dv)
-        np.multiply(self._dv, 1.0 / dt_s, out=self._dv)              # raw displacement rate
+        p, inv_dt = self._prev_d, 1.0 / dt_s
+        v = self._vel.tolist()
         if az_body_mps2 is not None and az_unsprung_mps2 is not None:
             k = dt_s / STRUT_VEL_TAU_S
-            np.subtract(self._dv, self._vel, out=self._dv)
-            np.multiply(self._dv, k, out=self._dv)                    # pull toward the rate
-            np.add(self._vel, self._dv, out=self._vel)
-            azs, w = self._azs, self.unsprung_at_strut
-            au = az_unsprung_mps2.tolist()
-            for i in range(4):         # as the C step: the partner's share only where there is one
-                wo, wp = w[i]
-                azs[i] = wo * au[i] + wp * au[PARTNER[i]] if wp != 0.0 else au[i]
-            np.subtract(azs, az_body_mps2, out=self._dv)
-            np.multiply(self._dv, dt_s, out=self._dv)                 # integrate the relative accel
-            np.add(self._vel, self._dv, out=self._vel)
+            w = self.unsprung_at_strut
+            au = az_unsprung_mps2.tolist() if isinstance(az_unsprung_mps2, np.ndarray) else list(az_unsprung_mps2)
+            ab = az_body_mps2.tolist() if isinstance(az_body_mps2, np.ndarray) else list(az_body_mps2)
+            for i in range(4):
+                vi = v[i] + ((d[i] - p[i]) * inv_dt - v[i]) * k              # pull toward the rate
+                wo, wp = w[i]         # as the C step: the partner's share only where there is one
+                azs = wo * au[i] + wp * au[PARTNER[i]] if wp != 0.0 else au[i]
+                v[i] = vi + (azs - ab[i]) * dt_s                             # integrate the relative accel
         else:
             alpha = 1.0 - math.exp(-dt_s / STRUT_VEL_LOWPASS_S)
-            np.multiply(self._dv, alpha, out=self._dv)
-            np.multiply(self._vel, 1.0 - alpha, out=self._vel)
-            np.add(self._vel, self._dv, out=self._vel)
-        np.copyto(self._prev_d, disp_m)
-        v = self._vel
+            for i in range(4):
+                v[i] = v[i] * (1.0 - alpha) + (d[i] - p[i]) * inv_dt * alpha
+        self._prev_d = d
+        vel = self._vel
         sv = v[0] + v[1] + v[2] + v[3]
         if sv - sv != 0.0:             # a second line: the filter starts again from the next sample
             self.result.nonfinite += 1
-            self._vel.fill(0.0)
+            vel.fill(0.0)
             self._have_prev = False
-        return self._vel
+        else:
+            vel[0], vel[1], vel[2], vel[3] = v
+        return vel
 
     def yaw_acceleration(self, yaw_rate_radps: float | None, dt_s: float) -> float:
         """Low-passed (20 ms) derivative of the yaw rate; 0 without a gyro."""
@@ -572,8 +571,10 @@ class NormalForceMapping:
             d = disp_m.tolist()
             eh = sgn * (d[0] + d[1] + d[2] + d[3]) / self.config.h_s_m
             er = sgn * (d[2] - d[3]) / B
-            v = vel.tolist()
-            fr = [math.tanh(x / FRICTION_VEL_MPS) for x in v]
+            v0, v1, v2, v3 = vel.tolist()
+            th = math.tanh
+            fr = (th(v0 / FRICTION_VEL_MPS), th(v1 / FRICTION_VEL_MPS), th(v2 / FRICTION_VEL_MPS),
+                  th(v3 / FRICTION_VEL_MPS))
             phi_g = G_MPS2 * body_roll_rad(d, *self.strut_track)
             tw = (d[0] - d[1], d[1] - d[0], d[2] - d[3], d[3] - d[2])
         else:

@@ -113,6 +113,12 @@ class Level(enum.IntEnum):
     INVALID = 7
 
 
+# the levels as plain ints for the step (an IntEnum member's lookup costs a method call, and
+# the step compares levels a dozen times at 1 kHz)
+_NONE, _CAUTION, _WARNING, _CRITICAL, _INVALID = (int(v) for v in (Level.NONE, Level.CAUTION, Level.WARNING,
+                                                                   Level.CRITICAL, Level.INVALID))
+
+
 @dataclass(frozen=True)
 class StabilityConfig:
     caution_ltr: float = 0.60
@@ -250,12 +256,12 @@ class StabilityMonitor:
     def reset(self) -> None:
         r = self.result
         self._init = False
-        self._level = int(Level.INVALID)
+        self._level = _INVALID
         self._since = 0.0                   # time at the current level
         self._above = [0.0, 0.0, 0.0, 0.0]  # per level 1..3: time the target has been at or above it
         self._traction_t = [0.0, 0.0, 0.0, 0.0]
         self._dt_cached = -1.0
-        r.level = int(Level.INVALID)
+        r.level = _INVALID
 
     def state(self) -> dict:
         """The level and how long it has been held (the numpy path's)."""
@@ -356,26 +362,26 @@ class StabilityMonitor:
         else:
             min_frac_r, ttl_r = min_frac, ttl_min
         if not valid:
-            target = int(Level.INVALID)
+            target = _INVALID
         elif a >= cfg.critical_ltr or min_frac_r < cfg.critical_load_frac or ttl_r <= cfg.critical_ttl_s:
-            target = int(Level.CRITICAL)
+            target = _CRITICAL
         elif a >= cfg.warning_ltr or ttl_r <= cfg.warning_ttl_s:
-            target = int(Level.WARNING)
+            target = _WARNING
         elif a >= cfg.caution_ltr or ttl_r <= cfg.caution_ttl_s:
-            target = int(Level.CAUTION)
+            target = _CAUTION
         else:
-            target = int(Level.NONE)
+            target = _NONE
         self._since += dt_s
         cur = self._level
         above = self._above
         debounced = 0                                      # highest level asked for, without a break, for enter_s
         for lv in (1, 2, 3):
-            above[lv] = above[lv] + dt_s if (target != int(Level.INVALID) and target >= lv) else 0.0
+            above[lv] = above[lv] + dt_s if (target != _INVALID and target >= lv) else 0.0
             if above[lv] >= cfg.enter_s:
                 debounced = lv
-        if target == int(Level.INVALID):
+        if target == _INVALID:
             new = target                                   # say at once that we cannot judge
-        elif cur == int(Level.INVALID):
+        elif cur == _INVALID:
             new = debounced                                # judge again: none at once, a warning debounced
         elif debounced > cur:
             new = debounced
@@ -410,8 +416,8 @@ class StabilityMonitor:
         """A step that cannot be judged: counted, and INVALID at once (a second line behind the input edge)."""
         r = self.result
         r.nonfinite += 1
-        if self._level != int(Level.INVALID):
-            self._level = int(Level.INVALID)
+        if self._level != _INVALID:
+            self._level = _INVALID
             self._since = 0.0
             r.entries["invalid"] += 1
         self._above[1] = self._above[2] = self._above[3] = 0.0
@@ -423,5 +429,5 @@ class StabilityMonitor:
 
     def _ltr_floor(self, level: int) -> float:
         cfg = self.config
-        return {int(Level.CRITICAL): cfg.critical_ltr, int(Level.WARNING): cfg.warning_ltr,
-                int(Level.CAUTION): cfg.caution_ltr}.get(level, 0.0)
+        return {_CRITICAL: cfg.critical_ltr, _WARNING: cfg.warning_ltr,
+                _CAUTION: cfg.caution_ltr}.get(level, 0.0)
