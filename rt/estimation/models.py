@@ -121,15 +121,23 @@ class Hfltm:
         on the corner accelerometers reaches the predicted strut forces (the estimator adds it to
         R, ``GpcEkfConfig.accel_noise_mps2``).  Each corner's own mass, and through ``zdd`` a
         quarter of its roll and pitch terms from every accelerometer."""
-        Ay, Ax = float(u[5]) / G_MPS2, float(u[4]) / G_MPS2
+        rows = self._az_gain_rows(p.tolist() if isinstance(p, np.ndarray) else [float(v) for v in p],
+                                  float(u[4]), float(u[5]))
+        out[:4, :4] = rows
+        return out
+
+    def _az_gain_rows(self, p: list[float], ax: float, ay: float) -> list[list[float]]:
+        """:meth:`az_gain`'s rows on Python floats (at 1 kHz, numpy scalars cost several times more)."""
+        Ay, Ax = ay / G_MPS2, ax / G_MPS2
         B, L = self.track_m, self.wheelbase_m
+        rows = []
         for c, (axle, hr, sr, side, hp, sp) in enumerate(self._ROWS):
             k = 0.25 * (sr * (p[axle[0]] + p[axle[1]]) / B * Ay * p[hr]
                         + sp * (p[side[0]] + p[side[1]]) / L * Ax * p[hp])
-            row = out[c]
-            row[0] = row[1] = row[2] = row[3] = k
+            row = [k, k, k, k]
             row[c] += p[c]
-        return out
+            rows.append(row)
+        return rows
 
     def predict_scalar(self, p: np.ndarray, u: np.ndarray) -> list[float]:
         """The four equations written out for one parameter vector (reference for tests)."""
@@ -231,16 +239,16 @@ class HfltmInertia(Hfltm):
         (10, 2, 11, 1),
     )
 
-    def az_gain(self, p: np.ndarray, u: np.ndarray, out: np.ndarray) -> np.ndarray:
+    def _az_gain_rows(self, p: list[float], ax: float, ay: float) -> list[list[float]]:
         """:meth:`Hfltm.az_gain` and the inertia terms': ``(q_roll + q_pitch)/2`` on the corner's own
         accelerometer, ``-q_roll/2`` on its axle partner's, ``-q_pitch/2`` on its side corner's."""
-        super().az_gain(p, u, out)
+        rows = super()._az_gain_rows(p, ax, ay)
         for c, (qr, partner, qp, side) in enumerate(self._INERTIA):
-            row = out[c]
+            row = rows[c]
             row[c] += 0.5 * (p[qr] + p[qp])
             row[partner] -= 0.5 * p[qr]
             row[side] -= 0.5 * p[qp]
-        return out
+        return rows
 
     def _terms(self, az: np.ndarray) -> np.ndarray:
         """(3, 4): per corner, the regressor of each inertia parameter."""
