@@ -167,13 +167,18 @@ def cached_signals(folder: pathlib.Path, paths: list[str], jobs: int) -> list[di
         st = pathlib.Path(p).stat()
         return pathlib.Path(p).stem, st.st_size, st.st_mtime_ns, cfg
 
-    todo = [p for p in paths if key(p) not in have]
+    keys = {p: key(p) for p in paths}
+    todo = [p for p in paths if keys[p] not in have]
     with ProcessPoolExecutor(jobs) as ex:
         for p, d in zip(todo, ex.map(load, todo)):
-            have[key(p)] = d
+            have[keys[p]] = d
     if todo:
+        # an older entry of a recording read again goes: --envelope-from reads every entry
+        fresh = set(keys.values())
+        stems = {k[0] for k in fresh}
+        have = {k: d for k, d in have.items() if k in fresh or k[0] not in stems}
         cache.write_bytes(pickle.dumps(have))
-    return [have[key(p)] for p in paths]
+    return [have[keys[p]] for p in paths]
 
 
 def main(argv=None) -> int:
