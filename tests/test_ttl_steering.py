@@ -1,12 +1,13 @@
 """The steering-held study (tools/experiments/ttl_steering.py): its lift time solves its own model,
-and its monitor reads each row's steering and speed."""
+its monitor reads each row's steering and speed, and it times the steering's first movement
+before each lift the rule scores."""
 import math
 
 import numpy as np
 import pytest
 
 from rt.stability.warnings import StabilityConfig
-from rt.tools.experiments.ttl_steering import SteerHeld, steer_time_to_lift
+from rt.tools.experiments.ttl_steering import SteerHeld, steer_time_to_lift, steering_to_lift
 
 
 def test_the_steering_held_lift_is_where_the_lagged_ay_reaches_the_lift():
@@ -46,3 +47,19 @@ def test_the_monitor_predicts_a_lift_only_from_a_steering_that_would_reach_it():
     assert all(math.isinf(t) for t in hi[: n // 2])                    # straight wheels: no lift ahead
     assert 0.0 < hi[n // 2 + 5] < 1.0                                  # 9 m/s^2 held: a lift
     assert all(math.isinf(t) for t in lo)                              # 5 m/s^2 held: none
+
+
+def test_the_steering_is_timed_from_its_first_movement_to_a_scored_lift_only():
+    """Straight until 8.0 s, then a steer: timed from the first row past 0.3 deg to the lift.
+    No time for a drive the rule does not score (no lift; a lift below a true |LTR| of 0.75,
+    a wheel hop) nor for one whose steering was turned from its first row (a constant-radius
+    run begins in the circle: its first movement is not in the recording)."""
+    t = np.arange(0.0, 10.0, 0.001)
+    steer = np.where(t < 8.0, 0.0, np.minimum(np.radians(40.0) * (t - 8.0), np.radians(8.0)))
+    d = {"t": t, "steer_rad": steer, "lift_s": 8.55, "peak_ltr": 1.0}
+    # 0.3 deg at 40 deg/s: 7.5 ms after the steering starts
+    assert steering_to_lift(d) == pytest.approx(8.55 - 8.0 - 0.3 / 40.0, abs=1.5e-3)
+    assert steering_to_lift({**d, "steer_rad": -steer}) == pytest.approx(steering_to_lift(d))   # either way
+    assert steering_to_lift({**d, "lift_s": None}) is None
+    assert steering_to_lift({**d, "peak_ltr": 0.6}) is None                           # a wheel hop
+    assert steering_to_lift({**d, "steer_rad": np.full_like(t, 0.05)}) is None        # turned from the start

@@ -61,9 +61,9 @@ import numpy as np
 
 from rt.stability.warnings import Level, StabilityMonitor
 from rt.tools.experiments import ttl_candidates as T
+from rt.tools.holdout.holdout import WARNING_LEAD_S as LEAD_S   # issue 12's warning lead
 
 SIGNALS = ("|LTR|", "axle |LTR|", "|ay|", "ay rate out", "|ay rate|", "|roll|", "gain", "speed")
-LEAD_S = 0.75                 # issue 12's warning lead
 EVERY = 10                    # steps between samples (10 ms at 1 kHz)
 #: ``--tolerance``: per signal, a difference the measurements here do not resolve.  The LTRs':
 #: the normal-force map's accuracy (issue 12's 2 % of static per wheel, 0.02 of |LTR| when the

@@ -25,7 +25,17 @@ ahead; on a drive peaking below |LTR| 0.75 that lifts nothing, no warning or cri
     python tools/experiments/ttl_steering.py --out DIR --vehicles defender --figure docs/fig_ttl_steering.png
 
 ``DIR`` can be one ``ttl_candidates.py`` recorded since the recordings kept the steering
-(stop 34); older ones are recorded again.  The product's ``trend`` is scored beside them.
+(stop 34); older ones are recorded again.
+
+First it prints, for each lift the rule scores, how long before the lift the steering first
+moved (``steering_to_lift``: |road-wheel angle| past 0.3 deg).  Nothing the drive does can
+be foreseen before the driver's input that causes it, so that bounds every time to lift's
+lead, with a steering signal or without.  On the study's seeds, seed 7 and seed 11 alike
+(the manoeuvres' steering does not depend on the seed): the van's j-turns 0.34 / 0.37 s
+(+250 kg / unloaded), its loaded fishhook 0.37 s (it lifts in the first swing), the
+Defender's j-turns 0.54 / 0.57 s: five lifts per seed set that no warning can precede by
+0.75 s, the five ``ttl_separability.py`` finds no monotone rule can meet.  The others: 1.29 s
+and more (fishhooks, 80 km/h lane changes, ramps); the constant-radius runs begin in the circle.  The product's ``trend`` is scored beside them.
 Measured at stop 34 and at stop 35 (the rule's lift at a true |LTR| of 0.75; ``trend``'s
 ``critical_ttl_s`` 0.6 s, which the variants inherit), failing issue 12's rule, of 60 (false
 warnings on drives that lift nothing):
@@ -57,9 +67,11 @@ import numpy as np
 from rt.estimation.models import G_MPS2
 from rt.stability.warnings import CRITICAL_TTL_S, Level, StabilityMonitor, trend_time_to_lift
 from rt.tools.experiments import ttl_candidates as T
+from rt.tools.holdout.holdout import WARNING_LEAD_S
 
 TAUS = (0.15, 0.25, 0.35)
 QS = (1.0, 2.0, 4.0)                  # m/s^3
+STEER_MOVED_RAD = 0.005               # 0.3 deg road-wheel: the steering has left straight ahead
 
 
 def steer_time_to_lift(ay: float, ay_ss: float, lift_ay: float, tau: float) -> float:
@@ -152,6 +164,22 @@ def score(job: tuple) -> tuple[str, list]:
     return name, rows
 
 
+def steering_to_lift(d: dict) -> float | None:
+    """Seconds from the steering's first movement (|road-wheel angle| > 0.3 deg) to a scored lift.
+
+    No warning caused by the drive can come before the driver's input that causes it, so this
+    bounds the lead of any time to lift, with or without a steering signal.  ``None``: the drive
+    lifts no wheel the rule scores, or the steering was already turned when the recording began
+    (a constant-radius run starts in the circle).
+    """
+    if not T.rollover_lift({"lift_s": d["lift_s"], "peak_ltr": d["peak_ltr"]}):
+        return None
+    t, moved = d["t"], np.abs(d["steer_rad"]) > STEER_MOVED_RAD
+    if moved[0] or not moved.any():
+        return None
+    return float(d["lift_s"] - t[np.argmax(moved)])
+
+
 def traces(d: dict, monitor) -> dict:
     """Per step of a recording: the mapped |LTR|, the shortest predicted lift and the level."""
     n = len(d["x"])
@@ -230,6 +258,16 @@ def main(argv=None) -> int:
     if a.figure:
         figure(paths, a.figure)
         return 0
+    short = []
+    for p in paths:
+        d = pickle.loads(pathlib.Path(p).read_bytes())
+        s = steering_to_lift(d)
+        if s is not None:
+            print(f"{d['name']:40s} the steering first moved {s:5.2f} s before the lift", flush=True)
+            if s < WARNING_LEAD_S:
+                short.append(d["name"])
+    print(f"{len(short)} lifts come less than {WARNING_LEAD_S:g} s after the steering first moved: no time to lift, "
+          f"with a steering signal or without, can warn of them {WARNING_LEAD_S:g} s ahead: {', '.join(short)}", flush=True)
     with ProcessPoolExecutor(a.jobs) as ex:
         scored = list(ex.map(score, [(n, paths) for n in variants()]))
     for name, rows in scored:

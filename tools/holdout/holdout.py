@@ -36,6 +36,7 @@ DURATION = {"urban": 120.0, "rural": 120.0}
 PAYLOAD_KG, PAYLOAD_POS = 250.0, (-1.0, 0.0, 0.15)
 NO_WARNING_BELOW_LTR = 0.75      # a drive that lifts no wheel and peaks below this must give no warning;
 #                                  a lift on a drive peaking below it is a wheel hop (a pothole), not a rollover
+WARNING_LEAD_S, CRITICAL_LEAD_S = 0.75, 0.2   # issue 12: a rollover lift's first warning and critical this far ahead
 
 
 def _log(vehicle: str, maneuver: str, seed: int, loaded: bool):
@@ -145,9 +146,9 @@ def verdict(r: dict) -> str:
     if rollover_lift(r):
         wl, cl = r["warning_lead_s"], r["critical_lead_s"]
         bad = []
-        if wl is None or wl < 0.75:
+        if wl is None or wl < WARNING_LEAD_S:
             bad.append(f"warning lead {wl}")
-        if cl is None or cl < 0.2:
+        if cl is None or cl < CRITICAL_LEAD_S:
             bad.append(f"critical lead {cl}")
         return "ok" if not bad else "; ".join(bad)
     if r["peak_ltr_true"] < NO_WARNING_BELOW_LTR and (r["first_warning_s"] is not None or r["first_critical_s"] is not None):
