@@ -37,8 +37,8 @@ the latest run no quiet run covers, and its last state, or that each is covered.
     python tools/experiments/ttl_separability.py --out DIR [--seed N] [--tolerance] [--without SIGNAL ...]
         [--envelope-from OTHERDIR]
 
-Measured at stop 36, on the study's seeds, seed 7 and seed 11: of 20 lifts scored per seed set
-(and one never valid), 5 are covered throughout, with or without ``--tolerance``: the four
+Measured at stop 36, on the study's seeds, seed 7 and seed 11: of the 20 lifts per seed set,
+19 scored (one is never valid), 5 are covered throughout, with or without ``--tolerance``: the four
 j-turns and the van's loaded fishhook.  ``--without speed gain --tolerance``: 8-9, also the
 Defender's 80 km/h lane changes, the van's unloaded one and (seeds 1, 7) its loaded ramp.
 The rest are uncovered at 0.75 s ahead, some by one signal only: room in principle.  The best
