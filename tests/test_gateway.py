@@ -245,14 +245,19 @@ def test_rt_run_notifies_systemd_and_a_stopped_process_stops_pinging(tmp_path):
     """The real controller process: READY, WATCHDOG while on time, none while SIGSTOPped, STOPPING."""
     ns = NotifySocket(tmp_path / "notify")
     env = dict(os.environ, NOTIFY_SOCKET=ns.path, WATCHDOG_USEC="600000")   # ping interval 0.2 s
-    p = subprocess.Popen([RT, "run", "--interface", "virtual", "--no-diag", "--duration", "10", "--status-every", "1",
+    p = subprocess.Popen([RT, "run", "--interface", "virtual", "--no-diag", "--duration", "14", "--status-every", "1",
                           "--summary-json", str(tmp_path / "s.json")], env=env, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 20
         while not ns.times("READY=1") and time.monotonic() < deadline:
             time.sleep(0.05)
         assert ns.times("READY=1"), ns.msgs
-        time.sleep(1.5)
+        # pings come only while the loop is on time: on a loaded machine the first ones may take a
+        # while (a fixed 1.5 s once saw 2 of them), so wait for four, up to 5 s, then stop it
+        ready = ns.times("READY=1")[0]
+        deadline = time.monotonic() + 5.0
+        while len([t for t in ns.times("WATCHDOG=1") if t > ready]) < 4 and time.monotonic() < deadline:
+            time.sleep(0.05)
         p.send_signal(signal.SIGSTOP)
         t_stop = time.monotonic()
         time.sleep(1.5)
