@@ -84,6 +84,7 @@ typedef struct {
     double *force, *band_std;           /* shared (4) */
     int have_prev;
     double prev_d[4], vel[4];
+    double vel_bias[4];                 /* the strut-velocity filter's relative-acceleration bias */
     double prev_r, racc;                /* prev_r NaN: no yaw rate seen yet */
     /* monitor */
     double caution_ltr, warning_ltr, critical_ltr, caution_ttl, warning_ttl, critical_load_frac,
@@ -835,11 +836,14 @@ static void strut_velocity(Kernel *k, const double *azu, const double *disp, dou
             dv[i] = (disp[i] - k->prev_d[i]) * (1.0 / dt);
         if (have_azu) {
             double kk = dt / STRUT_VEL_TAU_S;
+            double ki = dt / (STRUT_VEL_TAU_S * STRUT_VEL_BIAS_S);
             for (int i = 0; i < 4; i++) {
-                k->vel[i] = k->vel[i] + (dv[i] - k->vel[i]) * kk;
+                double e = dv[i] - k->vel[i];
+                k->vel_bias[i] -= e * ki;  /* the PI filter's bias (NormalForceMapping.strut_velocity) */
+                k->vel[i] = k->vel[i] + e * kk;
                 double wp = k->wus[i][1];  /* the unsprung acceleration where the strut meets a beam axle */
                 double as = wp != 0.0 ? k->wus[i][0] * azu[i] + wp * azu[PARTNER[i]] : azu[i];
-                k->vel[i] = k->vel[i] + (as - k->u[i]) * dt;
+                k->vel[i] = k->vel[i] + (as - k->u[i] - k->vel_bias[i]) * dt;
             }
         } else {
             double alpha = 1.0 - exp(-dt / STRUT_VEL_LOWPASS_S);
@@ -847,11 +851,12 @@ static void strut_velocity(Kernel *k, const double *azu, const double *disp, dou
                 k->vel[i] = k->vel[i] * (1.0 - alpha) + dv[i] * alpha;
         }
         memcpy(k->prev_d, disp, sizeof(double) * 4);
-        double sv = k->vel[0] + k->vel[1] + k->vel[2] + k->vel[3];
+        double sv = k->vel[0] + k->vel[1] + k->vel[2] + k->vel[3]
+            + k->vel_bias[0] + k->vel_bias[1] + k->vel_bias[2] + k->vel_bias[3];
         if (sv - sv != 0.0) {            /* second line (NormalForceMapping.strut_velocity) */
             k->map_nonfinite++;
             for (int i = 0; i < 4; i++)
-                k->vel[i] = 0.0;
+                k->vel[i] = k->vel_bias[i] = 0.0;
             k->have_prev = 0;
         }
     }
@@ -1622,9 +1627,10 @@ static PyObject *Kernel_state(Kernel *k, PyObject *unused)
         return NULL;
     for (int d = 0; d < k->n; d++)
         PyTuple_SET_ITEM(gate, d, PyFloat_FromDouble(k->gate[d]));
-    return Py_BuildValue("{s:L,s:d,s:O,s:N,s:i,s:(dddd),s:d,s:(dd),s:i,s:d,s:L,s:i}", "steps_since_start", k->k_est,
+    return Py_BuildValue("{s:L,s:d,s:O,s:N,s:i,s:(dddd),s:(dddd),s:d,s:(dd),s:i,s:d,s:L,s:i}", "steps_since_start", k->k_est,
                          "jw", k->jw, "gates_open", k->gates_open ? Py_True : Py_False, "gate", gate,
                          "bound_flag", k->bound_flag, "strut_vel_mps", k->vel[0], k->vel[1], k->vel[2], k->vel[3],
+                         "strut_acc_bias_mps2", k->vel_bias[0], k->vel_bias[1], k->vel_bias[2], k->vel_bias[3],
                          "yaw_acc", k->racc, "acc_cg", k->acc_cg[0], k->acc_cg[1], "level", k->level, "since_s", k->since, "pipeline_steps", k->k_pipe,
                          "latched", k->latched);
 }

@@ -79,6 +79,7 @@
 #define CAL_BLEND_SPAN 0.5
 #define STRUT_VEL_TAU_S 0.13
 #define STRUT_VEL_LOWPASS_S 0.005
+#define STRUT_VEL_BIAS_S 2.0
 #define NF 14
 #define REFRESH_EVERY 100
 #define SPREAD_PHASE 5

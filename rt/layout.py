@@ -139,6 +139,7 @@ def _constants() -> list[str]:
         f"#define CAL_BLEND_SPAN {mapping.CAL_BLEND_SPAN!r}",
         f"#define STRUT_VEL_TAU_S {mapping.STRUT_VEL_TAU_S!r}",
         f"#define STRUT_VEL_LOWPASS_S {mapping.STRUT_VEL_LOWPASS_S!r}",
+        f"#define STRUT_VEL_BIAS_S {mapping.STRUT_VEL_BIAS_S!r}",
         f"#define NF {mapping.N_FEATURES}",
         f"#define REFRESH_EVERY {pipeline.REFRESH_EVERY}",
         f"#define SPREAD_PHASE {pipeline.SPREAD_PHASE}",

@@ -132,14 +132,14 @@ class Pipeline:
         """The state each part carries from one step to the next beyond its results, the same
         keys in both backends (the compiled kernel keeps these in C): estimator
         (``steps_since_start``, ``jw``, ``gates_open``, ``gate``, ``bound_flag``), mapping
-        (``strut_vel_mps``, ``yaw_acc``, and ``acc_cg``: the last step's ax, ay at the CG), monitor (``level``, ``since_s``), pipeline
+        (``strut_vel_mps``, ``strut_acc_bias_mps2``, ``yaw_acc``, and ``acc_cg``: the last step's ax, ay at the CG), monitor (``level``, ``since_s``), pipeline
         (``pipeline_steps``, ``latched``)."""
         if self._kern is not None:
             k = self._kern.state()
             k["gate"] = tuple(k["gate"])
             pick = lambda *names: {n: k[n] for n in names}                         # noqa: E731
             return {"estimator": pick("steps_since_start", "jw", "gates_open", "gate", "bound_flag"),
-                    "mapping": pick("strut_vel_mps", "yaw_acc", "acc_cg"), "monitor": pick("level", "since_s"),
+                    "mapping": pick("strut_vel_mps", "strut_acc_bias_mps2", "yaw_acc", "acc_cg"), "monitor": pick("level", "since_s"),
                     "pipeline": {"pipeline_steps": k["pipeline_steps"], "latched": bool(k["latched"])}}
         return {"estimator": self.estimator.state(), "mapping": self.mapping.state(), "monitor": self.monitor.state(),
                 "pipeline": {"pipeline_steps": self._k, "latched": self._latched}}

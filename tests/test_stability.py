@@ -598,3 +598,35 @@ def test_the_critical_time_to_lift_is_the_models_own_unless_the_config_gives_one
     assert 0.3 < default[k][2] <= 0.6
     assert at_03[k][1] == Level.WARNING
     assert all(lv < Level.CRITICAL for _, lv, _ in at_03[:k + 50])
+
+
+def test_an_accelerometer_offset_leaves_no_steady_strut_velocity():
+    """The strut-velocity filter learns the relative acceleration's bias (a PI complementary
+    filter): a strut held still while its two accelerometers disagree by a constant 0.05 m/s^2
+    (the simulator's sensor offsets are of that size) reads no velocity once the bias is learned,
+    where the integral-free filter would sit at 0.05 x STRUT_VEL_TAU_S (6.5 mm/s, a third of the
+    friction feature's tanh scale).  A moving strut's velocity still comes through: a 1.5 Hz,
+    10 mm compression read with the same offset matches its derivative within 3 % of its peak."""
+    from rt.stability.mapping import STRUT_VEL_BIAS_S, STRUT_VEL_TAU_S
+
+    dt, off = 0.001, 0.05
+    m = NormalForceMapping(MappingConfig(coef=((0.0,) * len(FEATURES),) * 4), 2.79, 1.49, (60.0,) * 4)
+    still = np.zeros(4)
+    ab, au = np.full(4, G_MPS2), np.full(4, G_MPS2 + off)
+    n_settle = int(round(10 * STRUT_VEL_BIAS_S / dt))
+    for _ in range(n_settle):
+        v = m.strut_velocity(still, dt, ab, au)
+    assert np.all(np.abs(v) < 2e-5), v                     # against off * tau = 6.5e-3 without the bias
+    assert off * STRUT_VEL_TAU_S > 300 * 2e-5
+    assert np.allclose(m.state()["strut_acc_bias_mps2"], off, rtol=1e-3)
+    # moving: x = A sin(w t) compression, the unsprung side accelerating by x'' relative to the body
+    A, w = 0.01, 2 * np.pi * 1.5
+    errs = []
+    for k in range(1, 4001):
+        t = k * dt
+        d = np.full(4, A * np.sin(w * t))
+        rel = -A * w * w * np.sin(w * t)
+        v = m.strut_velocity(d, dt, ab, ab + off + rel)
+        if k > 2000:
+            errs.append(np.max(np.abs(v - A * w * np.cos(w * t))))
+    assert max(errs) < 0.03 * A * w, max(errs) / (A * w)

@@ -77,6 +77,11 @@ CAL_BLEND_SPAN = 0.5
 # constant with both accelerometers, and the displacement rate's low-pass without them
 STRUT_VEL_TAU_S = 0.13
 STRUT_VEL_LOWPASS_S = 0.005
+# the complementary filter's integral term: the relative acceleration's bias (the two
+# accelerometers' offsets) is learned on this time scale, so a constant one leaves no steady
+# velocity; without it the velocity sits at bias x STRUT_VEL_TAU_S (the simulated Defender's
+# rear-right strut: 7 mm/s in a steady turn, its friction feature at 0.34 of the friction)
+STRUT_VEL_BIAS_S = 2.0
 PARTNER = (1, 0, 3, 2)
 SIGN_Y = np.array([-1.0, 1.0, -1.0, 1.0])
 SIGN_X = np.array([-1.0, -1.0, 1.0, 1.0])
@@ -461,13 +466,15 @@ class NormalForceMapping:
         self.friction_gain = tuple(float(g) for g in (config.friction_gain or (0.0,) * 4))
         self._prev_d = [0.0, 0.0, 0.0, 0.0]
         self._vel = np.zeros(4)
+        self._acc_bias = [0.0, 0.0, 0.0, 0.0]   # the strut-velocity filter's relative-acceleration bias
         self._have_prev = False
         self._prev_r: float | None = None
         self._racc = 0.0
 
     def state(self) -> dict:
         """The filter states the next step starts from (the numpy path's)."""
-        return {"strut_vel_mps": tuple(float(v) for v in self._vel), "yaw_acc": float(self._racc),
+        return {"strut_vel_mps": tuple(float(v) for v in self._vel),
+                "strut_acc_bias_mps2": tuple(float(v) for v in self._acc_bias), "yaw_acc": float(self._racc),
                 "acc_cg": tuple(float(v) for v in self.acc_cg)}
 
     def strut_velocity(self, disp_m: np.ndarray | None, dt_s: float,
@@ -478,7 +485,11 @@ class NormalForceMapping:
         With both accelerometers, a complementary filter: the relative acceleration
         ``az_unsprung - az_body`` integrated (fast, but drifts) and pulled toward the
         differentiated displacement (slow, noisy) with the time constant
-        :data:`STRUT_VEL_TAU_S`; without them, the displacement difference low-passed at
+        :data:`STRUT_VEL_TAU_S`, less the relative acceleration's bias, which the pull's
+        error integrates on the time scale :data:`STRUT_VEL_BIAS_S` (a PI filter: a constant
+        accelerometer offset then leaves no steady velocity, and the two paths still sum to
+        one: ``H_rate = (s/tau + 1/(tau T)) / (s^2 + s/tau + 1/(tau T))``, ``H_acc = 1 - H_rate``);
+        without them, the displacement difference low-passed at
         :data:`STRUT_VEL_LOWPASS_S`.  On a beam axle the unsprung acceleration is taken where
         the strut meets the axle (:attr:`unsprung_at_strut`), not at the wheel: when the axle
         rolls (one wheel over a bump) the two differ by ``(B - s)/2`` times its roll acceleration.
@@ -495,24 +506,29 @@ class NormalForceMapping:
         v = self._vel.tolist()
         if az_body_mps2 is not None and az_unsprung_mps2 is not None:
             k = dt_s / STRUT_VEL_TAU_S
+            ki = dt_s / (STRUT_VEL_TAU_S * STRUT_VEL_BIAS_S)
             w = self.unsprung_at_strut
+            bias = self._acc_bias
             au = az_unsprung_mps2.tolist() if isinstance(az_unsprung_mps2, np.ndarray) else list(az_unsprung_mps2)
             ab = az_body_mps2.tolist() if isinstance(az_body_mps2, np.ndarray) else list(az_body_mps2)
             for i in range(4):
-                vi = v[i] + ((d[i] - p[i]) * inv_dt - v[i]) * k              # pull toward the rate
+                e = (d[i] - p[i]) * inv_dt - v[i]                            # the rate less the velocity
+                bias[i] -= e * ki                                            # running above the rate: a bias
+                vi = v[i] + e * k                                            # pull toward the rate
                 wo, wp = w[i]         # as the C step: the partner's share only where there is one
                 azs = wo * au[i] + wp * au[PARTNER[i]] if wp != 0.0 else au[i]
-                v[i] = vi + (azs - ab[i]) * dt_s                             # integrate the relative accel
+                v[i] = vi + (azs - ab[i] - bias[i]) * dt_s                   # integrate the relative accel
         else:
             alpha = 1.0 - math.exp(-dt_s / STRUT_VEL_LOWPASS_S)
             for i in range(4):
                 v[i] = v[i] * (1.0 - alpha) + (d[i] - p[i]) * inv_dt * alpha
         self._prev_d = d
         vel = self._vel
-        sv = v[0] + v[1] + v[2] + v[3]
+        sv = v[0] + v[1] + v[2] + v[3] + self._acc_bias[0] + self._acc_bias[1] + self._acc_bias[2] + self._acc_bias[3]
         if sv - sv != 0.0:             # a second line: the filter starts again from the next sample
             self.result.nonfinite += 1
             vel.fill(0.0)
+            self._acc_bias = [0.0, 0.0, 0.0, 0.0]
             self._have_prev = False
         else:
             vel[0], vel[1], vel[2], vel[3] = v
