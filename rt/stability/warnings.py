@@ -45,11 +45,13 @@ Indices, from the mapped normal forces ``F`` (low-passed at ``force_filter_hz``)
   change peaking at |LTR| 0.743 that the map reads 0.753; the rest: j-turns and a
   first-swing fishhook lift too fast to warn from motion, the Defender's 80 km/h lane
   changes, the van's front-axle lift on a slow ramp, the Defender's fishhook, a run that
-  never converges); on seeds that set nothing, 23 (15) and 11 (0) (seed 7), 23 (15) and 12 (1)
-  (seed 11: the same 12 as on the study's seeds).  Five of those lifts per seed set no
+  never converges); on seeds that set nothing, 23 (15) and 12 (1) (seed 7; 11 (0) until the
+  lane change's |LTR| stayed over 0.75 for 58 ms instead of 47, against a 50 ms debounce),
+  23 (15) and 12 (1) (seed 11): the same 12 on each.  Five of those lifts per seed set no
   monotone rule on the monitor's signals can warn of 0.75 s ahead without warning on a drive
   that must not warn (``tools/experiments/ttl_separability.py``): the j-turns and the van's
-  loaded fishhook.  So ``auto`` takes ``trend`` where it can: the issue's first complaint
+  loaded fishhook, which lift 0.34-0.57 s after the steering first moves
+  (``tools/experiments/ttl_steering.py``), so no warning can come 0.75 s ahead of them.  So ``auto`` takes ``trend`` where it can: the issue's first complaint
   was false criticals in an ordinary lane change.  Its price is one drive ``linear`` meets: on the
   Defender's fishhook ``trend`` warns 0.27 s before the lift, where ``linear`` warns
   0.95 s ahead on the first swing, the same cry it gives in every lane change.

@@ -16,6 +16,8 @@ Candidates are :class:`rt.stability.warnings.StabilityConfig` variants (:func:`c
 Measured (README), at stop 35 (the rule's lift at 0.75, ``trend``'s ``critical_ttl_s`` 0.6 s):
 ``linear`` fails the rule on 22 of the 60 drives (23 on seed 7, which set nothing), ``trend``
 on 12 (11), one of them a false warning (a lane change peaking at |LTR| 0.743, mapped 0.753).
+At stop 38 (the strut-velocity filter learns its accelerometers' offset): 22 (23) and 12 (12),
+seed 7's lane change now over 0.75 for 58 ms of the 50 ms debounce instead of 47.
 With stop 33's convergence window and the rule's lift at 0.9: 21 (22) and 13 (12).  Before
 the window: 24 (25) and 12 (12),
 none false for ``trend`` (10 and 10 before the mapping's
